@@ -1,0 +1,50 @@
+"""Sim benchmark: scripted-expert success over many seeds, env steps/s with and without
+cameras, and scripted-demo episodes per minute. Run: python benchmarks/bench_sim.py"""
+import argparse
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import numpy as np  # noqa: E402
+
+import sim_ur7e as S  # noqa: E402
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--seeds", type=int, default=200, help="episodes per task for the expert success rate")
+    ap.add_argument("--noise", type=float, default=0.01, help="expert action noise (as used for demos)")
+    args = ap.parse_args()
+    for task in S.TASKS:
+        for render in (True, False):
+            env = S.UR7eEnv(task, render=render)
+            n = args.seeds if render else min(args.seeds, 50)
+            wins, steps, t0 = 0, 0, time.perf_counter()
+            for seed in range(n):
+                ex = S.ScriptedExpert(env, noise=args.noise, seed=seed)
+                info = S.run_episode(env, ex.act, seed=seed)
+                wins += info["success"]
+                steps += info["steps"]
+            dt = time.perf_counter() - t0
+            cams = f"two {env.cfg.image_size}px cameras" if render else "no cameras"
+            print(f"{task:10s} {cams:18s} expert success {wins}/{n} = {wins / n:.1%}  "
+                  f"{steps / dt:.0f} env steps/s  {60 * n / dt:.0f} episodes/min  mean length {steps / n:.1f}")
+            env.close()
+    print(f"FK check: see tests/test_sim.py::test_fk_matches_ur_dh_table; max error printed below")
+    env = S.UR7eEnv("stack", render=False)
+    import mujoco
+    rng, worst = np.random.default_rng(0), 0.0
+    m, d = env.model, env.data
+    for _ in range(1000):
+        q = rng.uniform(-np.pi, np.pi, 6)
+        d.qpos[env._arm_q] = q
+        mujoco.mj_kinematics(m, d)
+        Rb = d.xmat[m.body("base").id].reshape(3, 3)
+        p = Rb.T @ (d.site_xpos[m.site("flange").id] - d.xpos[m.body("base").id])
+        worst = max(worst, np.abs(p - S.dh_forward(q)[:3, 3]).max())
+    print(f"FK vs UR DH table, 1000 random configurations: max position error {worst * 1000:.2e} mm")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,531 @@
+"""A self-contained MuJoCo UR7e tabletop world: pick-and-place and block stacking.
+
+Everything is built from primitive geoms in this file (no meshes, no downloads).
+The arm is an exact UR7e kinematic chain (UR7e = UR5e kinematics, 7.5 kg payload);
+a two-finger parallel gripper sits on the tool flange; two cameras (front, wrist).
+
+Shapes: H, W image height/width; S state dim (11); A action dim (5).
+
+Observation (dict):
+  images       uint8 (2, H, W, 3)  cameras in order (front, wrist)
+  state        float32 (11,):  0-2 TCP position x, y, z (world, m)
+                               3   TCP yaw about world z (rad)
+                               4   gripper opening in [0, 1] (1 = fully open)
+                               5-10 arm joint angles (rad, UR DH convention)
+  instruction  str
+Action float (5,), absolute targets, clipped to ACTION_LOW / ACTION_HIGH:
+  0-2 TCP target position x, y, z (world, m)
+  3   TCP target yaw (rad); the tool always points straight down
+  4   gripper command in [0, 1] (0 = open, 1 = closed)
+Each action is held for 1/10 s (10 Hz control); damped-least-squares IK turns the
+TCP target into joint targets for the position servos, rate-limited to pi rad/s.
+"""
+import os
+import math
+import weakref
+from dataclasses import dataclass, field
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering on CPU (Mesa)
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+TASKS = ("pick_place", "stack")
+PERTURBATIONS = ("camera", "robot_init", "language", "lighting", "background", "noise", "layout")
+COLOURS = {"red": (0.85, 0.1, 0.1), "green": (0.1, 0.7, 0.15), "blue": (0.1, 0.25, 0.9), "yellow": (0.95, 0.85, 0.1)}
+TEMPLATES = {
+    "pick_place": ["put the {a} block in the basket", "place the {a} block into the basket",
+                   "pick up the {a} block and drop it in the basket"],
+    "stack": ["stack the {a} block on the {b} block", "put the {a} block on top of the {b} block",
+              "place the {a} block onto the {b} block"],
+}
+# Held-out wordings for the language perturbation: never used to make training demos.
+PARAPHRASES = {
+    "pick_place": ["could you move the {a} cube into the bin", "grab the {a} one and put it in the basket",
+                   "the {a} block goes in the basket"],
+    "stack": ["set the {a} cube on the {b} cube", "pile the {a} block onto the {b} one",
+              "the {a} block goes on top of the {b} block"],
+}
+ARM_JOINTS = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint",
+              "wrist_1_joint", "wrist_2_joint", "wrist_3_joint")
+DH_D = (0.1625, 0.0, 0.0, 0.1333, 0.0997, 0.0996)
+DH_A = (0.0, -0.425, -0.3922, 0.0, 0.0, 0.0)
+DH_ALPHA = (math.pi / 2, 0.0, 0.0, math.pi / 2, -math.pi / 2, 0.0)
+HALF = 0.02              # block half size (4 cm cubes)
+BASKET_IN = 0.07         # basket inner half width
+BASKET_WALL = 0.05       # basket wall height
+TCP_OFFSET = 0.065       # flange -> TCP along the tool z axis (between the finger tips)
+FINGER_OPEN = 0.04       # finger slide travel: half gap when open
+ACTION_LOW = np.array([0.25, -0.35, 0.005, -math.pi / 2, 0.0])
+ACTION_HIGH = np.array([0.75, 0.35, 0.45, math.pi / 2, 1.0])
+HOME_TCP = np.array([0.45, 0.0, 0.25])
+BLOCK_X, BLOCK_Y = (0.35, 0.58), (-0.2, 0.12)      # training range of block centres
+PARK = np.array([-2.0, 2.0, HALF])                   # unused blocks wait out of view
+
+
+def instruction_vocabulary():
+    """Every word of the training instructions (the VLM tokenizer's vocabulary)."""
+    words = {w for ts in TEMPLATES.values() for t in ts for w in t.split() if "{" not in w}
+    return sorted(words | set(COLOURS))
+
+
+def dh_forward(q):
+    """UR DH forward kinematics: base -> tool flange as a 4x4 matrix (reference for tests)."""
+    T = np.eye(4)
+    for i in range(6):
+        ct, st = math.cos(q[i]), math.sin(q[i])
+        ca, sa = math.cos(DH_ALPHA[i]), math.sin(DH_ALPHA[i])
+        T = T @ np.array([[ct, -st * ca, st * sa, DH_A[i] * ct], [st, ct * ca, -ct * sa, DH_A[i] * st],
+                          [0, sa, ca, DH_D[i]], [0, 0, 0, 1]])
+    return T
+
+
+def _block_xml(name, rgb):
+    return (f'<body name="{name}" pos="{PARK[0]} {PARK[1]} {HALF}"><freejoint/>'
+            f'<geom type="box" size="{HALF} {HALF} {HALF}" mass="0.05" rgba="{rgb[0]} {rgb[1]} {rgb[2]} 1" '
+            f'friction="1.2 0.01 0.001" condim="4"/></body>')
+
+
+def build_xml(image_size=64):
+    """The scene as MJCF. Arm chain: parent-frame offsets in MuJoCo Menagerie's convention,
+    whose root is the DH base frame turned 180 deg about z (hence quat 0 0 0 1 under `base`).
+    The `base` body itself is turned 180 deg in the world so the arm works towards +x."""
+    arm = """
+<body name="mroot" quat="0 0 0 1">
+ <geom type="cylinder" size=".075 .045" pos="0 0 .045" class="vis"/>
+ <body name="shoulder" pos="0 0 .1625"><inertial pos="0 0 0" mass="3.7" diaginertia=".0103 .0103 .0067"/>
+  <joint name="shoulder_pan_joint" axis="0 0 1" class="big"/><geom type="cylinder" size=".06 .06" class="vis"/>
+  <body name="upper_arm" pos="0 .138 0" quat="1 0 1 0"><inertial pos="0 0 .2125" mass="8.393" diaginertia=".134 .134 .0151"/>
+   <joint name="shoulder_lift_joint" axis="0 1 0" class="big"/>
+   <geom type="capsule" fromto="0 0 0 0 0 .425" size=".054" class="vis"/>
+   <body name="forearm" pos="0 -.131 .425"><inertial pos="0 0 .196" mass="2.275" diaginertia=".0312 .0312 .004"/>
+    <joint name="elbow_joint" axis="0 1 0" class="big" range="-3.1416 3.1416"/>
+    <geom type="capsule" fromto="0 0 0 0 0 .3922" size=".04" class="vis"/>
+    <body name="wrist1" pos="0 0 .3922" quat="1 0 1 0"><inertial pos="0 .127 0" mass="1.219" diaginertia=".0025 .0025 .0021"/>
+     <joint name="wrist_1_joint" axis="0 1 0" class="small"/><geom type="cylinder" size=".04 .05" quat="1 1 0 0" pos="0 .07 0" class="vis"/>
+     <body name="wrist2" pos="0 .1263 0"><inertial pos="0 0 .1" mass="1.219" diaginertia=".0025 .0025 .0021"/>
+      <joint name="wrist_2_joint" axis="0 0 1" class="small"/><geom type="cylinder" size=".04 .05" pos="0 0 .05" class="vis"/>
+      <body name="wrist3" pos="0 0 .0997"><inertial pos="0 .077 0" mass=".1889" diaginertia=".0001 .0001 .0001"/>
+       <joint name="wrist_3_joint" axis="0 1 0" class="small"/><geom type="cylinder" size=".04 .04" quat="1 1 0 0" pos="0 .06 0" class="vis"/>
+       <site name="flange" pos="0 .0996 0" quat="-1 1 0 0"/>
+       <body name="gripper" pos="0 .0996 0" quat="-1 1 0 0"><inertial pos="0 0 .03" mass=".3" diaginertia=".0003 .0003 .0003"/>
+        <geom type="box" size=".055 .02 .015" pos="0 0 .015" rgba=".2 .2 .2 1"/>
+        <camera name="wrist" pos="0 -.06 .0" quat="0 1 0 0" fovy="80"/>
+        <site name="tcp" pos="0 0 %(tcp)s" size=".005"/>
+        <body name="finger_l"><joint name="finger_l" type="slide" axis="1 0 0" class="finger"/>
+         <geom name="finger_l" type="box" size=".006 .012 .025" pos=".006 0 .055" class="pad"/></body>
+        <body name="finger_r"><joint name="finger_r" type="slide" axis="-1 0 0" class="finger"/>
+         <geom name="finger_r" type="box" size=".006 .012 .025" pos="-.006 0 .055" class="pad"/></body>
+       </body></body></body></body></body></body></body></body>""" % {"tcp": TCP_OFFSET}
+    arm = arm.replace("<body name=", '<body gravcomp="1" name=')  # servos track without gravity sag
+    wall = [(f"{BASKET_IN + .005} 0 {BASKET_WALL / 2}", f".005 {BASKET_IN + .01} {BASKET_WALL / 2}"),
+            (f"-{BASKET_IN + .005} 0 {BASKET_WALL / 2}", f".005 {BASKET_IN + .01} {BASKET_WALL / 2}"),
+            (f"0 {BASKET_IN + .005} {BASKET_WALL / 2}", f"{BASKET_IN} .005 {BASKET_WALL / 2}"),
+            (f"0 -{BASKET_IN + .005} {BASKET_WALL / 2}", f"{BASKET_IN} .005 {BASKET_WALL / 2}"),
+            ("0 0 .0025", f"{BASKET_IN} {BASKET_IN} .0025")]
+    basket = "".join(f'<geom type="box" pos="{p}" size="{s}" rgba=".55 .35 .2 1"/>' for p, s in wall)
+    blocks = "".join(_block_xml(n, c) for n, c in COLOURS.items())
+    return f"""<mujoco model="ur7e_tabletop">
+<compiler angle="radian" autolimits="true"/>
+<option timestep="0.002" integrator="implicitfast" cone="elliptic" impratio="10"/>
+<visual><global offwidth="{max(image_size, 256)}" offheight="{max(image_size, 256)}"/><quality shadowsize="0" offsamples="0" numslices="12" numstacks="4" numquads="1"/></visual>
+<default>
+ <joint armature="0.1" damping="0" range="-6.2832 6.2832"/>
+ <geom condim="4" friction="1.0 0.01 0.001"/>
+ <default class="vis"><geom contype="0" conaffinity="0" rgba=".6 .65 .7 1"/></default>
+ <default class="pad"><geom friction="1.5 0.02 0.002" rgba=".15 .15 .15 1" condim="4"/></default>
+ <default class="big"><joint/></default><default class="small"><joint/></default>
+ <default class="finger"><joint range="0 {FINGER_OPEN}" damping="4" armature="0.01"/></default>
+</default>
+<worldbody>
+ <light name="sun" pos="0.5 0.5 1.5" dir="-0.2 -0.3 -1" directional="true" castshadow="false" diffuse=".6 .6 .6"/>
+ <geom name="table" type="plane" size="1.5 1.5 .05" rgba=".55 .53 .5 1"/>
+ <body name="look_at" pos="0.47 0.03 0"/>
+ <camera name="front" pos="0.9 0.03 0.62" mode="targetbody" target="look_at" fovy="52"/>
+ <body name="base" quat="0 0 0 1">{arm}</body>
+ <body name="basket" pos="{PARK[0]} {-PARK[1]} 0">{basket}</body>
+ {blocks}
+</worldbody>
+<actuator>
+ {"".join(f'<position name="{j}" joint="{j}" kp="{kp}" kv="{kv}" forcerange="-{f} {f}" ctrlrange="-6.2832 6.2832"/>'
+          for j, kp, kv, f in zip(ARM_JOINTS, [2000] * 3 + [500] * 3, [150] * 3 + [30] * 3, [150] * 3 + [28] * 3))}
+ <position name="finger_l" joint="finger_l" kp="300" kv="10" forcerange="-15 15" ctrlrange="0 {FINGER_OPEN}"/>
+ <position name="finger_r" joint="finger_r" kp="300" kv="10" forcerange="-15 15" ctrlrange="0 {FINGER_OPEN}"/>
+</actuator>
+</mujoco>"""
+
+
+@dataclass
+class SimConfig:
+    task: str = "stack"
+    image_size: int = 64
+    control_hz: int = 10
+    substeps: int = 50                 # 50 x 2 ms physics steps per 10 Hz action
+    max_steps: int = 100               # episode step limit (10 s); the expert needs ~45
+    stable_steps: int = 5              # success must hold for 0.5 s after release
+    perturb: dict = field(default_factory=dict)
+
+
+class UR7eEnv:
+    """The tabletop world. `reset(seed)` -> (obs, info); `step(action)` -> gym-style 5-tuple."""
+
+    def __init__(self, task="stack", image_size=64, perturb=None, render=True, max_steps=100):
+        if task not in TASKS:
+            raise ValueError(f"unknown task {task!r}; choose one of {TASKS}")
+        perturb = dict(perturb or {})
+        for k, v in perturb.items():
+            if k not in PERTURBATIONS:
+                raise ValueError(f"unknown perturbation {k!r}; choose from {PERTURBATIONS}")
+            if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
+                raise ValueError(f"perturbation severity for {k!r} must be a number in [0, 1], got {v!r}")
+        self.cfg = SimConfig(task=task, image_size=image_size, perturb=perturb, max_steps=max_steps)
+        self.task, self.render_images = task, render
+        self.model = mujoco.MjModel.from_xml_string(build_xml(image_size))
+        self.data = mujoco.MjData(self.model)
+        self._ik = mujoco.MjData(self.model)
+        m = self.model
+        self.action_dim, self.state_dim = 5, 11
+        self._arm_q = np.array([m.joint(j).qposadr[0] for j in ARM_JOINTS])
+        self._arm_v = np.array([m.joint(j).dofadr[0] for j in ARM_JOINTS])
+        self._fingers = [m.joint("finger_l").qposadr[0], m.joint("finger_r").qposadr[0]]
+        self._tcp = m.site("tcp").id
+        self._blocks = {c: m.body(c).id for c in COLOURS}
+        self._block_q = {c: m.joint(m.body(c).jntadr[0]).qposadr[0] for c in COLOURS}
+        self._block_v = {c: m.joint(m.body(c).jntadr[0]).dofadr[0] for c in COLOURS}
+        self._geom_body = m.geom_bodyid
+        self._gripper_list = [m.body(b).id for b in ("gripper", "finger_l", "finger_r")]
+        self._finger_geoms = (m.geom("finger_l").id, m.geom("finger_r").id)
+        self._defaults = (m.cam_pos.copy(), m.light_diffuse.copy(), m.geom_rgba.copy())
+        self._renderer = None
+        self.home_q = self._solve_ik(np.array([0.0, -1.2, 1.9, -2.27, -1.57, 0.0]), HOME_TCP, 0.0, iters=200)
+
+    # ---------------------------------------------------------------- kinematics
+    def _solve_ik(self, q, pos, yaw, iters=8):
+        """Damped least squares on the 6-D TCP pose error (position + tool-down orientation)."""
+        d, m = self._ik, self.model
+        c, s = math.cos(yaw), math.sin(yaw)
+        R_des = np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])  # columns: x=(c,s,0), y=(s,-c,0), z=down
+        q = q.copy()
+        jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        for _ in range(iters):
+            d.qpos[self._arm_q] = q
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+            R = d.site_xmat[self._tcp].reshape(3, 3)
+            err = np.concatenate([pos - d.site_xpos[self._tcp], 0.5 * np.cross(R, R_des, axisb=0, axisa=0).sum(0)])
+            if np.abs(err).max() < 1e-5:
+                break
+            mujoco.mj_jacSite(m, d, jp, jr, self._tcp)
+            J = np.vstack([jp, jr])[:, self._arm_v]                                   # (6, 6)
+            q += J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(6), err)
+        return q
+
+    def tcp_pose(self):
+        R = self.data.site_xmat[self._tcp].reshape(3, 3)
+        return self.data.site_xpos[self._tcp].copy(), math.atan2(R[1, 0], R[0, 0])
+
+    def block_pose(self, colour):
+        """Block centre (3,) and yaw folded into [-pi/4, pi/4] (a cube looks the same every 90 deg)."""
+        a = self._block_q[colour]
+        w, x, y, z = self.data.qpos[a + 3:a + 7]
+        yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+        return self.data.qpos[a:a + 3].copy(), (yaw + math.pi / 4) % (math.pi / 2) - math.pi / 4
+
+    def gripper_opening(self):
+        return float(self.data.qpos[self._fingers].sum() / (2 * FINGER_OPEN))
+
+    # ---------------------------------------------------------------- episodes
+    def reset(self, seed=0):
+        rng = np.random.default_rng(seed)
+        m, d, p = self.model, self.data, self.cfg.perturb
+        cam, light, rgba = self._defaults
+        m.cam_pos[:], m.light_diffuse[:], m.geom_rgba[:] = cam, light, rgba
+        mujoco.mj_resetData(m, d)
+        colours = list(rng.permutation(list(COLOURS)))
+        n_blocks = 3 + (p.get("layout", 0) >= 0.5)
+        self.active = colours[:n_blocks]
+        self.target = self.active[0]
+        self.base_block = self.active[1] if self.task == "stack" else None
+        self._place_objects(rng, p.get("layout", 0.0))
+        q0 = self.home_q + rng.uniform(-1, 1, 6) * (0.03 + 0.3 * p.get("robot_init", 0.0))
+        d.qpos[self._arm_q] = q0
+        d.qpos[self._fingers] = FINGER_OPEN
+        d.ctrl[:6], d.ctrl[6:] = q0, FINGER_OPEN
+        self._perturb_visuals(rng)
+        wording = PARAPHRASES if p.get("language", 0) > 0 else TEMPLATES
+        tmpl = wording[self.task][rng.integers(len(wording[self.task]))]
+        self.instruction = tmpl.format(a=self.target, b=self.base_block)
+        self._noise_rng = np.random.default_rng(rng.integers(2**32))
+        mujoco.mj_forward(m, d)
+        self.steps, self._stable, self.lifted, self.phase = 0, 0, False, "approach"
+        self._q_cmd = q0.copy()
+        return self._obs(), self._info(False)
+
+    def _place_objects(self, rng, layout):
+        """Non-overlapping block centres with random yaw; the basket (pick_place) too."""
+        grow = 0.08 * layout
+        xs, ys = (BLOCK_X[0] - grow, BLOCK_X[1] + grow), (BLOCK_Y[0] - grow, BLOCK_Y[1])
+        spots = []
+        if self.task == "pick_place":
+            basket = np.array([rng.uniform(0.42, 0.55), rng.uniform(0.22, 0.27)])
+            self.model.body_pos[self.model.body("basket").id] = [basket[0], basket[1], 0.0]
+            spots.append((basket, BASKET_IN + 0.04))
+        self.basket_xy = spots[0][0] if spots else None
+        for c in COLOURS:
+            a = self._block_q[c]
+            if c not in self.active:
+                self.data.qpos[a:a + 7] = [*(PARK + [0.1 * list(COLOURS).index(c), 0, 0]), 1, 0, 0, 0]
+                continue
+            for _ in range(1000):
+                xy = np.array([rng.uniform(*xs), rng.uniform(*ys)])
+                if all(np.linalg.norm(xy - s) > r + 0.045 for s, r in spots):
+                    break
+            spots.append((xy, 0.03))
+            yaw = rng.uniform(-math.pi / 4, math.pi / 4)
+            self.data.qpos[a:a + 7] = [xy[0], xy[1], HALF, math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)]
+
+    def _perturb_visuals(self, rng):
+        m, p = self.model, self.cfg.perturb
+        if p.get("camera", 0) > 0:
+            shift = rng.normal(size=3)
+            m.cam_pos[m.camera("front").id] += 0.25 * p["camera"] * shift / np.linalg.norm(shift)
+        if p.get("lighting", 0) > 0:
+            m.light_diffuse[:] *= 1.0 + p["lighting"] * rng.choice([-0.75, 0.9])
+        if p.get("background", 0) > 0:
+            g = m.geom("table").id
+            m.geom_rgba[g, :3] = (1 - p["background"]) * m.geom_rgba[g, :3] + p["background"] * rng.uniform(0, 1, 3)
+
+    def step(self, action):
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (self.action_dim,):
+            raise ValueError(f"action must have shape ({self.action_dim},), got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be finite, got {a}")
+        a = np.clip(a, ACTION_LOW, ACTION_HIGH)
+        m, d = self.model, self.data
+        q = d.qpos[self._arm_q].copy()
+        q_des = self._solve_ik(q, a[:3], a[3])
+        max_dq = math.pi / self.cfg.control_hz                     # joint speed limit: pi rad/s
+        q_des = q + np.clip(q_des - q, -max_dq, max_dq)
+        d.ctrl[6:] = FINGER_OPEN * (1.0 - a[4])
+        q_prev, n = self._q_cmd, 5                                 # ramp the servo targets in 5 slices
+        for i in range(1, n + 1):
+            d.ctrl[:6] = q_prev + (q_des - q_prev) * i / n
+            mujoco.mj_step(m, d, nstep=self.cfg.substeps // n)
+        self._q_cmd = q_des
+        self.steps += 1
+        self._gripper_cmd = a[4]
+        W = mujoco.mjtWarning                                      # MuJoCo resets itself on these: catch them
+        bad = (not np.all(np.isfinite(d.qpos))) or any(
+            d.warning[w].number > 0 for w in (W.mjWARN_BADQACC, W.mjWARN_BADQVEL, W.mjWARN_BADQPOS))
+        if bad:  # never hand garbage to the caller: end the episode and flag it
+            info = self._info(False)
+            info["physics_error"] = True
+            return self._obs(safe=True), 0.0, False, True, info
+        ok = self._success_now()
+        self._stable = self._stable + 1 if ok else 0
+        success = self._stable >= self.cfg.stable_steps
+        info = self._info(success)
+        truncated = self.steps >= self.cfg.max_steps and not success
+        return self._obs(), float(success), success, truncated, info
+
+    # ---------------------------------------------------------------- metrics
+    def _touching(self, colour):
+        """Which gripper parts touch the block: (any gripper geom, both finger pads)."""
+        g = self.data.contact.geom[:self.data.ncon]                               # (ncon, 2) geom ids
+        bodies = self._geom_body[g]
+        other = np.where(bodies[:, :1] == self._blocks[colour], g[:, 1:], g[:, :1])[:, 0]
+        hits = other[(bodies == self._blocks[colour]).any(1)]
+        any_ = bool(np.isin(self._geom_body[hits], self._gripper_list).any())
+        return any_, all(f in hits for f in self._finger_geoms)
+
+    def _at_rest(self, colour):
+        v = self.data.qvel[self._block_v[colour]:self._block_v[colour] + 6]
+        return np.linalg.norm(v[:3]) < 0.02 and np.linalg.norm(v[3:]) < 0.5
+
+    def in_basket(self, colour):
+        p, _ = self.block_pose(colour)
+        inside = np.all(np.abs(p[:2] - self.basket_xy) < BASKET_IN - HALF + 0.006)
+        return bool(inside and p[2] < 0.005 + HALF + 0.01)
+
+    def _success_now(self):
+        """The paper's real-robot criteria, judged on the settled state after release."""
+        top = self.target
+        touch, pinched = self._touching(top)
+        p, _ = self.block_pose(top)
+        if pinched and p[2] > HALF + 0.03:
+            self.lifted = True
+        released = self._gripper_cmd < 0.5 and self.gripper_opening() > 0.6 and not touch
+        if not (released and self._at_rest(top)):
+            return False
+        if self.task == "pick_place":
+            return self.in_basket(top) and not any(self.in_basket(c) for c in self.active[1:])
+        b, _ = self.block_pose(self.base_block)
+        on_top = np.linalg.norm(p[:2] - b[:2]) < HALF and abs(p[2] - b[2] - 2 * HALF) < 0.006
+        return bool(on_top and b[2] < HALF + 0.005 and self._at_rest(self.base_block)
+                    and not self._touching(self.base_block)[0])
+
+    def place_target(self):
+        """Where the target block's centre should end up (xy) and its resting height."""
+        if self.task == "pick_place":
+            return np.array([*self.basket_xy, 0.005 + HALF])
+        b, _ = self.block_pose(self.base_block)
+        return np.array([b[0], b[1], b[2] + 2 * HALF])
+
+    def _phase(self):
+        """Task phase judged from the true state, so any policy's rollout can be labelled."""
+        tcp, _ = self.tcp_pose()
+        p, _ = self.block_pose(self.target)
+        _, pinched = self._touching(self.target)
+        place = self.place_target()
+        if (self.lifted or pinched) and np.linalg.norm(p[:2] - place[:2]) < 0.04:
+            return "drop"
+        if pinched and p[2] > HALF + 0.01:
+            return "move"
+        if np.linalg.norm(tcp[:2] - p[:2]) < 0.03 and tcp[2] < p[2] + 0.06:
+            return "grasp"
+        return "approach"
+
+    def _info(self, success):
+        score = 1.0 if success else (0.5 if self.lifted else 0.0)
+        self.phase = self._phase()
+        return {"success": bool(success), "task_score": score, "phase": self.phase, "steps": self.steps,
+                "lifted": self.lifted, "physics_error": False, "instruction": self.instruction}
+
+    # ---------------------------------------------------------------- observations
+    def render(self):
+        """Both cameras as uint8 (2, H, W, 3); shadows and reflections off (they cost ~40x on CPU)."""
+        if self._renderer is None:
+            s = self.cfg.image_size
+            self._renderer = mujoco.Renderer(self.model, s, s)
+            for f in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION):
+                self._renderer.scene.flags[f] = 0
+            weakref.finalize(self, self._renderer.close)  # free the GL context before interpreter teardown
+        imgs = np.stack([self._render_cam(c) for c in ("front", "wrist")])
+        s = self.cfg.perturb.get("noise", 0.0)
+        if s > 0:
+            imgs = np.clip(imgs + self._noise_rng.normal(0, 40 * s, imgs.shape), 0, 255).astype(np.uint8)
+        return imgs
+
+    def _render_cam(self, cam):
+        self._renderer.update_scene(self.data, camera=cam)
+        return self._renderer.render()
+
+    def _obs(self, safe=False):
+        s = self.cfg.image_size
+        if safe or not self.render_images:
+            imgs = np.zeros((2, s, s, 3), np.uint8)
+        else:
+            imgs = self.render()
+        if safe:
+            state = np.zeros(self.state_dim, np.float32)
+        else:
+            tcp, yaw = self.tcp_pose()
+            state = np.concatenate([tcp, [yaw, self.gripper_opening()], self.data.qpos[self._arm_q]])
+        return {"images": imgs, "state": state.astype(np.float32), "instruction": self.instruction}
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+class ScriptedExpert:
+    """Waypoints on the true object state: approach -> grasp -> move -> drop.
+
+    Closed-loop: if the block slips out before the drop it starts over. With `noise`
+    > 0 the executed action is perturbed (DART-style diverse demos) while
+    `clean_action` keeps the label to imitate."""
+
+    def __init__(self, env, noise=0.0, seed=0):
+        self.env, self.noise = env, noise
+        self.rng = np.random.default_rng(seed)
+        self.reset()
+
+    def reset(self):
+        self.phase, self.timer, self.cmd = "approach", 0, None
+        self.speed = self.rng.uniform(0.035, 0.05)      # metres per 0.1 s step
+        self.hover = self.rng.uniform(0.08, 0.12)
+
+    def _toward(self, goal, yaw, grip):
+        delta = goal - self.cmd[:3]
+        n = np.linalg.norm(delta)
+        self.cmd[:3] += delta * min(1.0, self.speed / max(n, 1e-9))
+        self.cmd[3] += np.clip(yaw - self.cmd[3], -0.15, 0.15)
+        self.cmd[4] = grip
+        tcp, tyaw = self.env.tcp_pose()                 # wait for the arm, not just the command
+        return (np.linalg.norm(goal - self.cmd[:3]) < 1e-3 and abs(yaw - self.cmd[3]) < 1e-3
+                and np.linalg.norm(goal - tcp) < 0.008 and abs(yaw - tyaw) < 0.05)
+
+    def act(self, obs):
+        env = self.env
+        if self.cmd is None or env.steps == 0:
+            if env.steps == 0:
+                self.reset()
+            tcp, yaw = env.tcp_pose()
+            self.cmd = np.array([*tcp, yaw, 0.0])
+        p, byaw = env.block_pose(env.target)
+        place = env.place_target()
+        _, pinched = env._touching(env.target)
+        lost = not pinched and p[2] < HALF + 0.005 and np.linalg.norm(p[:2] - place[:2]) > 0.02
+        if self.phase in ("move", "drop") and lost:
+            self.phase, self.timer = "approach", 0        # dropped it on the way: start over
+        if self.phase == "approach":
+            if self._toward(p + [0, 0, self.hover], byaw, 0.0):
+                self.phase = "grasp"
+        elif self.phase == "grasp":
+            if self.timer == 0 and self._toward(p + [0, 0, -0.005], byaw, 0.0):
+                self.timer = 1
+            elif self.timer > 0:
+                self._toward(self.cmd[:3].copy(), self.cmd[3], 1.0)
+                self.timer += 1
+                if self.timer > 4:
+                    self.phase, self.timer = "move", 0
+        elif self.phase == "move":
+            lift = place[2] + self.hover
+            goal = np.array([place[0], place[1], lift])
+            if self.cmd[2] < lift - 0.03:
+                goal[:2] = self.cmd[:2]                    # lift first, then translate
+            if self._toward(goal, self.cmd[3], 1.0):
+                self.phase = "drop"
+        elif self.phase == "drop":
+            if self.timer == 0 and self._toward(place + [0, 0, 0.006], self.cmd[3], 1.0):
+                self.timer = 1
+            elif self.timer > 0:
+                up = self.cmd[:3] + [0, 0, 0.1] if self.timer > 3 else self.cmd[:3].copy()
+                self._toward(up, self.cmd[3], 0.0)
+                self.timer += 1
+        self.clean_action = np.clip(self.cmd, ACTION_LOW, ACTION_HIGH)
+        act = self.clean_action.copy()
+        if self.noise > 0:
+            act[:4] += self.rng.normal(0, self.noise, 4) * [1, 1, 1, 3]
+        return np.clip(act, ACTION_LOW, ACTION_HIGH)
+
+
+def run_episode(env, policy, seed):
+    """Roll one episode; returns the final info and the number of steps."""
+    obs, info = env.reset(seed=seed)
+    for _ in range(env.cfg.max_steps):
+        obs, _, term, trunc, info = env.step(policy(obs))
+        if term or trunc:
+            break
+    return info
+
+
+if __name__ == "__main__":
+    import time
+    from PIL import Image
+    os.makedirs("out", exist_ok=True)
+    frames = []
+    for task in TASKS:
+        env = UR7eEnv(task)
+        expert = ScriptedExpert(env)
+        t0 = time.time()
+        info = run_episode(env, expert.act, seed=0)
+        dt = time.time() - t0
+        print(f"{task:10s} '{env.instruction}': success={info['success']} steps={info['steps']} "
+              f"({info['steps'] / dt:.0f} env steps/s with two {env.cfg.image_size}px cameras)")
+        env.reset(seed=0)
+        frames.append(np.concatenate(list(env.render()), axis=1))                 # (H, 2W, 3)
+        env.close()
+    Image.fromarray(np.concatenate(frames, axis=0)).resize((512, 512), Image.NEAREST).save("out/sim_cameras.png")
+    print("obs: images (2, 64, 64, 3) uint8, state (11,) float32; wrote out/sim_cameras.png (rows: tasks; front | wrist)")
