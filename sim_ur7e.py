@@ -277,7 +277,7 @@ class UR7eEnv:
                 continue
             for _ in range(1000):
                 xy = np.array([rng.uniform(*xs), rng.uniform(*ys)])
-                if all(np.linalg.norm(xy - s) > r + 0.045 for s, r in spots):
+                if all(np.linalg.norm(xy - s) > r + 0.07 for s, r in spots):
                     break
             spots.append((xy, 0.03))
             yaw = rng.uniform(-math.pi / 4, math.pi / 4)
@@ -464,6 +464,7 @@ class ScriptedExpert:
             tcp, yaw = env.tcp_pose()
             self.cmd = np.array([*tcp, yaw, 0.0])
         p, byaw = env.block_pose(env.target)
+        byaw = self.cmd[3] + (byaw - self.cmd[3] + math.pi / 4) % (math.pi / 2) - math.pi / 4  # nearest grasp yaw
         place = env.place_target()
         _, pinched = env._touching(env.target)
         lost = not pinched and p[2] < HALF + 0.005 and np.linalg.norm(p[:2] - place[:2]) > 0.02
@@ -479,16 +480,20 @@ class ScriptedExpert:
                 self._toward(self.cmd[:3].copy(), self.cmd[3], 1.0)
                 self.timer += 1
                 if self.timer > 4:
-                    self.phase, self.timer = "move", 0
+                    tcp, _ = env.tcp_pose()
+                    self.phase, self.timer, self.offset = "move", 0, tcp - p
         elif self.phase == "move":
             lift = place[2] + self.hover
             goal = np.array([place[0], place[1], lift])
+            goal += self.offset                             # carry the grasp offset: place the block, not the TCP
             if self.cmd[2] < lift - 0.03:
                 goal[:2] = self.cmd[:2]                    # lift first, then translate
             if self._toward(goal, self.cmd[3], 1.0):
-                self.phase = "drop"
+                self.phase, self.wait = "drop", 0
         elif self.phase == "drop":
-            if self.timer == 0 and self._toward(place + [0, 0, 0.006], self.cmd[3], 1.0):
+            self.wait += 1                                  # a block in the way must not stall the drop
+            if self.timer == 0 and (self._toward(place + [0, 0, 0.006] + self.offset, self.cmd[3], 1.0)
+                                    or self.wait > 15):
                 self.timer = 1
             elif self.timer > 0:
                 up = self.cmd[:3] + [0, 0, 0.1] if self.timer > 3 else self.cmd[:3].copy()

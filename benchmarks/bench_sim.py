@@ -14,7 +14,7 @@ import sim_ur7e as S  # noqa: E402
 def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seeds", type=int, default=200, help="episodes per task for the expert success rate")
-    ap.add_argument("--noise", type=float, default=0.01, help="expert action noise (as used for demos)")
+    ap.add_argument("--noise", type=float, default=0.005, help="expert action noise (as used for demos)")
     args = ap.parse_args()
     for task in S.TASKS:
         for render in (True, False):

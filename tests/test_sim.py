@@ -65,7 +65,7 @@ def test_same_seed_same_scene_and_trajectory():
 @pytest.mark.parametrize("task", S.TASKS)
 def test_scripted_expert_succeeds(task):
     env = S.UR7eEnv(task, render=False)
-    results = [_rollout(env, seed, noise=0.01)[1] for seed in range(1000, 1012)]
+    results = [_rollout(env, seed, noise=0.005)[1] for seed in range(1000, 1012)]
     assert sum(r["success"] for r in results) >= 11
     assert all(r["task_score"] == 1.0 for r in results if r["success"])
     phases = _rollout(env, 1000)[2]

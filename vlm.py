@@ -1,0 +1,173 @@
+"""Tiny VLM: a ViT shared by both cameras, a word tokenizer, a state token, and 8 masked
+latent query tokens whose hidden states predict OAT latents (CAC-VLA Sec. 3.2).
+
+Shapes: B batch, V cameras (2), P patches per camera, L text tokens, K latent query
+tokens, C latent dim (4), N prefix tokens (V*P + L + 1), D width, h heads, d head dim.
+
+Token blocks: [image | text | state] = prefix (bidirectional), then [K queries] that read
+the prefix and, causally, each other. The prefix never reads the queries, and the
+expert reads only the prefix K/V: queries reach actions only through z_hat.
+"""
+import re
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+@dataclass
+class VLMConfig:
+    image_size: int = 64
+    patch: int = 16          # 16 tokens per 64px camera: 3x faster than patch 8, learns as much (DESIGN.md)
+    n_cams: int = 2
+    width: int = 128
+    heads: int = 4
+    vit_layers: int = 2
+    layers: int = 3          # transformer over [image | text | state | queries]; the expert matches it
+    n_queries: int = 8       # K; 0 gives the pi0.5-style baseline with no latent path
+    latent_dim: int = 4
+    state_dim: int = 1
+    max_text: int = 16
+    vocab: tuple = ()        # instruction words; see sim_ur7e.instruction_vocabulary()
+
+
+class WordTokenizer:
+    """Lower-case words -> ids; 0 = <pad>, 1 = <unk> (paraphrases with new words still run)."""
+
+    def __init__(self, vocab, max_len):
+        self.itos = ["<pad>", "<unk>"] + sorted(set(vocab))
+        self.stoi = {w: i for i, w in enumerate(self.itos)}
+        self.max_len = max_len
+
+    def __call__(self, texts):
+        ids = torch.zeros(len(texts), self.max_len, dtype=torch.long)
+        for i, t in enumerate(texts):
+            words = re.findall(r"[a-z]+", t.lower())[:self.max_len]
+            ids[i, :len(words)] = torch.tensor([self.stoi.get(w, 1) for w in words], dtype=torch.long)
+        return ids                                                              # (B, L)
+
+
+class Attention(nn.Module):
+    """Multi-head attention that exposes its K/V and can prepend someone else's (joint attention)."""
+
+    def __init__(self, dim, heads):
+        super().__init__()
+        self.heads = heads
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x, mask=None, prefix_kv=None):
+        """x (B, N, D) normalised; mask bool (B|1, 1, N, N_prefix+N), True = may attend.
+        Returns out (B, N, D) and this layer's own (k, v), each (B, h, N, d)."""
+        B, N, D = x.shape
+        q, k, v = self.qkv(x).reshape(B, N, 3, self.heads, D // self.heads).permute(2, 0, 3, 1, 4)
+        kk, vv = (k, v) if prefix_kv is None else (torch.cat([prefix_kv[0], k], 2), torch.cat([prefix_kv[1], v], 2))
+        out = F.scaled_dot_product_attention(q, kk, vv, attn_mask=mask)                  # (B, h, N, d)
+        return self.proj(out.transpose(1, 2).reshape(B, N, D)), (k, v)
+
+
+class MLP(nn.Sequential):
+    def __init__(self, dim):
+        super().__init__(nn.Linear(dim, 4 * dim), nn.GELU(approximate="tanh"), nn.Linear(4 * dim, dim))
+
+
+class Block(nn.Module):
+    """Pre-LN transformer block."""
+
+    def __init__(self, dim, heads):
+        super().__init__()
+        self.ln1, self.attn, self.ln2, self.mlp = nn.LayerNorm(dim), Attention(dim, heads), nn.LayerNorm(dim), MLP(dim)
+
+    def forward(self, x, mask=None):
+        a, kv = self.attn(self.ln1(x), mask)
+        x = x + a
+        return x + self.mlp(self.ln2(x)), kv
+
+
+def align_loss(z_hat, z_target, mask=None):
+    """Token-wise SmoothL1 (beta 1) over the latent dim, averaged with per-token weights m_i
+    (CAC-VLA Eq. 6). z (B, K, C), mask (B, K)."""
+    per_token = F.smooth_l1_loss(z_hat, z_target, beta=1.0, reduction="none").mean(-1)   # (B, K)
+    mask = torch.ones_like(per_token) if mask is None else mask.float()
+    return (per_token * mask).sum() / mask.sum().clamp(min=1)
+
+
+class VLM(nn.Module):
+    def __init__(self, cfg: VLMConfig):
+        super().__init__()
+        self.cfg = cfg
+        D, P = cfg.width, (cfg.image_size // cfg.patch) ** 2
+        self.tokenizer = WordTokenizer(cfg.vocab, cfg.max_text)
+        self.patch = nn.Conv2d(3, D, cfg.patch, cfg.patch)
+        self.patch_pos = nn.Parameter(torch.randn(P, D) * 0.02)
+        self.cam_emb = nn.Parameter(torch.randn(cfg.n_cams, 1, D) * 0.02)
+        self.vit = nn.ModuleList([Block(D, cfg.heads) for _ in range(cfg.vit_layers)])
+        self.vit_ln = nn.LayerNorm(D)
+        self.word_emb = nn.Embedding(len(self.tokenizer.itos), D)
+        self.text_pos = nn.Parameter(torch.randn(cfg.max_text, D) * 0.02)
+        self.state_in = nn.Linear(cfg.state_dim, D)
+        self.queries = nn.Parameter(torch.randn(cfg.n_queries, D) * 0.02)
+        self.blocks = nn.ModuleList([Block(D, cfg.heads) for _ in range(cfg.layers)])
+        self.z_head = nn.Sequential(nn.LayerNorm(D), nn.Linear(D, cfg.latent_dim))       # W_z LN(h_q)
+
+    def embed_images(self, images):
+        """images uint8 (B, V, H, W, 3) -> tokens (B, V*P, D)."""
+        B, V = images.shape[:2]
+        x = images.permute(0, 1, 4, 2, 3).reshape(B * V, 3, *images.shape[2:4]).float() / 127.5 - 1.0
+        x = self.patch(x).flatten(2).transpose(1, 2) + self.patch_pos                    # (B*V, P, D)
+        for blk in self.vit:
+            x, _ = blk(x)
+        x = self.vit_ln(x).reshape(B, V, -1, self.cfg.width) + self.cam_emb               # (B, V, P, D)
+        return x.reshape(B, -1, self.cfg.width)
+
+    def attention_mask(self, text_valid):
+        """Block mask (B, 1, T, T), True = may attend; T = N prefix + K queries."""
+        B, K = text_valid.shape[0], self.cfg.n_queries
+        n_img = self.cfg.n_cams * (self.cfg.image_size // self.cfg.patch) ** 2
+        valid = torch.cat([torch.ones(B, n_img, dtype=torch.bool, device=text_valid.device), text_valid,
+                           torch.ones(B, 1, dtype=torch.bool, device=text_valid.device)], 1)      # (B, N)
+        N = valid.shape[1]
+        mask = torch.zeros(B, N + K, N + K, dtype=torch.bool, device=valid.device)
+        mask[:, :, :N] = valid[:, None, :]                                   # everyone reads the valid prefix
+        mask[:, N:, N:] = torch.tril(torch.ones(K, K, dtype=torch.bool, device=valid.device))  # causal queries
+        return mask[:, None], valid
+
+    def forward(self, images, text, state, z_target=None, z_mask=None):
+        """images uint8 (B, V, H, W, 3), text long (B, L), state (B, S), z_target (B, K, C).
+        Returns ({z_hat (B, K, C) | None, prefix_kv [(k, v) per layer, each (B, h, N, d)],
+        prefix_valid (B, N)}, align loss | None)."""
+        B = images.shape[0]
+        x = torch.cat([self.embed_images(images), self.word_emb(text) + self.text_pos[:text.shape[1]],
+                       self.state_in(state)[:, None], self.queries.expand(B, -1, -1)], 1)  # (B, N+K, D)
+        mask, valid = self.attention_mask(text != 0)
+        N, prefix_kv = valid.shape[1], []
+        for blk in self.blocks:
+            x, (k, v) = blk(x, mask)
+            prefix_kv.append((k[:, :, :N], v[:, :, :N]))                    # the expert never sees query K/V
+        z_hat = self.z_head(x[:, N:]) if self.cfg.n_queries else None
+        loss = align_loss(z_hat, z_target, z_mask) if (z_target is not None and z_hat is not None) else None
+        return {"z_hat": z_hat, "prefix_kv": prefix_kv, "prefix_valid": valid}, loss
+
+
+if __name__ == "__main__":
+    torch.manual_seed(0)
+    cfg = VLMConfig(vocab=("put", "the", "red", "blue", "block", "in", "basket"))
+    vlm = VLM(cfg)
+    images = torch.randint(0, 256, (4, 2, 64, 64, 3), dtype=torch.uint8)
+    text = vlm.tokenizer(["put the red block in the basket", "put the blue block in the basket",
+                          "put the red block in the box", "the blue block"])
+    state = torch.rand(4, 1)
+    z = torch.rand(4, 8, 4) * 2 - 1                       # a stand-in for OAT latents
+    out, loss = vlm(images, text, state, z)
+    print(f"VLM {sum(p.numel() for p in vlm.parameters()) / 1e6:.2f}M params; images {tuple(images.shape)} "
+          f"text {tuple(text.shape)} -> z_hat {tuple(out['z_hat'].shape)}, prefix K/V per layer "
+          f"{tuple(out['prefix_kv'][0][0].shape)} x {len(out['prefix_kv'])}; unseen word 'box' -> id {text[2, 6].item()}")
+    opt = torch.optim.AdamW(vlm.parameters(), 1e-3)
+    first = loss.item()
+    for _ in range(60):
+        _, loss = vlm(images, text, state, z)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    print(f"alignment loss on one batch: {first:.4f} -> {loss.item():.5f} after 60 steps")
