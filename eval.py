@@ -1,0 +1,189 @@
+"""Evaluate trained policies on held-out seeds (disjoint from every training seed).
+
+    python eval.py                              # every checkpoint under out/
+    python eval.py --checkpoint out/stack_cac/ckpt.pt --episodes 100 --perturb camera=0.5
+
+Prints task, variant, episodes, success with a 95% Wilson interval, mean episode length
+and ms per action chunk; writes the table as JSON and Markdown and GIFs of both cameras
+for one success and one failure.
+"""
+import argparse
+import glob
+import json
+import math
+import os
+import time
+
+import numpy as np
+import torch
+
+import sim_ur7e
+from expert import CACPolicy, ExpertConfig
+from vlm import VLMConfig
+
+EVAL_SEED0 = 10**6        # training seeds are seed * 100_000 + i < 10**6 (checked in train.py)
+
+
+def save_atomic(obj, path):
+    """torch.save to a temp file, then rename: an interrupted save never leaves a torn file."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = f"{path}.tmp{os.getpid()}"
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def config_from_json(text):
+    d = json.loads(text)["policy"]
+    d["vlm"] = VLMConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["vlm"].items()})
+    return ExpertConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+
+def load_checkpoint(path, device="cpu", expect_run=None):
+    """-> (EMA policy in eval mode, raw checkpoint dict). weights_only=True: a checkpoint
+    cannot run code. Corrupt files and mismatched configs get a clear error."""
+    try:
+        ck = torch.load(path, map_location=device, weights_only=True)
+    except Exception as e:
+        raise ValueError(f"checkpoint {path} is corrupt or not a torch file: {type(e).__name__}: {e}") from None
+    if not isinstance(ck, dict) or ck.get("format") != "nanovla-1":
+        raise ValueError(f"{path} is not a nanoVLA checkpoint (no 'format': 'nanovla-1')")
+    meta = json.loads(ck["config"])
+    if expect_run is not None and meta["run"] != json.loads(json.dumps(expect_run)):
+        diff = sorted(k for k in set(meta["run"]) | set(expect_run) if meta["run"].get(k) != expect_run.get(k))
+        raise ValueError(f"checkpoint {path} was made with other settings ({', '.join(diff)}): "
+                         f"{ {k: meta['run'].get(k) for k in diff} } vs { {k: expect_run.get(k) for k in diff} }")
+    policy = CACPolicy(config_from_json(ck["config"])).to(device)
+    try:
+        policy.load_state_dict(ck["model"])
+    except RuntimeError as e:
+        raise ValueError(f"checkpoint {path} does not match its own config: {e}") from None
+    ck["meta"] = meta
+    return policy.eval(), ck
+
+
+def wilson(k, n, z=1.96):
+    """95% Wilson score interval for k successes out of n."""
+    if n == 0:
+        return 0.0, 0.0
+    p = k / n
+    c = (p + z * z / (2 * n)) / (1 + z * z / n)
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, c - h), min(1.0, c + h)
+
+
+@torch.no_grad()
+def evaluate(policy, task, episodes=100, seed0=EVAL_SEED0, perturb=None, lockstep=25, keep_frames=False):
+    """Roll `episodes` held-out episodes, `lockstep` environments at a time with batched
+    inference. Returns aggregate metrics and, if asked, frames of one success and one failure."""
+    envs = [sim_ur7e.UR7eEnv(task, perturb=perturb) for _ in range(min(lockstep, episodes))]
+    results, frames = [], {}
+    for start in range(0, episodes, len(envs)):
+        group = envs[:min(len(envs), episodes - start)]
+        obs = [e.reset(seed=seed0 + start + j)[0] for j, e in enumerate(group)]
+        done, infos, movie = [False] * len(group), [None] * len(group), [[] for _ in group]
+        policy.reset()
+        for _ in range(group[0].cfg.max_steps):
+            acts = policy.select_action(obs)
+            for j, e in enumerate(group):
+                if done[j]:
+                    continue
+                if keep_frames:
+                    movie[j].append(obs[j]["images"])
+                obs[j], _, term, trunc, infos[j] = e.step(acts[j])
+                done[j] = term or trunc
+            if all(done):
+                break
+        for j, info in enumerate(infos):
+            results.append(info)
+            kind = "success" if info["success"] else "failure"
+            if keep_frames and kind not in frames:
+                frames[kind] = (start + j, movie[j])
+    for e in envs:
+        e.close()
+    k = sum(r["success"] for r in results)
+    lo, hi = wilson(k, len(results))
+    return {"episodes": len(results), "success": k / len(results), "ci95": [lo, hi], "seed0": seed0,
+            "task_score": float(np.mean([r["task_score"] for r in results])),
+            "mean_length": float(np.mean([r["steps"] for r in results])), "frames": frames}
+
+
+def chunk_ms(policy, task, reps=20):
+    """Wall-clock ms for one action chunk (VLM once + Euler steps with the KV cache), batch 1."""
+    env = sim_ur7e.UR7eEnv(task)
+    obs, _ = env.reset(seed=EVAL_SEED0)
+    env.close()
+    batch = policy.obs_to_batch([obs])
+    for _ in range(3):
+        policy.predict_action_chunk(batch)
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        policy.predict_action_chunk(batch)
+    return 1000 * (time.perf_counter() - t0) / reps
+
+
+def save_gif(frames, path):
+    from PIL import Image
+    pics = [Image.fromarray(np.concatenate(list(f), axis=1)).resize((256, 128), Image.NEAREST) for f in frames]
+    pics[0].save(path, save_all=True, append_images=pics[1:], duration=100, loop=0)
+
+
+def parse_perturb(items):
+    out = {}
+    for item in items or []:
+        name, _, sev = item.partition("=")
+        if name not in sim_ur7e.PERTURBATIONS:
+            raise SystemExit(f"unknown perturbation {name!r}; choose from {sim_ur7e.PERTURBATIONS}")
+        try:
+            out[name] = float(sev)
+        except ValueError:
+            raise SystemExit(f"--perturb {item!r}: severity must be a number in [0, 1]") from None
+    return out
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", nargs="*", help="checkpoint files (default: every out/*/ckpt.pt)")
+    p.add_argument("--out", default="out", help="folder searched for checkpoints and written with results")
+    p.add_argument("--episodes", type=int, default=100, help="held-out episodes per checkpoint")
+    p.add_argument("--seed", type=int, default=EVAL_SEED0, help=f"first evaluation seed (>= {EVAL_SEED0})")
+    p.add_argument("--perturb", nargs="*", metavar="DIM=SEVERITY", help=f"any of {sim_ur7e.PERTURBATIONS}")
+    p.add_argument("--video", action="store_true", help="save GIFs of one success and one failure")
+    args = p.parse_args(argv)
+    if args.seed < EVAL_SEED0:
+        raise SystemExit(f"--seed {args.seed} overlaps training seeds; use >= {EVAL_SEED0}")
+    perturb = parse_perturb(args.perturb)
+    paths = args.checkpoint or sorted(glob.glob(os.path.join(args.out, "*", "ckpt.pt")))
+    if not paths:
+        raise SystemExit(f"no checkpoints found under {args.out}/*/ckpt.pt; run python train.py first")
+    torch.manual_seed(0)
+    rows = []
+    for path in paths:
+        policy, ck = load_checkpoint(path)
+        task, variant = ck["meta"]["task"], policy.cfg.variant
+        res = evaluate(policy, task, args.episodes, args.seed, perturb, keep_frames=args.video)
+        res["ms_per_chunk"] = chunk_ms(policy, task)
+        for kind, (ep, frames) in res.pop("frames").items():
+            gif = os.path.join(os.path.dirname(path), f"rollout_{kind}_seed{args.seed + ep}.gif")
+            save_gif(frames, gif)
+            print(f"wrote {gif}")
+        rows.append({"task": task, "variant": variant, "checkpoint": path, "step": ck["step"],
+                     "perturb": perturb, **res})
+    metric = {"stack": "Stacking SR", "pick_place": "Full SR"}
+    lines = ["| task | variant | episodes | success (95% CI) | task score | mean length | ms/chunk |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['task']} | {r['variant']} | {r['episodes']} | {metric[r['task']]} {r['success']:.0%} "
+                     f"[{r['ci95'][0]:.0%}, {r['ci95'][1]:.0%}] | {r['task_score']:.2f} | {r['mean_length']:.1f} | "
+                     f"{r['ms_per_chunk']:.1f} |")
+    table = "\n".join(lines)
+    print(table)
+    os.makedirs(args.out, exist_ok=True)
+    tag = "_".join(f"{k}{v}" for k, v in perturb.items()) or "clean"
+    with open(os.path.join(args.out, f"eval_{tag}.json"), "w") as f:
+        json.dump(rows, f, indent=1)
+    with open(os.path.join(args.out, f"eval_{tag}.md"), "w") as f:
+        f.write(table + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,220 @@
+"""Flow-matching action expert and the CAC-VLA policy (VLM + gate + expert).
+
+The expert has its own weights and the VLM's depth. In every layer its action tokens
+attend jointly to [that layer's prefix K/V ; their own K/V] (pi0's mixture of weights,
+arXiv 2410.24164), never to the latent query tokens; then the CAC module injects the
+latent actions; then the FFN. Flow matching follows openpi: t ~ Beta(1.5, 1), t = 1 is
+noise, x_t = t*eps + (1-t)*a, target u = eps - a, 10 Euler steps from t = 1 to 0.
+
+Shapes: B batch, H chunk (H_e), A action dim, K latent tokens, C latent dim, N prefix
+tokens, D width, h heads, d head dim.
+"""
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from cac_gate import CACConfig, CACLayer, LatentProjector
+from oat import Normalizer
+from vlm import MLP, VLM, Attention, VLMConfig
+
+VARIANTS = {  # variant -> (CAC mode, latent queries + alignment loss)
+    "cac": ("gated", True), "no_gate": ("ungated", True), "no_latent": ("none", True), "baseline": ("none", False)}
+
+
+@dataclass
+class ExpertConfig:
+    horizon: int = 10            # H_e
+    action_dim: int = 5
+    flow_steps: int = 10
+    align_weight: float = 0.1    # lambda_align (CAC-VLA Sec. 3.4)
+    mem_noise_std: float = 0.05  # training memory z_oat + noise on a fraction of samples (authors' code)
+    mem_noise_frac: float = 0.2
+    n_action_steps: int = 5      # actions executed from each chunk before replanning
+    state_indices: tuple = (4,)  # which sim state entries the policy sees (gripper opening only: DESIGN.md)
+    variant: str = "cac"
+    vlm: VLMConfig = field(default_factory=VLMConfig)
+
+
+def time_embedding(t, dim, min_period=4e-3, max_period=4.0):
+    """openpi's sin-cos embedding of the flow time. t (B,) -> (B, dim)."""
+    frac = torch.linspace(0, 1, dim // 2, device=t.device)
+    period = min_period * (max_period / min_period) ** frac
+    ang = 2 * math.pi * t[:, None] / period
+    return torch.cat([torch.sin(ang), torch.cos(ang)], -1)
+
+
+def sample_time(n, device=None):
+    """t = Beta(1.5, 1) * 0.999 + 0.001: more weight on the noisy end (openpi)."""
+    return torch.distributions.Beta(1.5, 1.0).sample((n,)).to(device) * 0.999 + 0.001
+
+
+def euler_sample(velocity, noise, steps):
+    """Integrate dx/dt = velocity(x, t) from t = 1 (noise) to t = 0 (actions)."""
+    x, dt = noise, 1.0 / steps
+    for i in range(steps):
+        t = torch.full((x.shape[0],), 1.0 - i * dt, device=x.device)
+        x = x - dt * velocity(x, t)
+    return x
+
+
+class ExpertLayer(nn.Module):
+    """x += SelfAttn(adaNorm(x)) over [prefix ; actions]; x = CAC(x, c); x += FFN(adaNorm(x)).
+    Time enters by adaptive norm (pi0.5-style, zero-initialised so the layer starts as plain
+    pre-LN): it reaches every layer at no extra tokens, unlike pi0's concat-MLP."""
+
+    def __init__(self, D, heads, cac: CACConfig):
+        super().__init__()
+        self.ln1, self.ln2 = nn.LayerNorm(D, elementwise_affine=False), nn.LayerNorm(D, elementwise_affine=False)
+        self.ada = nn.Linear(D, 4 * D)
+        nn.init.zeros_(self.ada.weight)
+        nn.init.zeros_(self.ada.bias)
+        self.attn, self.cac, self.mlp = Attention(D, heads), CACLayer(cac), MLP(D)
+
+    def forward(self, x, temb, prefix_kv, mask, c):
+        s1, b1, s2, b2 = self.ada(temb)[:, None].chunk(4, -1)                       # each (B, 1, D)
+        a, _ = self.attn(self.ln1(x) * (1 + s1) + b1, mask, prefix_kv)
+        x, stats = self.cac(x + a, c)
+        return x + self.mlp(self.ln2(x) * (1 + s2) + b2), stats
+
+
+class ActionExpert(nn.Module):
+    def __init__(self, cfg: ExpertConfig):
+        super().__init__()
+        v = cfg.vlm
+        D, mode = v.width, VARIANTS[cfg.variant][0]
+        cac = CACConfig(width=D, latent_dim=v.latent_dim, n_tokens=max(v.n_queries, 1), heads=v.heads, mode=mode)
+        self.act_in = nn.Linear(cfg.action_dim, D)
+        self.act_pos = nn.Parameter(torch.randn(cfg.horizon, D) * 0.02)
+        self.time_mlp = nn.Sequential(nn.Linear(D, D), nn.SiLU(), nn.Linear(D, D))
+        self.layers = nn.ModuleList([ExpertLayer(D, v.heads, cac) for _ in range(v.layers)])
+        self.out = nn.Sequential(nn.LayerNorm(D), nn.Linear(D, cfg.action_dim))
+        self.width = D
+
+    def forward(self, x_t, t, prefix_kv, prefix_valid, c):
+        """x_t (B, H, A), t (B,), prefix_kv [(k, v) (B, h, N, d)] per layer, prefix_valid (B, N),
+        c (B, K, D) or None -> velocity (B, H, A), per-layer gate stats."""
+        B, H, _ = x_t.shape
+        x = self.act_in(x_t) + self.act_pos
+        temb = self.time_mlp(time_embedding(t, self.width))
+        mask = torch.cat([prefix_valid, prefix_valid.new_ones(B, H)], 1)[:, None, None, :]  # (B, 1, 1, N+H)
+        stats = []
+        for layer, kv in zip(self.layers, prefix_kv):
+            x, s = layer(x, temb, kv, mask, c)
+            stats.append(s)
+        return self.out(x), stats
+
+
+class CACPolicy(nn.Module):
+    """VLM + latent projector + gated expert. forward(batch) -> (out, loss) for training;
+    predict_action_chunk / select_action for control."""
+
+    def __init__(self, cfg: ExpertConfig):
+        super().__init__()
+        if cfg.variant not in VARIANTS:
+            raise ValueError(f"unknown variant {cfg.variant!r}; choose one of {tuple(VARIANTS)}")
+        self.cfg = cfg
+        self.mode, self.latent = VARIANTS[cfg.variant]
+        if not self.latent:
+            cfg.vlm.n_queries = 0
+        cfg.vlm.state_dim = len(cfg.state_indices)
+        self.vlm = VLM(cfg.vlm)
+        self.expert = ActionExpert(cfg)
+        self.phi_c = LatentProjector(CACConfig(width=cfg.vlm.width, latent_dim=cfg.vlm.latent_dim,
+                                               n_tokens=max(cfg.vlm.n_queries, 1)))
+        self.normalizer = Normalizer(cfg.action_dim)
+        self._queue = deque()
+
+    def memory(self, z):
+        return None if (self.mode == "none" or z is None) else self.phi_c(z)
+
+    def forward(self, batch):
+        """batch: images u8 (B, V, H, W, 3), text (B, L), state (B, S), actions (B, H, A) normalised,
+        action_mask (B, H), z_oat (B, K, C). Returns ({l_act, l_align, gate, strength}, loss)."""
+        a = batch["actions"]
+        B = a.shape[0]
+        z_oat = batch.get("z_oat") if self.latent else None
+        out, l_align = self.vlm(batch["images"], batch["text"], batch["state"], z_oat)
+        z_mem = z_oat
+        if z_mem is not None and self.mem_noise():
+            noisy = (torch.rand(B, 1, 1, device=a.device) < self.cfg.mem_noise_frac).float()
+            z_mem = z_mem + noisy * self.cfg.mem_noise_std * torch.randn_like(z_mem)
+        t = sample_time(B, a.device)
+        eps = torch.randn_like(a)
+        x_t = t[:, None, None] * eps + (1 - t[:, None, None]) * a
+        v, stats = self.expert(x_t, t, out["prefix_kv"], out["prefix_valid"], self.memory(z_mem))
+        m = batch["action_mask"].float()
+        l_act = (((v - (eps - a)) ** 2).mean(-1) * m).sum() / m.sum().clamp(min=1)
+        loss = l_act if l_align is None else l_act + self.cfg.align_weight * l_align
+        info = {"l_act": l_act.detach(), "l_align": None if l_align is None else l_align.detach(),
+                "gate": [s["gate"].mean().item() for s in stats]}
+        return info, loss
+
+    def mem_noise(self):
+        return self.training and self.cfg.mem_noise_std > 0
+
+    def obs_to_batch(self, obs_list, device=None):
+        """Env observations (dicts) -> model inputs."""
+        device = device or self.normalizer.low.device
+        images = torch.from_numpy(np.stack([o["images"] for o in obs_list])).to(device)
+        state = torch.from_numpy(np.stack([o["state"][list(self.cfg.state_indices)] for o in obs_list]))
+        text = self.vlm.tokenizer([o["instruction"] for o in obs_list]).to(device)
+        return {"images": images, "text": text, "state": state.float().to(device)}
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch, use_cache=True, return_stats=False):
+        """images/text/state -> actions (B, H, A) in env units. The VLM runs once; its prefix
+        K/V and z_hat are reused by all Euler steps (use_cache=False recomputes them per step)."""
+        run_vlm = lambda: self.vlm(batch["images"], batch["text"], batch["state"])[0]
+        out = run_vlm()
+        B = batch["images"].shape[0]
+        noise = torch.randn(B, self.cfg.horizon, self.cfg.action_dim, device=batch["images"].device)
+        trace = []
+
+        def velocity(x, t):
+            o = out if use_cache else run_vlm()
+            v, stats = self.expert(x, t, o["prefix_kv"], o["prefix_valid"], self.memory(o["z_hat"]))
+            trace.append(stats)
+            return v
+
+        actions = self.normalizer.unnormalize(euler_sample(velocity, noise, self.cfg.flow_steps))
+        return (actions, trace) if return_stats else actions
+
+    def reset(self):
+        self._queue.clear()
+
+    @torch.no_grad()
+    def select_action(self, obs_list):
+        """Batched control: returns (B, A) numpy actions, replanning every n_action_steps."""
+        if not self._queue:
+            chunk = self.predict_action_chunk(self.obs_to_batch(obs_list)).cpu().numpy()  # (B, H, A)
+            self._queue.extend(chunk[:, i] for i in range(self.cfg.n_action_steps))
+        return self._queue.popleft()
+
+
+if __name__ == "__main__":
+    torch.manual_seed(0)
+    cfg = ExpertConfig(vlm=VLMConfig(vocab=("stack", "the", "red", "blue", "block", "on")))
+    policy = CACPolicy(cfg)
+    B = 8
+    actions = torch.rand(B, 10, 5) * 2 - 1
+    policy.normalizer.fit(actions.reshape(-1, 5))
+    batch = {"images": torch.randint(0, 256, (B, 2, 64, 64, 3), dtype=torch.uint8),
+             "text": policy.vlm.tokenizer(["stack the red block on the blue block"] * B), "state": torch.rand(B, 1),
+             "actions": actions, "action_mask": torch.ones(B, 10), "z_oat": torch.rand(B, 8, 4) * 2 - 1}
+    n = sum(p.numel() for p in policy.parameters())
+    opt = torch.optim.AdamW(policy.parameters(), 1e-3)
+    for step in range(80):
+        info, loss = policy(batch)
+        first = loss.item() if step == 0 else first
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    policy.eval()
+    chunk, trace = policy.predict_action_chunk(batch, return_stats=True)
+    print(f"policy {n / 1e6:.2f}M params; chunk {tuple(chunk.shape)}; gates per layer at the last Euler step "
+          f"{[round(s['gate'].mean().item(), 4) for s in trace[-1]]}; one-batch loss {first:.3f} -> {loss.item():.3f}")

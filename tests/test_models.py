@@ -1,0 +1,205 @@
+"""Model components: masks (by gradients), gate, FSQ, nested dropout, flow matching, learning."""
+import pytest
+import torch
+import torch.nn.functional as F
+
+from cac_gate import CACConfig, CACLayer, LatentProjector
+from expert import CACPolicy, ExpertConfig, euler_sample, sample_time
+from oat import OAT, Normalizer, OATConfig, fsq_ids, fsq_quantize
+from vlm import VLM, VLMConfig
+
+VOCAB = ("stack", "the", "red", "blue", "block", "on")
+
+
+def tiny_vlm(**kw):
+    return VLMConfig(width=32, heads=2, vit_layers=1, layers=2, max_text=8, vocab=VOCAB, **kw)
+
+
+def tiny_batch(B=4, with_z=True):
+    g = torch.Generator().manual_seed(0)
+    b = {"images": torch.randint(0, 256, (B, 2, 64, 64, 3), dtype=torch.uint8, generator=g),
+         "text": VLM(tiny_vlm()).tokenizer(["stack the red block on the blue block", "stack the blue block"] * (B // 2)),
+         "state": torch.rand(B, 1, generator=g), "actions": torch.rand(B, 10, 5, generator=g) * 2 - 1,
+         "action_mask": torch.ones(B, 10)}
+    if with_z:
+        b["z_oat"] = torch.rand(B, 8, 4, generator=g) * 2 - 1
+    return b
+
+
+def tiny_policy(variant="cac"):
+    torch.manual_seed(0)
+    p = CACPolicy(ExpertConfig(variant=variant, vlm=tiny_vlm()))
+    p.normalizer.fit(torch.rand(50, 5) * 2 - 1)
+    return p
+
+
+def test_prefix_never_reads_the_queries():
+    vlm = VLM(tiny_vlm())
+    b = tiny_batch()
+    out, _ = vlm(b["images"], b["text"], b["state"])
+    sum(k.sum() + v.sum() for k, v in out["prefix_kv"]).backward()
+    assert vlm.queries.grad is None or vlm.queries.grad.abs().max() == 0
+    assert vlm.patch.weight.grad.abs().max() > 0                          # the check itself can fail
+
+
+def test_queries_reach_the_expert_only_through_z_hat():
+    p = tiny_policy()
+    b = tiny_batch()
+    out, _ = p.vlm(b["images"], b["text"], b["state"])
+    z = out["z_hat"].detach().requires_grad_(True)                       # cut the z_hat path
+    v, _ = p.expert(b["actions"], torch.full((4,), 0.5), out["prefix_kv"], out["prefix_valid"], p.memory(z))
+    v.sum().backward()
+    assert p.vlm.queries.grad is None or p.vlm.queries.grad.abs().max() == 0
+    assert z.grad.abs().max() > 0                                         # ...but z_hat itself does matter
+    p.zero_grad()
+    out, _ = p.vlm(b["images"], b["text"], b["state"])
+    v, _ = p.expert(b["actions"], torch.full((4,), 0.5), out["prefix_kv"], out["prefix_valid"], p.memory(out["z_hat"]))
+    v.sum().backward()
+    assert p.vlm.queries.grad.abs().max() > 0
+
+
+@pytest.mark.parametrize("variant", ["no_latent", "baseline"])
+def test_mode_none_ignores_z(variant):
+    p = tiny_policy(variant)
+    b = tiny_batch()
+    out, _ = p.vlm(b["images"], b["text"], b["state"])
+    z = torch.rand(4, 8, 4, requires_grad=True)
+    v, _ = p.expert(b["actions"], torch.full((4,), 0.5), out["prefix_kv"], out["prefix_valid"], p.memory(z))
+    v.sum().backward()
+    assert z.grad is None or z.grad.abs().max() == 0
+    assert (p.vlm.cfg.n_queries == 0) == (variant == "baseline")
+
+
+def test_gate_starts_closed_and_ungated_is_x_plus_u():
+    cfg = CACConfig(width=32, heads=2)
+    layer, phi = CACLayer(cfg), LatentProjector(cfg)
+    x, c = torch.randn(3, 10, 32), phi(torch.rand(3, 8, 4))
+    _, stats = layer(x, c)
+    assert torch.allclose(stats["gate"], torch.sigmoid(torch.tensor(-5.0)).expand(3), atol=1e-6)
+    ung = CACLayer(CACConfig(width=32, heads=2, mode="ungated"))
+    ung.load_state_dict(layer.state_dict())
+    out, _ = ung(x, c)
+    assert torch.allclose(out, x + ung.cross_attn(ung.norm(x), c), atol=1e-6)
+    none, _ = CACLayer(CACConfig(width=32, heads=2, mode="none"))(x, c)
+    assert torch.equal(none, x)
+    with pytest.raises(ValueError, match="gated"):
+        CACLayer(CACConfig(mode="loud"))
+
+
+def test_public_shapes():
+    p = tiny_policy()
+    b = tiny_batch()
+    out, loss = p.vlm(b["images"], b["text"], b["state"], b["z_oat"])
+    assert out["z_hat"].shape == (4, 8, 4) and loss.ndim == 0
+    assert out["prefix_kv"][0][0].shape == (4, 2, 2 * 16 + 8 + 1, 16) and len(out["prefix_kv"]) == 2
+    info, loss = p(b)
+    assert loss.ndim == 0 and len(info["gate"]) == 2
+    p.eval()
+    chunk, trace = p.predict_action_chunk(b, return_stats=True)
+    assert chunk.shape == (4, 10, 5) and len(trace) == 10 and len(trace[0]) == 2
+    assert p.predict_action_chunk(b, use_cache=False).shape == chunk.shape
+    obs = [{"images": b["images"][i].numpy(), "state": torch.rand(11).numpy(), "instruction": "pile it up"}
+           for i in range(2)]
+    p.reset()
+    a = p.select_action(obs)
+    assert a.shape == (2, 5) and len(p._queue) == p.cfg.n_action_steps - 1
+
+
+def test_fsq_codes_lie_on_the_grid_and_ids_are_unique():
+    levels = (8, 5, 5, 5)
+    z = fsq_quantize(torch.randn(1000, 4) * 3, levels)
+    for d, L in enumerate(levels):
+        scaled = z[:, d] * (L // 2)
+        assert torch.allclose(scaled, scaled.round(), atol=1e-5)
+        assert scaled.min() >= -(L // 2) and scaled.max() <= (L - 1) // 2
+    ids = fsq_ids(z, levels)
+    assert ids.min() >= 0 and ids.max() < 1000
+    assert len(set(ids.tolist())) == len({tuple(r) for r in z.tolist()})
+
+
+def test_nested_dropout_decoding_ignores_tokens_beyond_k():
+    oat = OAT(OATConfig(width=32))
+    torch.nn.init.normal_(oat.dec_head[1].weight)                        # zero-init head would hide it
+    z = fsq_quantize(torch.randn(2, 8, 4), oat.cfg.levels)
+    z2 = z.clone()
+    z2[:, 2:] = fsq_quantize(torch.randn(2, 6, 4), oat.cfg.levels)
+    assert torch.allclose(oat.decode(z, 2), oat.decode(z2, 2))
+    assert not torch.allclose(oat.decode(z, 8), oat.decode(z2, 8))
+
+
+def test_normalizer_round_trip_and_errors():
+    n = Normalizer(3)
+    with pytest.raises(RuntimeError, match="no statistics"):
+        n.normalize(torch.zeros(1, 3))
+    a = torch.randn(100, 3)
+    n.fit(a)
+    x = n.normalize(a)
+    assert x.min() >= -1 - 1e-6 and x.max() <= 1 + 1e-6
+    assert torch.allclose(n.unnormalize(x), a, atol=1e-5)
+    with pytest.raises(ValueError, match="constant"):
+        Normalizer(2).fit(torch.stack([torch.randn(10), torch.ones(10)], 1))
+
+
+def test_euler_with_exact_velocity_recovers_the_target():
+    a = torch.randn(3, 10, 5)
+    x = euler_sample(lambda x, t: (x - a) / t[:, None, None], torch.randn(3, 10, 5), steps=10)
+    assert torch.allclose(x, a, atol=1e-5)
+
+
+def test_time_sampler_matches_beta_moments():
+    torch.manual_seed(0)
+    t = sample_time(200_000)
+    mean, var = 1.5 / 2.5, 1.5 / (2.5 ** 2 * 3.5)
+    assert abs(t.mean() - (mean * 0.999 + 0.001)) < 3e-3 and abs(t.var() - var * 0.999 ** 2) < 3e-3
+    assert t.min() >= 0.001 and t.max() <= 1.0
+
+
+def test_oat_is_anytime_on_held_out_chunks():
+    torch.manual_seed(0)
+    oat = OAT(OATConfig(width=32, heads=2, dec_layers=2))
+    tt = torch.linspace(0, 1, 10)[None, :, None]
+
+    def chunks(n):
+        c = torch.randn(n, 3, 5)
+        return (c[:, :1] + c[:, 1:2] * tt + c[:, 2:] * tt ** 2).clamp(-3, 3)
+    oat.normalizer.fit(chunks(2000).reshape(-1, 5))
+    opt = torch.optim.AdamW(oat.parameters(), 3e-3)
+    first = None
+    for _ in range(300):
+        _, loss = oat(oat.normalizer.normalize(chunks(64)))
+        first = first or loss.item()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    held = oat.normalizer.normalize(chunks(1000))
+    with torch.no_grad():
+        z = oat.encode(held)
+        errs = [F.mse_loss(oat.decode(z, k), held).item() for k in (1, 2, 4, 8)]
+    assert errs[0] > errs[1] > errs[2] > errs[3], errs
+    assert errs[3] < 0.7 * first
+
+
+def test_each_model_overfits_one_batch():
+    b = tiny_batch()
+    vlm = VLM(tiny_vlm())
+    oat = OAT(OATConfig(width=32, heads=2))
+    oat.normalizer.fit(b["actions"].reshape(-1, 5))
+    p = tiny_policy()
+    losses = {}
+    for name, model, fn in (("vlm", vlm, lambda: vlm(b["images"], b["text"], b["state"], b["z_oat"])[1]),
+                            ("oat", oat, lambda: oat(b["actions"])[1]), ("policy", p, lambda: p(b)[1])):
+        opt = torch.optim.Adam(model.parameters(), 2e-3)
+        for i in range(150):
+            torch.manual_seed(i % 2)            # the same noise draws each time: a fixed regression
+            loss = fn()
+            losses.setdefault(name, loss.item())
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        assert loss.item() < losses[name] / 10, (name, losses[name], loss.item())
+
+
+def test_tokenizer_handles_unseen_words():
+    tok = VLM(tiny_vlm()).tokenizer
+    ids = tok(["Stack the PURPLE block!", ""])
+    assert ids.shape == (2, 8) and ids[0, 2] == 1 and ids[1].sum() == 0
