@@ -36,6 +36,12 @@ class ExpertConfig:
     mem_noise_frac: float = 0.2
     n_action_steps: int = 5      # actions executed from each chunk before replanning
     state_indices: tuple = (4,)  # which sim state entries the policy sees (gripper opening only: DESIGN.md)
+    # Chunks are predicted relative to the TCP pose at the chunk's first frame (x, y, z, yaw =
+    # state 0-3) and turned back into absolute targets at execution, like a robot controller
+    # would. The network never reads the pose: it must see where the block is relative to the
+    # gripper, which the wrist camera shows directly. Absolute targets measured 1.7 cm / 0.2 rad
+    # error even on training frames after 4000 steps, and 0% stacking.
+    relative_indices: tuple = (0, 1, 2, 3)
     variant: str = "cac"
     vlm: VLMConfig = field(default_factory=VLMConfig)
 
@@ -163,11 +169,17 @@ class CACPolicy(nn.Module):
         images = torch.from_numpy(np.stack([o["images"] for o in obs_list])).to(device)
         state = torch.from_numpy(np.stack([o["state"][list(self.cfg.state_indices)] for o in obs_list]))
         text = self.vlm.tokenizer([o["instruction"] for o in obs_list]).to(device)
-        return {"images": images, "text": text, "state": state.float().to(device)}
+        origin = torch.from_numpy(np.stack([o["state"][list(self.cfg.relative_indices)] for o in obs_list]))
+        return {"images": images, "text": text, "state": state.float().to(device), "origin": origin.float().to(device)}
+
+    def to_absolute(self, chunk, origin):
+        """chunk (B, H, A) in env units relative to origin (B, R) -> absolute targets."""
+        R = len(self.cfg.relative_indices)
+        return torch.cat([chunk[..., :R] + origin[:, None], chunk[..., R:]], -1)
 
     @torch.no_grad()
     def predict_action_chunk(self, batch, use_cache=True, return_stats=False):
-        """images/text/state -> actions (B, H, A) in env units. The VLM runs once; its prefix
+        """images/text/state/origin -> absolute actions (B, H, A) in env units. The VLM runs once; its prefix
         K/V and z_hat are reused by all Euler steps (use_cache=False recomputes them per step)."""
         run_vlm = lambda: self.vlm(batch["images"], batch["text"], batch["state"])[0]
         out = run_vlm()
@@ -181,7 +193,8 @@ class CACPolicy(nn.Module):
             trace.append(stats)
             return v
 
-        actions = self.normalizer.unnormalize(euler_sample(velocity, noise, self.cfg.flow_steps))
+        actions = self.to_absolute(self.normalizer.unnormalize(euler_sample(velocity, noise, self.cfg.flow_steps)),
+                                   batch["origin"])
         return (actions, trace) if return_stats else actions
 
     def reset(self):
@@ -205,6 +218,7 @@ if __name__ == "__main__":
     policy.normalizer.fit(actions.reshape(-1, 5))
     batch = {"images": torch.randint(0, 256, (B, 2, 64, 64, 3), dtype=torch.uint8),
              "text": policy.vlm.tokenizer(["stack the red block on the blue block"] * B), "state": torch.rand(B, 1),
+             "origin": torch.zeros(B, 4),
              "actions": actions, "action_mask": torch.ones(B, 10), "z_oat": torch.rand(B, 8, 4) * 2 - 1}
     n = sum(p.numel() for p in policy.parameters())
     opt = torch.optim.AdamW(policy.parameters(), 1e-3)

@@ -280,7 +280,7 @@ class UR7eEnv:
                 if all(np.linalg.norm(xy - s) > r + 0.07 for s, r in spots):
                     break
             spots.append((xy, 0.03))
-            yaw = rng.uniform(-math.pi / 4, math.pi / 4)
+            yaw = rng.uniform(-0.6, 0.6)   # within +-34 deg the grasp yaw is unique (a cube repeats every 90)
             self.data.qpos[a:a + 7] = [xy[0], xy[1], HALF, math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)]
 
     def _perturb_visuals(self, rng):

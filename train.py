@@ -26,7 +26,7 @@ from expert import VARIANTS, CACPolicy, ExpertConfig
 from oat import OAT, OATConfig
 from vlm import VLMConfig
 
-DATA_VERSION = 1          # bump when the sim or the demo format changes
+DATA_VERSION = 2          # bump when the sim or the demo format changes
 
 
 def parse_args(argv=None):
@@ -34,11 +34,11 @@ def parse_args(argv=None):
     p.add_argument("--task", default="stack", choices=sim_ur7e.TASKS, help="which sim task to learn")
     p.add_argument("--variant", default="cac", choices=tuple(VARIANTS), help="model variant (paper ablations)")
     p.add_argument("--seed", type=int, default=0, help="seed for demos, init and sampling")
-    p.add_argument("--steps", type=int, default=4000, help="policy optimisation steps")
+    p.add_argument("--steps", type=int, default=6000, help="policy optimisation steps")
     p.add_argument("--batch-size", type=int, default=64, help="global batch size (split across DDP ranks)")
     p.add_argument("--lr", type=float, default=5e-4, help="peak AdamW learning rate (warmup + cosine)")
     p.add_argument("--demos", type=int, default=200, help="scripted demonstrations to generate")
-    p.add_argument("--oat-steps", type=int, default=1000, help="OAT tokenizer training steps")
+    p.add_argument("--oat-steps", type=int, default=1500, help="OAT tokenizer training steps")
     p.add_argument("--eval-episodes", type=int, default=20, help="held-out episodes at the end (0 = skip)")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"), help="auto picks CUDA if present")
     p.add_argument("--out", default="out", help="output folder (checkpoints, logs)")
@@ -139,7 +139,7 @@ def train_oat(chunks, masks, normalizer, args, key, device, log):
     x, m = normalizer.normalize(chunks).to(device), masks.to(device)
     g = torch.Generator().manual_seed(args.seed)
     n_val = max(len(x) // 10, 1)                  # last 10% of frames (whole episodes) held out
-    opt = torch.optim.AdamW(oat.parameters(), 2e-3, weight_decay=0.0)
+    opt = torch.optim.AdamW(oat.parameters(), 1e-3, weight_decay=0.0)  # 2e-3 measured 4x worse at 400 steps
     sched = torch.optim.lr_scheduler.LambdaLR(  # 50-step warmup, cosine decay
         opt, lambda s: min(1.0, (s + 1) / 50) * 0.5 * (1 + math.cos(math.pi * s / args.oat_steps)))
     t0 = time.time()
@@ -219,6 +219,8 @@ def main(argv=None):
         if rank:
             data, key = load_or_make_demos(args, log)
     chunks, masks = make_chunks(data, 10)
+    origin = torch.from_numpy(data["state"][:, list(ExpertConfig.relative_indices)])
+    chunks[..., :origin.shape[1]] -= origin[:, None]          # relative to the TCP pose at frame t
 
     # 2. Policy config and the action normaliser (stored in every checkpoint).
     vlm_cfg = VLMConfig(width=args.width, layers=args.layers, vocab=tuple(sim_ur7e.instruction_vocabulary()))

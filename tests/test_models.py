@@ -20,7 +20,7 @@ def tiny_batch(B=4, with_z=True):
     b = {"images": torch.randint(0, 256, (B, 2, 64, 64, 3), dtype=torch.uint8, generator=g),
          "text": VLM(tiny_vlm()).tokenizer(["stack the red block on the blue block", "stack the blue block"] * (B // 2)),
          "state": torch.rand(B, 1, generator=g), "actions": torch.rand(B, 10, 5, generator=g) * 2 - 1,
-         "action_mask": torch.ones(B, 10)}
+         "action_mask": torch.ones(B, 10), "origin": torch.rand(B, 4, generator=g)}
     if with_z:
         b["z_oat"] = torch.rand(B, 8, 4, generator=g) * 2 - 1
     return b

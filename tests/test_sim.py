@@ -176,3 +176,11 @@ def test_physics_blowup_truncates_with_a_flag():
     env.data.qvel[env._block_v[env.target]:env._block_v[env.target] + 3] = 1e30
     obs, _, term, trunc, info = env.step(np.array([0.45, 0.0, 0.25, 0.0, 0.0]))
     assert trunc and not term and info["physics_error"] and np.isfinite(obs["state"]).all()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", S.TASKS)
+def test_scripted_expert_200_seeds(task):
+    env = S.UR7eEnv(task, render=False)
+    wins = sum(_rollout(env, seed, noise=0.005)[1]["success"] for seed in range(200))
+    assert wins >= 196

@@ -1,0 +1,67 @@
+"""Model speed: ms per action chunk (batch 1, VLM once + 10 Euler steps with the KV cache,
+and without it), training step ms at the default batch, and the achieved FLOP rate
+against a plain fp32 matmul measured in the same run.  Run: python benchmarks/bench_model.py"""
+import argparse
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import torch  # noqa: E402
+from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
+
+import sim_ur7e  # noqa: E402
+from expert import CACPolicy, ExpertConfig  # noqa: E402
+from vlm import VLMConfig  # noqa: E402
+
+
+def timed(fn, reps):
+    for _ in range(3):
+        fn()
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        fn()
+    return (time.perf_counter() - t0) / reps
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--batch-size", type=int, default=64, help="training batch (train.py's default)")
+    ap.add_argument("--variant", default="cac", help="policy variant")
+    args = ap.parse_args()
+    torch.manual_seed(0)
+    policy = CACPolicy(ExpertConfig(variant=args.variant, vlm=VLMConfig(vocab=tuple(sim_ur7e.instruction_vocabulary()))))
+    policy.normalizer.fit(torch.rand(100, 5))
+    B = args.batch_size
+    batch = {"images": torch.randint(0, 256, (B, 2, 64, 64, 3), dtype=torch.uint8),
+             "text": policy.vlm.tokenizer(["stack the red block on the blue block"] * B), "state": torch.rand(B, 1), "origin": torch.zeros(B, 4),
+             "actions": torch.rand(B, 10, 5) * 2 - 1, "action_mask": torch.ones(B, 10), "z_oat": torch.rand(B, 8, 4)}
+    print(f"policy {args.variant}: {sum(p.numel() for p in policy.parameters()) / 1e6:.2f}M params, "
+          f"{torch.get_num_threads()} threads")
+    policy.eval()
+    one = {k: v[:1] for k, v in batch.items()}
+    for cache in (True, False):
+        ms = 1000 * timed(lambda: policy.predict_action_chunk(one, use_cache=cache), 30)
+        print(f"action chunk, batch 1, {'with' if cache else 'without'} KV cache: {ms:.1f} ms")
+    policy.train()
+    opt = torch.optim.AdamW(policy.parameters(), 1e-4)
+
+    def step():
+        _, loss = policy(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with FlopCounterMode(display=False) as fc:
+        _, loss = policy(batch)
+        loss.backward()
+    flops = fc.get_total_flops()
+    sec = timed(step, 10)
+    n = 2048
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    mm = 2 * n ** 3 / timed(lambda: a @ b, 10)
+    print(f"training step, batch {B}: {1000 * sec:.0f} ms, {flops / 1e9:.1f} GFLOP -> {flops / sec / 1e9:.0f} GFLOP/s; "
+          f"fp32 {n}^3 matmul {mm / 1e9:.0f} GFLOP/s; ratio {flops / sec / mm:.0%}")
+
+
+if __name__ == "__main__":
+    main()

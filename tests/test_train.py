@@ -1,0 +1,98 @@
+"""End to end: tiny demos -> OAT -> policy -> checkpoint -> resume -> eval; bad input; DDP."""
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+import eval as E
+import train as T
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = ["--task", "stack", "--demos", "2", "--oat-steps", "5", "--batch-size", "4", "--width", "32",
+        "--layers", "1", "--eval-episodes", "0", "--save-every", "3"]
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("data")
+    T.main(TINY + ["--steps", "1", "--data", str(d), "--out", str(d / "warmup")])   # builds the caches
+    return d
+
+
+def _weights(path):
+    return torch.load(path, weights_only=True)["model"]
+
+
+def test_resume_continues_to_the_same_result(data_dir, tmp_path, monkeypatch):
+    common = TINY + ["--steps", "6", "--data", str(data_dir)]
+    T.main(common + ["--out", str(tmp_path / "a")])
+    real_lr = T.lr_at
+
+    def interrupt(step, args):
+        if step == 3:
+            raise KeyboardInterrupt
+        return real_lr(step, args)
+    monkeypatch.setattr(T, "lr_at", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        T.main(common + ["--out", str(tmp_path / "b")])
+    monkeypatch.setattr(T, "lr_at", real_lr)
+    ck_b = tmp_path / "b" / "stack_cac" / "ckpt.pt"
+    assert torch.load(ck_b, weights_only=True)["step"] == 3
+    T.main(common + ["--out", str(tmp_path / "b"), "--resume"])
+    wa, wb = _weights(tmp_path / "a" / "stack_cac" / "ckpt.pt"), _weights(ck_b)
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    log = [json.loads(line) for line in open(tmp_path / "a" / "stack_cac" / "log.jsonl")]
+    assert log[-1]["step"] == 6 and {"l_act", "l_align", "loss", "lr", "gate", "step_ms"} <= set(log[-1])
+
+
+def test_checkpoint_errors_are_clear(data_dir, tmp_path):
+    out = tmp_path / "run"
+    T.main(TINY + ["--steps", "3", "--data", str(data_dir), "--out", str(out)])
+    ck = out / "stack_cac" / "ckpt.pt"
+    with pytest.raises(ValueError, match="width"):
+        T.main(TINY + ["--steps", "3", "--width", "64", "--data", str(data_dir), "--out", str(out), "--resume"])
+    ck.write_bytes(ck.read_bytes()[:1000])                       # a torn file
+    with pytest.raises(ValueError, match="corrupt"):
+        E.load_checkpoint(str(ck))
+    bad = tmp_path / "evil.pt"
+    torch.save({"format": "nanovla-1", "config": "{}", "model": {}, "x": object()}, bad)
+    with pytest.raises(ValueError, match="corrupt"):                # weights_only refuses arbitrary objects
+        E.load_checkpoint(str(bad))
+
+
+def test_eval_cli_writes_table_and_videos(data_dir, tmp_path, capsys):
+    out = tmp_path / "o"
+    T.main(TINY + ["--steps", "2", "--data", str(data_dir), "--out", str(out)])
+    E.main(["--out", str(out), "--episodes", "1", "--video", "--perturb", "noise=0.5"])
+    rows = json.load(open(out / "eval_noise0.5.json"))
+    assert rows[0]["episodes"] == 1 and 0 <= rows[0]["ci95"][0] <= rows[0]["ci95"][1] <= 1
+    assert "Stacking SR" in (out / "eval_noise0.5.md").read_text()
+    assert list((out / "stack_cac").glob("rollout_*.gif"))
+    with pytest.raises(SystemExit):
+        E.main(["--out", str(out), "--perturb", "gravity=1"])
+
+
+def test_cli_rejects_unknown_choices(capsys):
+    for bad in (["--task", "juggle"], ["--variant", "fancy"], ["--device", "tpu"]):
+        with pytest.raises(SystemExit):
+            T.parse_args(bad)
+        assert "choose from" in capsys.readouterr().err
+
+
+def test_wilson_interval():
+    lo, hi = E.wilson(9, 10)
+    assert 0.59 < lo < 0.61 and 0.98 < hi < 0.99
+    assert E.wilson(0, 10)[0] == 0.0
+
+
+def test_torchrun_two_cpu_processes(data_dir, tmp_path):
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
+           os.path.join(ROOT, "train.py")] + TINY + ["--steps", "3", "--data", str(data_dir), "--out", str(tmp_path)]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "on 2 x cpu" in r.stdout
+    ck = torch.load(tmp_path / "stack_cac" / "ckpt.pt", weights_only=True)
+    assert ck["step"] == 3 and len(ck["rng"]) == 2
