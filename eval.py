@@ -76,7 +76,7 @@ def evaluate(policy, task, episodes=100, seed0=EVAL_SEED0, perturb=None, lockste
     """Roll `episodes` held-out episodes, `lockstep` environments at a time with batched
     inference. Returns aggregate metrics and, if asked, frames of one success and one failure."""
     envs = [sim_ur7e.UR7eEnv(task, perturb=perturb) for _ in range(min(lockstep, episodes))]
-    results, frames = [], {}
+    results, frames, profile = [], {}, {}
     for start in range(0, episodes, len(envs)):
         group = envs[:min(len(envs), episodes - start)]
         obs = [e.reset(seed=seed0 + start + j)[0] for j, e in enumerate(group)]
@@ -84,6 +84,8 @@ def evaluate(policy, task, episodes=100, seed0=EVAL_SEED0, perturb=None, lockste
         policy.reset()
         for _ in range(group[0].cfg.max_steps):
             acts = policy.select_action(obs)
+            if policy.new_chunk:
+                record_gates(profile, policy.last_trace, [e.phase for e in group], done)
             for j, e in enumerate(group):
                 if done[j]:
                     continue
@@ -104,7 +106,20 @@ def evaluate(policy, task, episodes=100, seed0=EVAL_SEED0, perturb=None, lockste
     lo, hi = wilson(k, len(results))
     return {"episodes": len(results), "success": k / len(results), "ci95": [lo, hi], "seed0": seed0,
             "task_score": float(np.mean([r["task_score"] for r in results])),
-            "mean_length": float(np.mean([r["steps"] for r in results])), "frames": frames}
+            "mean_length": float(np.mean([r["steps"] for r in results])), "frames": frames,
+            "gate_profile": {ph: {k: (v / n).tolist() for k, v in d.items() if k != "n"} | {"chunks": int(n)}
+                             for ph, d in profile.items() for n in [d["n"]]}}
+
+
+def record_gates(profile, trace, phases, done):
+    """Accumulate gate mean and ||g*u||/||x|| per (phase, flow step, layer) (paper Figs. 4-5)."""
+    for j, ph in enumerate(phases):
+        if done[j]:
+            continue
+        d = profile.setdefault(ph, {"gate": 0.0, "strength": 0.0, "n": 0})
+        for key in ("gate", "strength"):
+            d[key] = d[key] + np.array([[s[key][j].item() for s in step] for step in trace])  # (steps, layers)
+        d["n"] += 1
 
 
 def chunk_ms(policy, task, reps=20):
@@ -177,6 +192,13 @@ def main(argv=None):
                      f"{r['ms_per_chunk']:.1f} |")
     table = "\n".join(lines)
     print(table)
+    for r in rows:
+        for ph in ("approach", "grasp", "move", "drop"):
+            g = r["gate_profile"].get(ph)
+            if g and r["variant"] != "baseline":
+                gate, st = np.array(g["gate"]), np.array(g["strength"])          # (flow steps, layers)
+                print(f"{r['task']}/{r['variant']} {ph:8s} gate per layer {gate.mean(0).round(3).tolist()}  "
+                      f"||g*u||/||x|| first->last flow step {st.mean(1)[0]:.3f} -> {st.mean(1)[-1]:.3f}")
     os.makedirs(args.out, exist_ok=True)
     tag = "_".join(f"{k}{v}" for k, v in perturb.items()) or "clean"
     with open(os.path.join(args.out, f"eval_{tag}.json"), "w") as f:

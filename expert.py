@@ -34,7 +34,7 @@ class ExpertConfig:
     align_weight: float = 0.1    # lambda_align (CAC-VLA Sec. 3.4)
     mem_noise_std: float = 0.05  # training memory z_oat + noise on a fraction of samples (authors' code)
     mem_noise_frac: float = 0.2
-    n_action_steps: int = 5      # actions executed from each chunk before replanning
+    n_action_steps: int = 3      # actions executed from each chunk before replanning (react to the wrist view)
     state_indices: tuple = (4,)  # which sim state entries the policy sees (gripper opening only: DESIGN.md)
     # Chunks are predicted relative to the TCP pose at the chunk's first frame (x, y, z, yaw =
     # state 0-3) and turned back into absolute targets at execution, like a robot controller
@@ -183,13 +183,17 @@ class CACPolicy(nn.Module):
         K/V and z_hat are reused by all Euler steps (use_cache=False recomputes them per step)."""
         run_vlm = lambda: self.vlm(batch["images"], batch["text"], batch["state"])[0]
         out = run_vlm()
+        mem = self.memory(out["z_hat"])
         B = batch["images"].shape[0]
         noise = torch.randn(B, self.cfg.horizon, self.cfg.action_dim, device=batch["images"].device)
         trace = []
 
         def velocity(x, t):
-            o = out if use_cache else run_vlm()
-            v, stats = self.expert(x, t, o["prefix_kv"], o["prefix_valid"], self.memory(o["z_hat"]))
+            o, m = out, mem
+            if not use_cache:                     # the slow path the benchmark compares against
+                o = run_vlm()
+                m = self.memory(o["z_hat"])
+            v, stats = self.expert(x, t, o["prefix_kv"], o["prefix_valid"], m)
             trace.append(stats)
             return v
 
@@ -203,9 +207,10 @@ class CACPolicy(nn.Module):
     @torch.no_grad()
     def select_action(self, obs_list):
         """Batched control: returns (B, A) numpy actions, replanning every n_action_steps."""
-        if not self._queue:
-            chunk = self.predict_action_chunk(self.obs_to_batch(obs_list)).cpu().numpy()  # (B, H, A)
-            self._queue.extend(chunk[:, i] for i in range(self.cfg.n_action_steps))
+        self.new_chunk = not self._queue
+        if self.new_chunk:  # keep the gate trace: eval profiles it by task phase and flow step
+            chunk, self.last_trace = self.predict_action_chunk(self.obs_to_batch(obs_list), return_stats=True)
+            self._queue.extend(chunk.cpu().numpy()[:, i] for i in range(self.cfg.n_action_steps))  # (B, A) each
         return self._queue.popleft()
 
 

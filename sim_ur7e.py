@@ -20,8 +20,9 @@ Action float (5,), absolute targets, clipped to ACTION_LOW / ACTION_HIGH:
 Each action is held for 1/10 s (10 Hz control); damped-least-squares IK turns the
 TCP target into joint targets for the position servos, rate-limited to pi rad/s.
 """
-import os
+import atexit
 import math
+import os
 import weakref
 from dataclasses import dataclass, field
 
@@ -399,28 +400,25 @@ class UR7eEnv:
             self._renderer = mujoco.Renderer(self.model, s, s)
             for f in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION):
                 self._renderer.scene.flags[f] = 0
-            weakref.finalize(self, self._renderer.close)  # free the GL context before interpreter teardown
-        imgs = np.stack([self._render_cam(c) for c in ("front", "wrist")])
+            ref = weakref.ref(self)          # free the GL context before EGL itself is torn down at exit
+            atexit.register(lambda: ref() is not None and ref().close())
+        imgs = []
+        for cam in ("front", "wrist"):
+            self._renderer.update_scene(self.data, camera=cam)
+            imgs.append(self._renderer.render())
+        imgs = np.stack(imgs)
         s = self.cfg.perturb.get("noise", 0.0)
         if s > 0:
             imgs = np.clip(imgs + self._noise_rng.normal(0, 40 * s, imgs.shape), 0, 255).astype(np.uint8)
         return imgs
 
-    def _render_cam(self, cam):
-        self._renderer.update_scene(self.data, camera=cam)
-        return self._renderer.render()
-
     def _obs(self, safe=False):
+        """safe=True (after a physics blow-up): blank images and a zero state, never NaNs."""
         s = self.cfg.image_size
-        if safe or not self.render_images:
-            imgs = np.zeros((2, s, s, 3), np.uint8)
-        else:
-            imgs = self.render()
-        if safe:
-            state = np.zeros(self.state_dim, np.float32)
-        else:
-            tcp, yaw = self.tcp_pose()
-            state = np.concatenate([tcp, [yaw, self.gripper_opening()], self.data.qpos[self._arm_q]])
+        imgs = np.zeros((2, s, s, 3), np.uint8) if safe or not self.render_images else self.render()
+        tcp, yaw = self.tcp_pose()
+        state = np.concatenate([tcp, [yaw, self.gripper_opening()], self.data.qpos[self._arm_q]])
+        state = np.zeros(self.state_dim) if safe else state
         return {"images": imgs, "state": state.astype(np.float32), "instruction": self.instruction}
 
     def close(self):
@@ -442,7 +440,7 @@ class ScriptedExpert:
         self.reset()
 
     def reset(self):
-        self.phase, self.timer, self.cmd = "approach", 0, None
+        self.phase, self.timer, self.cmd, self.drift = "approach", 0, None, np.zeros(3)
         self.speed = self.rng.uniform(0.035, 0.05)      # metres per 0.1 s step
         self.hover = self.rng.uniform(0.08, 0.12)
 
@@ -451,7 +449,7 @@ class ScriptedExpert:
         n = np.linalg.norm(delta)
         self.cmd[:3] += delta * min(1.0, self.speed / max(n, 1e-9))
         self.cmd[3] += np.clip(yaw - self.cmd[3], -0.15, 0.15)
-        self.cmd[4] = grip
+        self.cmd[4], self.goal = grip, goal
         tcp, tyaw = self.env.tcp_pose()                 # wait for the arm, not just the command
         return (np.linalg.norm(goal - self.cmd[:3]) < 1e-3 and abs(yaw - self.cmd[3]) < 1e-3
                 and np.linalg.norm(goal - tcp) < 0.008 and abs(yaw - tyaw) < 0.05)
@@ -502,6 +500,13 @@ class ScriptedExpert:
         self.clean_action = np.clip(self.cmd, ACTION_LOW, ACTION_HIGH)
         act = self.clean_action.copy()
         if self.noise > 0:
+            # DART (arXiv 1703.09327): execute a perturbed action, label the clean one. Besides
+            # white noise, a drift resampled every second pushes the arm off its path while it is
+            # still > 3 cm from the phase goal, so the demos show how to recover from misalignment.
+            if env.steps % 10 == 0:
+                self.drift = self.rng.normal(0, 4 * self.noise, 3)
+            far = self.phase in ("approach", "move") and np.linalg.norm(self.goal - self.cmd[:3]) > 0.03
+            act[:3] += self.drift * far
             act[:4] += self.rng.normal(0, self.noise, 4) * [1, 1, 1, 3]
         return np.clip(act, ACTION_LOW, ACTION_HIGH)
 

@@ -26,7 +26,7 @@ from expert import VARIANTS, CACPolicy, ExpertConfig
 from oat import OAT, OATConfig
 from vlm import VLMConfig
 
-DATA_VERSION = 2          # bump when the sim or the demo format changes
+DATA_VERSION = 3          # bump when the sim or the demo format changes
 
 
 def parse_args(argv=None):
@@ -267,7 +267,7 @@ def main(argv=None):
         torch.set_rng_state(ck["torch_rng"])
         step = ck["step"]
         log(f"resumed {ckpt_path} at step {step}")
-    model = DDP(policy) if world > 1 else policy
+    model = DDP(policy, find_unused_parameters=policy.mode == "none") if world > 1 else policy  # gate unused
     log_f = open(os.path.join(run_dir, "log.jsonl"), "a" if args.resume else "w") if rank == 0 else None
     n_params = sum(p.numel() for p in policy.parameters())
     log(f"policy: {args.variant}, {n_params / 1e6:.2f}M params, {len(images)} frames, batch {args.batch_size} "
