@@ -322,6 +322,7 @@ def main(argv=None):
         log(f"held-out eval ({args.eval_episodes} episodes, seeds from {res['seed0']}): success {res['success']:.0%}"
             f" task score {res['task_score']:.2f}; whole pipeline {(time.time() - t_start) / 60:.1f} min")
     if world > 1:
+        dist.barrier()               # rank 0 may still be saving; tearing gloo down early aborts it
         dist.destroy_process_group()
 
 
