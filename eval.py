@@ -107,8 +107,8 @@ def evaluate(policy, task, episodes=100, seed0=EVAL_SEED0, perturb=None, lockste
     return {"episodes": len(results), "success": k / len(results), "ci95": [lo, hi], "seed0": seed0,
             "task_score": float(np.mean([r["task_score"] for r in results])),
             "mean_length": float(np.mean([r["steps"] for r in results])), "frames": frames,
-            "gate_profile": {ph: {k: (v / n).tolist() for k, v in d.items() if k != "n"} | {"chunks": int(n)}
-                             for ph, d in profile.items() for n in [d["n"]]}}
+            "gate_profile": {ph: {"gate": (d["gate"] / d["n"]).tolist(), "strength": (d["strength"] / d["n"]).tolist(),
+                                  "chunks": d["n"]} for ph, d in profile.items()}}
 
 
 def record_gates(profile, trace, phases, done):
