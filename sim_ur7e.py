@@ -220,6 +220,16 @@ class UR7eEnv:
             q += J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(6), err)
         return q
 
+    def flange_in_base(self, q):
+        """Model forward kinematics: tool flange pose (p (3,), R (3, 3)) in the `base` body's
+        frame for arm joints q, computed on scratch data (compare with dh_forward)."""
+        m, d = self.model, self._ik
+        d.qpos[self._arm_q] = q
+        mujoco.mj_kinematics(m, d)
+        b, f = m.body("base").id, m.site("flange").id
+        Rb = d.xmat[b].reshape(3, 3)
+        return Rb.T @ (d.site_xpos[f] - d.xpos[b]), Rb.T @ d.site_xmat[f].reshape(3, 3)
+
     def tcp_pose(self):
         R = self.data.site_xmat[self._tcp].reshape(3, 3)
         return self.data.site_xpos[self._tcp].copy(), math.atan2(R[1, 0], R[0, 0])

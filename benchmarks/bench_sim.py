@@ -31,18 +31,11 @@ def main():
             print(f"{task:10s} {cams:18s} expert success {wins}/{n} = {wins / n:.1%}  "
                   f"{steps / dt:.0f} env steps/s  {60 * n / dt:.0f} episodes/min  mean length {steps / n:.1f}")
             env.close()
-    print(f"FK check: see tests/test_sim.py::test_fk_matches_ur_dh_table; max error printed below")
     env = S.UR7eEnv("stack", render=False)
-    import mujoco
     rng, worst = np.random.default_rng(0), 0.0
-    m, d = env.model, env.data
     for _ in range(1000):
         q = rng.uniform(-np.pi, np.pi, 6)
-        d.qpos[env._arm_q] = q
-        mujoco.mj_kinematics(m, d)
-        Rb = d.xmat[m.body("base").id].reshape(3, 3)
-        p = Rb.T @ (d.site_xpos[m.site("flange").id] - d.xpos[m.body("base").id])
-        worst = max(worst, np.abs(p - S.dh_forward(q)[:3, 3]).max())
+        worst = max(worst, np.abs(env.flange_in_base(q)[0] - S.dh_forward(q)[:3, 3]).max())
     print(f"FK vs UR DH table, 1000 random configurations: max position error {worst * 1000:.2e} mm")
 
 

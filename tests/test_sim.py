@@ -23,17 +23,11 @@ def pp_env():
 
 
 def test_fk_matches_ur_dh_table(stack_env):
-    m, d = stack_env.model, mujoco.MjData(stack_env.model)
     rng = np.random.default_rng(0)
-    base, flange = m.body("base").id, m.site("flange").id
     worst = 0.0
     for _ in range(50):
         q = rng.uniform(-math.pi, math.pi, 6)
-        d.qpos[stack_env._arm_q] = q
-        mujoco.mj_kinematics(m, d)
-        Rb = d.xmat[base].reshape(3, 3)
-        p = Rb.T @ (d.site_xpos[flange] - d.xpos[base])               # flange in the DH base frame
-        R = Rb.T @ d.site_xmat[flange].reshape(3, 3)
+        p, R = stack_env.flange_in_base(q)
         T = S.dh_forward(q)
         worst = max(worst, np.abs(p - T[:3, 3]).max())
         assert np.abs(R - T[:3, :3]).max() < 1e-6
