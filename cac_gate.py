@@ -58,26 +58,31 @@ class CACLayer(nn.Module):
         nn.init.zeros_(self.w_g.weight)
         nn.init.constant_(self.w_g.bias, cfg.gate_bias)
 
-    def cross_attn(self, xn, c):
-        """xn (B, H, D), c (B, K, D) -> u (B, H, D)."""
+    def memory_kv(self, c):
+        """c (B, K, D) -> (k, v), each (B, h, K, d). c is fixed for a whole chunk, so the
+        sampler computes this once and reuses it for every Euler step."""
+        B, K, D = c.shape
+        return self.kv(c).reshape(B, K, 2, self.cfg.heads, D // self.cfg.heads).permute(2, 0, 3, 1, 4).unbind(0)
+
+    def cross_attn(self, xn, kv):
+        """xn (B, H, D), kv from memory_kv -> u (B, H, D)."""
         B, H, D = xn.shape
-        h = self.cfg.heads
-        q = self.q(xn).reshape(B, H, h, D // h).transpose(1, 2)                      # (B, h, H, d)
-        k, v = self.kv(c).reshape(B, c.shape[1], 2, h, D // h).permute(2, 0, 3, 1, 4)  # (B, h, K, d) each
-        return self.out(F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(B, H, D))
+        q = self.q(xn).reshape(B, H, self.cfg.heads, D // self.cfg.heads).transpose(1, 2)  # (B, h, H, d)
+        return self.out(F.scaled_dot_product_attention(q, *kv).transpose(1, 2).reshape(B, H, D))
 
     def gate(self, xn):
         """xn (B, H, D) -> g (B, 1, D): pooled over action tokens, shared by all of them."""
         return torch.sigmoid(self.w_g(torch.tanh(self.w_x(xn.mean(1, keepdim=True)))))
 
-    def forward(self, x, c):
-        """x (B, H, D) action hidden states, c (B, K, D) conditioning tokens (None in mode 'none').
-        Returns x+ (B, H, D) and stats {gate (B,), strength (B,) = ||g*u|| / ||x||}."""
-        if self.cfg.mode == "none" or c is None:
+    def forward(self, x, c, kv=None):
+        """x (B, H, D) action hidden states, c (B, K, D) conditioning tokens (None in mode 'none');
+        kv: memory_kv(c) if already computed. Returns x+ (B, H, D) and stats
+        {gate (B,), strength (B,) = ||g*u|| / ||x||}."""
+        if self.cfg.mode == "none" or (c is None and kv is None):
             zero = x.new_zeros(x.shape[0])
             return x, {"gate": zero, "strength": zero}
         xn = self.norm(x)
-        u = self.cross_attn(xn, c)
+        u = self.cross_attn(xn, self.memory_kv(c) if kv is None else kv)
         g = self.gate(xn) if self.cfg.mode == "gated" else torch.ones_like(u[:, :1])
         update = g * u
         strength = update.flatten(1).norm(dim=1) / x.flatten(1).norm(dim=1).clamp(min=1e-8)

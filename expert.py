@@ -81,10 +81,11 @@ class ExpertLayer(nn.Module):
         nn.init.zeros_(self.ada.bias)
         self.attn, self.cac, self.mlp = Attention(D, heads), CACLayer(cac), MLP(D)
 
-    def forward(self, x, temb, prefix_kv, mask, c):
-        s1, b1, s2, b2 = self.ada(temb)[:, None].chunk(4, -1)                       # each (B, 1, D)
+    def forward(self, x, mod, prefix_kv, mask, mem_kv):
+        """mod: this layer's (s1, b1, s2, b2), each (B, 1, D); mem_kv: the CAC K/V of c or None."""
+        s1, b1, s2, b2 = mod
         a, _ = self.attn(self.ln1(x) * (1 + s1) + b1, mask, prefix_kv)
-        x, stats = self.cac(x + a, c)
+        x, stats = self.cac(x + a, None, mem_kv)
         return x + self.mlp(self.ln2(x) * (1 + s2) + b2), stats
 
 
@@ -101,16 +102,27 @@ class ActionExpert(nn.Module):
         self.out = nn.Sequential(nn.LayerNorm(D), nn.Linear(D, cfg.action_dim))
         self.width = D
 
-    def forward(self, x_t, t, prefix_kv, prefix_valid, c):
-        """x_t (B, H, A), t (B,), prefix_kv [(k, v) (B, h, N, d)] per layer, prefix_valid (B, N),
-        c (B, K, D) or None -> velocity (B, H, A), per-layer gate stats."""
-        B, H, _ = x_t.shape
-        x = self.act_in(x_t) + self.act_pos
+    def modulation(self, t):
+        """t (B,) -> per layer the adaLN (s1, b1, s2, b2), each (B, 1, D). It depends on t only,
+        so the sampler computes it for all Euler steps in one batch."""
         temb = self.time_mlp(time_embedding(t, self.width))
+        return [layer.ada(temb)[:, None].chunk(4, -1) for layer in self.layers]
+
+    def memory_kv(self, c):
+        """c (B, K, D) | None -> per layer the CAC K/V (or None): fixed for a whole chunk."""
+        return [None if c is None or layer.cac.cfg.mode == "none" else layer.cac.memory_kv(c) for layer in self.layers]
+
+    def forward(self, x_t, t, prefix_kv, prefix_valid, c, cache=None):
+        """x_t (B, H, A), t (B,), prefix_kv [(k, v) (B, h, N, d)] per layer, prefix_valid (B, N),
+        c (B, K, D) or None -> velocity (B, H, A), per-layer gate stats. cache: precomputed
+        (modulation(t), memory_kv(c)) for sampling; then t and c are not read."""
+        B, H, _ = x_t.shape
+        mods, mem = cache if cache is not None else (self.modulation(t), self.memory_kv(c))
+        x = self.act_in(x_t) + self.act_pos
         mask = torch.cat([prefix_valid, prefix_valid.new_ones(B, H)], 1)[:, None, None, :]  # (B, 1, 1, N+H)
         stats = []
-        for layer, kv in zip(self.layers, prefix_kv):
-            x, s = layer(x, temb, kv, mask, c)
+        for layer, kv, mod, m in zip(self.layers, prefix_kv, mods, mem):
+            x, s = layer(x, mod, kv, mask, m)
             stats.append(s)
         return self.out(x), stats
 
@@ -188,12 +200,20 @@ class CACPolicy(nn.Module):
         noise = torch.randn(B, self.cfg.horizon, self.cfg.action_dim, device=batch["images"].device)
         trace = []
 
+        # Everything that does not depend on x_t is computed once: the adaLN modulation of all
+        # Euler times in one batch, and the CAC K/V of the memory.
+        S = self.cfg.flow_steps
+        times = 1.0 - torch.arange(S, device=noise.device).repeat_interleave(B) / S            # (S*B,)
+        mods = self.expert.modulation(times)
+        mem_kv = self.expert.memory_kv(mem)
+        steps = iter([[tuple(m[i * B:(i + 1) * B] for m in layer) for layer in mods] for i in range(S)])
+
         def velocity(x, t):
-            o, m = out, mem
-            if not use_cache:                     # the slow path the benchmark compares against
+            if use_cache:
+                v, stats = self.expert(x, t, out["prefix_kv"], out["prefix_valid"], None, (next(steps), mem_kv))
+            else:                                  # the slow path the benchmark compares against
                 o = run_vlm()
-                m = self.memory(o["z_hat"])
-            v, stats = self.expert(x, t, o["prefix_kv"], o["prefix_valid"], m)
+                v, stats = self.expert(x, t, o["prefix_kv"], o["prefix_valid"], self.memory(o["z_hat"]))
             trace.append(stats)
             return v
 

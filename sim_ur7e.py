@@ -51,7 +51,7 @@ ARM_JOINTS = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint",
 DH_D = (0.1625, 0.0, 0.0, 0.1333, 0.0997, 0.0996)
 DH_A = (0.0, -0.425, -0.3922, 0.0, 0.0, 0.0)
 DH_ALPHA = (math.pi / 2, 0.0, 0.0, math.pi / 2, -math.pi / 2, 0.0)
-HALF = 0.02              # block half size (4 cm cubes)
+HALF = 0.025             # block half size (5 cm cubes: ~6 px in the 64 px front view)
 BASKET_IN = 0.07         # basket inner half width
 BASKET_WALL = 0.05       # basket wall height
 TCP_OFFSET = 0.065       # flange -> TCP along the tool z axis (between the finger tips)
@@ -141,7 +141,7 @@ def build_xml(image_size=64):
  <light name="sun" pos="0.5 0.5 1.5" dir="-0.2 -0.3 -1" directional="true" castshadow="false" diffuse=".6 .6 .6"/>
  <geom name="table" type="plane" size="1.5 1.5 .05" rgba=".55 .53 .5 1"/>
  <body name="look_at" pos="0.47 0.03 0"/>
- <camera name="front" pos="0.9 0.03 0.62" mode="targetbody" target="look_at" fovy="52"/>
+ <camera name="front" pos="0.8 0.04 0.7" mode="targetbody" target="look_at" fovy="42"/>
  <body name="base" quat="0 0 0 1">{arm}</body>
  <body name="basket" pos="{PARK[0]} {-PARK[1]} 0">{basket}</body>
  {blocks}

@@ -26,7 +26,8 @@ from expert import VARIANTS, CACPolicy, ExpertConfig
 from oat import OAT, OATConfig
 from vlm import VLMConfig
 
-DATA_VERSION = 3          # bump when the sim or the demo format changes
+DATA_VERSION = 4          # bump when the sim or the demo format changes (4: 5 cm blocks, closer front camera)
+OAT_VERSION = 2           # bump when the tokenizer's inputs change (2: normaliser fit on relative chunks)
 
 
 def parse_args(argv=None):
@@ -37,7 +38,7 @@ def parse_args(argv=None):
     p.add_argument("--steps", type=int, default=6000, help="policy optimisation steps")
     p.add_argument("--batch-size", type=int, default=64, help="global batch size (split across DDP ranks)")
     p.add_argument("--lr", type=float, default=5e-4, help="peak AdamW learning rate (warmup + cosine)")
-    p.add_argument("--demos", type=int, default=200, help="scripted demonstrations to generate")
+    p.add_argument("--demos", type=int, default=1000, help="scripted demonstrations to generate")
     p.add_argument("--oat-steps", type=int, default=1500, help="OAT tokenizer training steps")
     p.add_argument("--eval-episodes", type=int, default=20, help="held-out episodes at the end (0 = skip)")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"), help="auto picks CUDA if present")
@@ -126,7 +127,7 @@ def make_chunks(data, horizon):
 def train_oat(chunks, masks, normalizer, args, key, device, log):
     """Fit OAT on normalised demo chunks (cached), then freeze it (CAC-VLA Sec. 3.4)."""
     cfg = OATConfig(action_dim=chunks.shape[-1], horizon=chunks.shape[1])
-    path = os.path.join(args.data, f"oat_{key}_{args.oat_steps}.pt")
+    path = os.path.join(args.data, f"oat_{key}_{args.oat_steps}_v{OAT_VERSION}.pt")
     oat = OAT(cfg).to(device)
     if os.path.exists(path):
         try:
@@ -227,7 +228,7 @@ def main(argv=None):
     cfg = ExpertConfig(variant=args.variant, vlm=vlm_cfg, action_dim=chunks.shape[-1])
     torch.manual_seed(args.seed)
     policy = CACPolicy(cfg).to(device)
-    policy.normalizer.fit(torch.from_numpy(data["actions"]).to(device))
+    policy.normalizer.fit(chunks[masks].to(device))          # stats of what the model predicts: relative chunks
 
     # 3. OAT tokenizer: trained once, frozen, used only to make z_oat targets.
     if rank == 0:

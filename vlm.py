@@ -20,10 +20,19 @@ import torch.nn.functional as F
 class VLMConfig:
     image_size: int = 64
     patch: int = 16          # 16 tokens per 64px camera: 3x faster than patch 8, learns as much (DESIGN.md)
+    # Conv stem: stride-2 3x3 convs with these channels replace most of the 16x16 patchify
+    # (Xiao et al., arXiv 2106.14881). A 4 cm block is ~4 px in the front view; one linear
+    # 16x16 patch left the policy unable to find it (first chunk headed for the mean block
+    # position even on training seeds). () gives the plain ViT patch embedding.
+    stem: tuple = (16, 32, 64)
+    # CoordConv (arXiv 1807.03247): two extra input channels holding the pixel's x and y in
+    # [-1, 1], so the features say *where* a block is, not only that it is there. Regressing
+    # coordinates is exactly what CNNs and ViTs learn slowly without it.
+    coords: bool = True
     n_cams: int = 2
     width: int = 128
     heads: int = 4
-    vit_layers: int = 2
+    vit_layers: int = 1      # per-camera blocks before fusion; 2 learned localisation slower in a probe
     layers: int = 3          # transformer over [image | text | state | queries]; the expert matches it
     n_queries: int = 8       # K; 0 gives the pi0.5-style baseline with no latent path
     latent_dim: int = 4
@@ -99,7 +108,14 @@ class VLM(nn.Module):
         self.cfg = cfg
         D, P = cfg.width, (cfg.image_size // cfg.patch) ** 2
         self.tokenizer = WordTokenizer(cfg.vocab, cfg.max_text)
-        self.patch = nn.Conv2d(3, D, cfg.patch, cfg.patch)
+        convs, c_in = [], 3 + 2 * cfg.coords
+        for c in cfg.stem:
+            convs += [nn.Conv2d(c_in, c, 3, 2, 1), nn.GELU(approximate="tanh")]
+            c_in = c
+        rest = cfg.patch // 2 ** len(cfg.stem)                  # what the stem leaves to the patchify
+        if rest < 1 or rest * 2 ** len(cfg.stem) != cfg.patch:
+            raise ValueError(f"patch {cfg.patch} must be 2**len(stem) ({2 ** len(cfg.stem)}) times a whole number")
+        self.patch = nn.Sequential(*convs, nn.Conv2d(c_in, D, rest, rest))
         self.patch_pos = nn.Parameter(torch.randn(P, D) * 0.02)
         self.cam_emb = nn.Parameter(torch.randn(cfg.n_cams, 1, D) * 0.02)
         self.vit = nn.ModuleList([Block(D, cfg.heads) for _ in range(cfg.vit_layers)])
@@ -115,6 +131,11 @@ class VLM(nn.Module):
         """images uint8 (B, V, H, W, 3) -> tokens (B, V*P, D)."""
         B, V = images.shape[:2]
         x = images.permute(0, 1, 4, 2, 3).reshape(B * V, 3, *images.shape[2:4]).float() / 127.5 - 1.0
+        if self.cfg.coords:
+            H, W = x.shape[2:]
+            yy, xx = torch.meshgrid(torch.linspace(-1, 1, H, device=x.device), torch.linspace(-1, 1, W, device=x.device),
+                                    indexing="ij")
+            x = torch.cat([x, torch.stack([xx, yy]).expand(B * V, -1, -1, -1)], 1)        # (B*V, 5, H, W)
         x = self.patch(x).flatten(2).transpose(1, 2) + self.patch_pos                    # (B*V, P, D)
         for blk in self.vit:
             x, _ = blk(x)

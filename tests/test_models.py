@@ -39,7 +39,7 @@ def test_prefix_never_reads_the_queries():
     out, _ = vlm(b["images"], b["text"], b["state"])
     sum(k.sum() + v.sum() for k, v in out["prefix_kv"]).backward()
     assert vlm.queries.grad is None or vlm.queries.grad.abs().max() == 0
-    assert vlm.patch.weight.grad.abs().max() > 0                          # the check itself can fail
+    assert vlm.patch[0].weight.grad.abs().max() > 0                         # the check itself can fail
 
 
 def test_queries_reach_the_expert_only_through_z_hat():
@@ -79,7 +79,7 @@ def test_gate_starts_closed_and_ungated_is_x_plus_u():
     ung = CACLayer(CACConfig(width=32, heads=2, mode="ungated"))
     ung.load_state_dict(layer.state_dict())
     out, _ = ung(x, c)
-    assert torch.allclose(out, x + ung.cross_attn(ung.norm(x), c), atol=1e-6)
+    assert torch.allclose(out, x + ung.cross_attn(ung.norm(x), ung.memory_kv(c)), atol=1e-6)
     none, _ = CACLayer(CACConfig(width=32, heads=2, mode="none"))(x, c)
     assert torch.equal(none, x)
     with pytest.raises(ValueError, match="gated"):
@@ -103,6 +103,25 @@ def test_public_shapes():
     p.reset()
     a = p.select_action(obs)
     assert a.shape == (2, 5) and len(p._queue) == p.cfg.n_action_steps - 1
+
+
+def test_cached_sampling_equals_recomputing_everything():
+    """The sampler's precomputed prefix K/V, adaLN modulation of every Euler time and CAC
+    memory K/V must give exactly what recomputing them at each step gives."""
+    p = tiny_policy()
+    with torch.no_grad():
+        for prm in p.parameters():            # open the zero-initialised gate and adaLN paths
+            prm.add_(torch.randn_like(prm) * 0.1)
+    p.eval()
+    b = tiny_batch()
+    torch.manual_seed(1)
+    fast = p.predict_action_chunk(b)
+    torch.manual_seed(1)
+    slow = p.predict_action_chunk(b, use_cache=False)
+    torch.manual_seed(2)
+    other = p.predict_action_chunk(b)
+    assert torch.allclose(fast, slow, atol=1e-5)
+    assert not torch.allclose(fast, other, atol=1e-3)              # the comparison can fail
 
 
 def test_fsq_codes_lie_on_the_grid_and_ids_are_unique():
