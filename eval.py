@@ -137,6 +137,32 @@ def chunk_ms(policy, task, reps=20):
     return 1000 * (time.perf_counter() - t0) / reps
 
 
+@torch.no_grad()
+def sensitivity(policy, task, n=32, seed0=EVAL_SEED0):
+    """Does the policy look? Mean shift (cm) of the first chunk's xy path on n held-out first
+    frames when one input is swapped with another episode's, next to the shift from a new
+    flow-noise seed. A policy that ignores its cameras moves more with the noise than with
+    the images (DESIGN.md: a low loss can hide exactly this)."""
+    env = sim_ur7e.UR7eEnv(task)
+    obs = [env.reset(seed=seed0 + i)[0] for i in range(n)]
+    env.close()
+    batch = policy.obs_to_batch(obs)
+    roll = torch.roll(torch.arange(n), 1)
+
+    def path(b, seed=0):
+        torch.manual_seed(seed)
+        return policy.predict_action_chunk(b)[..., :2]                         # (n, H, 2)
+    base, out = path(batch), {}
+    for name, cam in (("front", 0), ("wrist", 1)):
+        images = batch["images"].clone()
+        images[:, cam] = images[roll, cam]
+        out[name] = {**batch, "images": images}
+    out["instruction"] = {**batch, "text": batch["text"][roll]}
+    shift = {k: 100 * (path(b) - base).norm(dim=-1).mean().item() for k, b in out.items()}
+    shift["noise"] = 100 * (path(batch, seed=1) - base).norm(dim=-1).mean().item()
+    return shift
+
+
 def save_gif(frames, path):
     from PIL import Image
     pics = [Image.fromarray(np.concatenate(list(f), axis=1)).resize((256, 128), Image.NEAREST) for f in frames]
@@ -178,6 +204,7 @@ def main(argv=None):
         task, variant = ck["meta"]["task"], policy.cfg.variant
         res = evaluate(policy, task, args.episodes, args.seed, perturb, keep_frames=args.video)
         res["ms_per_chunk"] = chunk_ms(policy, task)
+        res["sensitivity_cm"] = sensitivity(policy, task, seed0=args.seed)
         for kind, (ep, frames) in res.pop("frames").items():
             gif = os.path.join(os.path.dirname(path), f"rollout_{kind}_seed{args.seed + ep}.gif")
             save_gif(frames, gif)
@@ -194,6 +221,8 @@ def main(argv=None):
     table = "\n".join(lines)
     print(table)
     for r in rows:
+        print(f"{r['task']}/{r['variant']} first-chunk shift (cm) when swapping an input with another episode's: "
+              + ", ".join(f"{k} {v:.1f}" for k, v in r["sensitivity_cm"].items()) + " (noise = new flow-noise seed)")
         for ph in ("approach", "grasp", "move", "drop"):
             g = r["gate_profile"].get(ph)
             if g and r["variant"] != "baseline":

@@ -34,6 +34,11 @@ class ExpertConfig:
     align_weight: float = 0.1    # lambda_align (CAC-VLA Sec. 3.4)
     mem_noise_std: float = 0.05  # training memory z_oat + noise on a fraction of samples (authors' code)
     mem_noise_frac: float = 0.2
+    # Fraction of training samples whose memory is the VLM's own z_hat (detached) instead of
+    # z_oat. The paper's VLM is pretrained, so z_hat is close to z_oat early; trained from
+    # scratch it is not, and an expert fed only the true z_oat learns to read the answer from
+    # it and to ignore the cameras, then gets an uninformative z_hat at inference.
+    mem_self_frac: float = 0.0
     n_action_steps: int = 3      # actions executed from each chunk before replanning (react to the wrist view)
     state_indices: tuple = (4,)  # which sim state entries the policy sees (gripper opening only: DESIGN.md)
     # Chunks are predicted relative to the TCP pose at the chunk's first frame (x, y, z, yaw =
@@ -98,26 +103,33 @@ class ActionExpert(nn.Module):
         self.act_in = nn.Linear(cfg.action_dim, D)
         self.act_pos = nn.Parameter(torch.randn(cfg.horizon, D) * 0.02)
         self.time_mlp = nn.Sequential(nn.Linear(D, D), nn.SiLU(), nn.Linear(D, D))
+        # The VLM's pooled prefix summary joins the time in the adaptive norm (DiT's adaLN adds
+        # its class embedding the same way, arXiv 2212.09748). Deviation from pi0.5, which
+        # conditions only through attention: trained from scratch, attention alone left the
+        # first chunk independent of the cameras (swapping images moved it 0.2 cm, a new
+        # noise seed 7.5 cm); a direct path learns "where is the block" in a few hundred steps.
+        self.obs_in = nn.Sequential(nn.LayerNorm(3 * D), nn.Linear(3 * D, D))
         self.layers = nn.ModuleList([ExpertLayer(D, v.heads, cac) for _ in range(v.layers)])
         self.out = nn.Sequential(nn.LayerNorm(D), nn.Linear(D, cfg.action_dim))
         self.width = D
 
-    def modulation(self, t):
-        """t (B,) -> per layer the adaLN (s1, b1, s2, b2), each (B, 1, D). It depends on t only,
-        so the sampler computes it for all Euler steps in one batch."""
-        temb = self.time_mlp(time_embedding(t, self.width))
+    def modulation(self, t, obs):
+        """t (B,), obs (B, 3D) VLM summary -> per layer the adaLN (s1, b1, s2, b2), each (B, 1, D).
+        It does not depend on x_t, so the sampler computes it for all Euler steps in one batch."""
+        temb = self.time_mlp(time_embedding(t, self.width)) + self.obs_in(obs)
         return [layer.ada(temb)[:, None].chunk(4, -1) for layer in self.layers]
 
     def memory_kv(self, c):
         """c (B, K, D) | None -> per layer the CAC K/V (or None): fixed for a whole chunk."""
         return [None if c is None or layer.cac.cfg.mode == "none" else layer.cac.memory_kv(c) for layer in self.layers]
 
-    def forward(self, x_t, t, prefix_kv, prefix_valid, c, cache=None):
-        """x_t (B, H, A), t (B,), prefix_kv [(k, v) (B, h, N, d)] per layer, prefix_valid (B, N),
-        c (B, K, D) or None -> velocity (B, H, A), per-layer gate stats. cache: precomputed
-        (modulation(t), memory_kv(c)) for sampling; then t and c are not read."""
+    def forward(self, x_t, t, prefix, c, cache=None):
+        """x_t (B, H, A), t (B,), prefix: the VLM's output {prefix_kv [(k, v) (B, h, N, d)] per layer,
+        prefix_valid (B, N), summary (B, 3D)}, c (B, K, D) or None -> velocity (B, H, A), per-layer
+        gate stats. cache: precomputed (modulation, memory_kv(c)) for sampling; t and c unread."""
         B, H, _ = x_t.shape
-        mods, mem = cache if cache is not None else (self.modulation(t), self.memory_kv(c))
+        prefix_kv, prefix_valid = prefix["prefix_kv"], prefix["prefix_valid"]
+        mods, mem = cache if cache is not None else (self.modulation(t, prefix["summary"]), self.memory_kv(c))
         x = self.act_in(x_t) + self.act_pos
         mask = torch.cat([prefix_valid, prefix_valid.new_ones(B, H)], 1)[:, None, None, :]  # (B, 1, 1, N+H)
         stats = []
@@ -161,10 +173,13 @@ class CACPolicy(nn.Module):
         if z_mem is not None and self.mem_noise():
             noisy = (torch.rand(B, 1, 1, device=a.device) < self.cfg.mem_noise_frac).float()
             z_mem = z_mem + noisy * self.cfg.mem_noise_std * torch.randn_like(z_mem)
+        if z_mem is not None and self.training and self.cfg.mem_self_frac > 0:
+            own = (torch.rand(B, 1, 1, device=a.device) < self.cfg.mem_self_frac).float()
+            z_mem = own * out["z_hat"].detach() + (1 - own) * z_mem
         t = sample_time(B, a.device)
         eps = torch.randn_like(a)
         x_t = t[:, None, None] * eps + (1 - t[:, None, None]) * a
-        v, stats = self.expert(x_t, t, out["prefix_kv"], out["prefix_valid"], self.memory(z_mem))
+        v, stats = self.expert(x_t, t, out, self.memory(z_mem))
         m = batch["action_mask"].float()
         l_act = (((v - (eps - a)) ** 2).mean(-1) * m).sum() / m.sum().clamp(min=1)
         loss = l_act if l_align is None else l_act + self.cfg.align_weight * l_align
@@ -204,16 +219,16 @@ class CACPolicy(nn.Module):
         # Euler times in one batch, and the CAC K/V of the memory.
         S = self.cfg.flow_steps
         times = 1.0 - torch.arange(S, device=noise.device).repeat_interleave(B) / S            # (S*B,)
-        mods = self.expert.modulation(times)
+        mods = self.expert.modulation(times, out["summary"].repeat(S, 1))
         mem_kv = self.expert.memory_kv(mem)
         steps = iter([[tuple(m[i * B:(i + 1) * B] for m in layer) for layer in mods] for i in range(S)])
 
         def velocity(x, t):
             if use_cache:
-                v, stats = self.expert(x, t, out["prefix_kv"], out["prefix_valid"], None, (next(steps), mem_kv))
+                v, stats = self.expert(x, t, out, None, (next(steps), mem_kv))
             else:                                  # the slow path the benchmark compares against
                 o = run_vlm()
-                v, stats = self.expert(x, t, o["prefix_kv"], o["prefix_valid"], self.memory(o["z_hat"]))
+                v, stats = self.expert(x, t, o, self.memory(o["z_hat"]))
             trace.append(stats)
             return v
 

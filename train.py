@@ -47,6 +47,8 @@ def parse_args(argv=None):
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     p.add_argument("--width", type=int, default=128, help="transformer width D")
     p.add_argument("--layers", type=int, default=3, help="VLM transformer depth (the expert matches it)")
+    p.add_argument("--mem-self-frac", type=float, default=0.0,
+                   help="fraction of samples trained with the VLM's own z_hat as the expert's memory")
     p.add_argument("--save-every", type=int, default=500, help="checkpoint interval in steps")
     return p.parse_args(argv)
 
@@ -225,7 +227,7 @@ def main(argv=None):
 
     # 2. Policy config and the action normaliser (stored in every checkpoint).
     vlm_cfg = VLMConfig(width=args.width, layers=args.layers, vocab=tuple(sim_ur7e.instruction_vocabulary()))
-    cfg = ExpertConfig(variant=args.variant, vlm=vlm_cfg, action_dim=chunks.shape[-1])
+    cfg = ExpertConfig(variant=args.variant, vlm=vlm_cfg, action_dim=chunks.shape[-1], mem_self_frac=args.mem_self_frac)
     torch.manual_seed(args.seed)
     policy = CACPolicy(cfg).to(device)
     policy.normalizer.fit(chunks[masks].to(device))          # stats of what the model predicts: relative chunks

@@ -29,6 +29,10 @@ class VLMConfig:
     # [-1, 1], so the features say *where* a block is, not only that it is there. Regressing
     # coordinates is exactly what CNNs and ViTs learn slowly without it.
     coords: bool = True
+    # One extra token per camera: the whole stem feature map, flattened, through one Linear.
+    # Its weights are position-specific (like a CNN's dense head), which a probe showed learns
+    # "where is the block" far faster than attention over patch tokens.
+    global_token: bool = True
     n_cams: int = 2
     width: int = 128
     heads: int = 4
@@ -116,6 +120,8 @@ class VLM(nn.Module):
         if rest < 1 or rest * 2 ** len(cfg.stem) != cfg.patch:
             raise ValueError(f"patch {cfg.patch} must be 2**len(stem) ({2 ** len(cfg.stem)}) times a whole number")
         self.patch = nn.Sequential(*convs, nn.Conv2d(c_in, D, rest, rest))
+        side = cfg.image_size // 2 ** len(cfg.stem)
+        self.global_in = nn.Linear(c_in * side * side, D) if cfg.global_token else None
         self.patch_pos = nn.Parameter(torch.randn(P, D) * 0.02)
         self.cam_emb = nn.Parameter(torch.randn(cfg.n_cams, 1, D) * 0.02)
         self.vit = nn.ModuleList([Block(D, cfg.heads) for _ in range(cfg.vit_layers)])
@@ -136,16 +142,20 @@ class VLM(nn.Module):
             yy, xx = torch.meshgrid(torch.linspace(-1, 1, H, device=x.device), torch.linspace(-1, 1, W, device=x.device),
                                     indexing="ij")
             x = torch.cat([x, torch.stack([xx, yy]).expand(B * V, -1, -1, -1)], 1)        # (B*V, 5, H, W)
-        x = self.patch(x).flatten(2).transpose(1, 2) + self.patch_pos                    # (B*V, P, D)
+        feat = self.patch[:-1](x)                                                      # (B*V, c, h, w) stem map
+        x = self.patch[-1](feat).flatten(2).transpose(1, 2) + self.patch_pos            # (B*V, P, D)
         for blk in self.vit:
             x, _ = blk(x)
-        x = self.vit_ln(x).reshape(B, V, -1, self.cfg.width) + self.cam_emb               # (B, V, P, D)
+        x = self.vit_ln(x)
+        if self.global_in is not None:
+            x = torch.cat([x, self.global_in(feat.flatten(1))[:, None]], 1)            # (B*V, P+1, D)
+        x = x.reshape(B, V, -1, self.cfg.width) + self.cam_emb                            # (B, V, P(+1), D)
         return x.reshape(B, -1, self.cfg.width)
 
     def attention_mask(self, text_valid):
         """Block mask (B, 1, T, T), True = may attend; T = N prefix + K queries."""
         B, K = text_valid.shape[0], self.cfg.n_queries
-        n_img = self.cfg.n_cams * (self.cfg.image_size // self.cfg.patch) ** 2
+        n_img = self.cfg.n_cams * ((self.cfg.image_size // self.cfg.patch) ** 2 + self.cfg.global_token)
         valid = torch.cat([torch.ones(B, n_img, dtype=torch.bool, device=text_valid.device), text_valid,
                            torch.ones(B, 1, dtype=torch.bool, device=text_valid.device)], 1)      # (B, N)
         N = valid.shape[1]
@@ -157,7 +167,7 @@ class VLM(nn.Module):
     def forward(self, images, text, state, z_target=None, z_mask=None):
         """images uint8 (B, V, H, W, 3), text long (B, L), state (B, S), z_target (B, K, C).
         Returns ({z_hat (B, K, C) | None, prefix_kv [(k, v) per layer, each (B, h, N, d)],
-        prefix_valid (B, N)}, align loss | None)."""
+        prefix_valid (B, N), summary (B, 3D)}, align loss | None)."""
         B = images.shape[0]
         x = torch.cat([self.embed_images(images), self.word_emb(text) + self.text_pos[:text.shape[1]],
                        self.state_in(state)[:, None], self.queries.expand(B, -1, -1)], 1)  # (B, N+K, D)
@@ -167,8 +177,14 @@ class VLM(nn.Module):
             x, (k, v) = blk(x, mask)
             prefix_kv.append((k[:, :, :N], v[:, :, :N]))                    # the expert never sees query K/V
         z_hat = self.z_head(x[:, N:]) if self.cfg.n_queries else None
+        # A pooled summary of the prefix (never the queries) for the expert's adaptive norm:
+        # [mean of the per-camera global tokens | mean of the valid words | state token].
+        n_img, t_valid = N - text.shape[1] - 1, (text != 0).float()[..., None]            # (B, L, 1)
+        per_cam = x[:, :n_img].reshape(B, self.cfg.n_cams, -1, self.cfg.width)          # (B, V, P(+1), D)
+        words = (x[:, n_img:N - 1] * t_valid).sum(1) / t_valid.sum(1).clamp(min=1)
+        summary = torch.cat([per_cam[:, :, -1].mean(1), words, x[:, N - 1]], -1)       # (B, 3D)
         loss = align_loss(z_hat, z_target, z_mask) if (z_target is not None and z_hat is not None) else None
-        return {"z_hat": z_hat, "prefix_kv": prefix_kv, "prefix_valid": valid}, loss
+        return {"z_hat": z_hat, "prefix_kv": prefix_kv, "prefix_valid": valid, "summary": summary}, loss
 
 
 if __name__ == "__main__":

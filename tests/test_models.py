@@ -47,13 +47,13 @@ def test_queries_reach_the_expert_only_through_z_hat():
     b = tiny_batch()
     out, _ = p.vlm(b["images"], b["text"], b["state"])
     z = out["z_hat"].detach().requires_grad_(True)                       # cut the z_hat path
-    v, _ = p.expert(b["actions"], torch.full((4,), 0.5), out["prefix_kv"], out["prefix_valid"], p.memory(z))
+    v, _ = p.expert(b["actions"], torch.full((4,), 0.5), out, p.memory(z))
     v.sum().backward()
     assert p.vlm.queries.grad is None or p.vlm.queries.grad.abs().max() == 0
     assert z.grad.abs().max() > 0                                         # ...but z_hat itself does matter
     p.zero_grad()
     out, _ = p.vlm(b["images"], b["text"], b["state"])
-    v, _ = p.expert(b["actions"], torch.full((4,), 0.5), out["prefix_kv"], out["prefix_valid"], p.memory(out["z_hat"]))
+    v, _ = p.expert(b["actions"], torch.full((4,), 0.5), out, p.memory(out["z_hat"]))
     v.sum().backward()
     assert p.vlm.queries.grad.abs().max() > 0
 
@@ -64,7 +64,7 @@ def test_mode_none_ignores_z(variant):
     b = tiny_batch()
     out, _ = p.vlm(b["images"], b["text"], b["state"])
     z = torch.rand(4, 8, 4, requires_grad=True)
-    v, _ = p.expert(b["actions"], torch.full((4,), 0.5), out["prefix_kv"], out["prefix_valid"], p.memory(z))
+    v, _ = p.expert(b["actions"], torch.full((4,), 0.5), out, p.memory(z))
     v.sum().backward()
     assert z.grad is None or z.grad.abs().max() == 0
     assert (p.vlm.cfg.n_queries == 0) == (variant == "baseline")
@@ -91,7 +91,7 @@ def test_public_shapes():
     b = tiny_batch()
     out, loss = p.vlm(b["images"], b["text"], b["state"], b["z_oat"])
     assert out["z_hat"].shape == (4, 8, 4) and loss.ndim == 0
-    assert out["prefix_kv"][0][0].shape == (4, 2, 2 * 16 + 8 + 1, 16) and len(out["prefix_kv"]) == 2
+    assert out["prefix_kv"][0][0].shape == (4, 2, 2 * (16 + 1) + 8 + 1, 16) and len(out["prefix_kv"]) == 2
     info, loss = p(b)
     assert loss.ndim == 0 and len(info["gate"]) == 2
     p.eval()

@@ -75,6 +75,21 @@ def test_eval_cli_writes_table_and_videos(data_dir, tmp_path, capsys):
         E.main(["--out", str(out), "--perturb", "gravity=1"])
 
 
+def test_sensitivity_catches_a_policy_that_ignores_its_cameras(data_dir, tmp_path):
+    out = tmp_path / "s"
+    T.main(TINY + ["--steps", "2", "--data", str(data_dir), "--out", str(out)])
+    policy, _ = E.load_checkpoint(str(out / "stack_cac" / "ckpt.pt"))
+    with torch.no_grad():
+        for prm in policy.parameters():          # a policy whose every input path is open
+            prm.add_(torch.randn_like(prm) * 0.1)
+    seeing = E.sensitivity(policy, "stack", n=4)
+    assert min(seeing.values()) > 0
+    with torch.no_grad():
+        policy.vlm.patch[-1].weight.zero_()       # cut the image path: every image gives the same tokens
+    blind = E.sensitivity(policy, "stack", n=4)
+    assert blind["front"] < 1e-6 and blind["wrist"] < 1e-6 and blind["noise"] > 0 and blind["instruction"] > 0
+
+
 def test_cli_rejects_unknown_choices(capsys):
     for bad in (["--task", "juggle"], ["--variant", "fancy"], ["--device", "tpu"]):
         with pytest.raises(SystemExit):
