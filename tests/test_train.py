@@ -85,7 +85,7 @@ def test_sensitivity_catches_a_policy_that_ignores_its_cameras(data_dir, tmp_pat
     seeing = E.sensitivity(policy, "stack", n=4)
     assert min(seeing.values()) > 0
     with torch.no_grad():
-        policy.vlm.patch[-1].weight.zero_()       # cut the image path: every image gives the same tokens
+        policy.vlm.patch[0].weight[:, :3].zero_()  # cut the RGB input: every image gives the same tokens
     blind = E.sensitivity(policy, "stack", n=4)
     assert blind["front"] < 1e-6 and blind["wrist"] < 1e-6 and blind["noise"] > 0 and blind["instruction"] > 0
 
