@@ -58,6 +58,17 @@ def test_queries_reach_the_expert_only_through_z_hat():
     assert p.vlm.queries.grad.abs().max() > 0
 
 
+def test_self_memory_feeds_the_expert_z_hat_instead_of_z_oat():
+    b = tiny_batch()
+    for frac, reads_z_oat in ((0.0, True), (1.0, False)):
+        torch.manual_seed(0)
+        p = CACPolicy(ExpertConfig(vlm=tiny_vlm(), mem_self_frac=frac, align_weight=0.0))
+        p.normalizer.fit(torch.rand(50, 5) * 2 - 1)
+        z = b["z_oat"].clone().requires_grad_(True)
+        p({**b, "z_oat": z})[1].backward()
+        assert bool(z.grad.abs().max() > 0) == reads_z_oat
+
+
 @pytest.mark.parametrize("variant", ["no_latent", "baseline"])
 def test_mode_none_ignores_z(variant):
     p = tiny_policy(variant)
