@@ -34,7 +34,6 @@ def save_atomic(obj, path):
 
 def config_from_json(text):
     d = json.loads(text)["policy"]
-    d["vlm"].setdefault("stem", [])           # checkpoints from before the conv stem used a plain patchify
     d["vlm"] = VLMConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["vlm"].items()})
     return ExpertConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
