@@ -107,7 +107,8 @@ class ActionExpert(nn.Module):
         # its class embedding the same way, arXiv 2212.09748). Deviation from pi0.5, which
         # conditions only through attention: trained from scratch, attention alone left the
         # first chunk independent of the cameras (swapping images moved it 0.2 cm, a new
-        # noise seed 7.5 cm); a direct path learns "where is the block" in a few hundred steps.
+        # noise seed 7.5 cm); in a probe a direct readout memorised 540 first frames in 400
+        # steps where attention pooling over the same tokens did not.
         self.obs_in = nn.Sequential(nn.LayerNorm(3 * D), nn.Linear(3 * D, D))
         self.layers = nn.ModuleList([ExpertLayer(D, v.heads, cac) for _ in range(v.layers)])
         self.out = nn.Sequential(nn.LayerNorm(D), nn.Linear(D, cfg.action_dim))

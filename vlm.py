@@ -21,9 +21,9 @@ class VLMConfig:
     image_size: int = 64
     patch: int = 16          # 16 tokens per 64px camera: 3x faster than patch 8, learns as much (DESIGN.md)
     # Conv stem: stride-2 3x3 convs with these channels replace most of the 16x16 patchify
-    # (Xiao et al., arXiv 2106.14881). A 4 cm block is ~4 px in the front view; one linear
-    # 16x16 patch left the policy unable to find it (first chunk headed for the mean block
-    # position even on training seeds). () gives the plain ViT patch embedding.
+    # (Xiao et al., arXiv 2106.14881). A block is a few pixels in the front view; with one
+    # linear 16x16 patch the first chunk headed for the mean block position even on
+    # training seeds. () gives the plain ViT patch embedding.
     stem: tuple = (16, 32, 64)
     # CoordConv (arXiv 1807.03247): two extra input channels holding the pixel's x and y in
     # [-1, 1], so the features say *where* a block is, not only that it is there. Regressing
@@ -178,11 +178,13 @@ class VLM(nn.Module):
             prefix_kv.append((k[:, :, :N], v[:, :, :N]))                    # the expert never sees query K/V
         z_hat = self.z_head(x[:, N:]) if self.cfg.n_queries else None
         # A pooled summary of the prefix (never the queries) for the expert's adaptive norm:
-        # [mean of the per-camera global tokens | mean of the valid words | state token].
+        # [mean of the per-camera global tokens (or of all image tokens without them) |
+        #  mean of the valid words | state token].
         n_img, t_valid = N - text.shape[1] - 1, (text != 0).float()[..., None]            # (B, L, 1)
         per_cam = x[:, :n_img].reshape(B, self.cfg.n_cams, -1, self.cfg.width)          # (B, V, P(+1), D)
         words = (x[:, n_img:N - 1] * t_valid).sum(1) / t_valid.sum(1).clamp(min=1)
-        summary = torch.cat([per_cam[:, :, -1].mean(1), words, x[:, N - 1]], -1)       # (B, 3D)
+        image = per_cam[:, :, -1] if self.cfg.global_token else per_cam.mean(2)         # (B, V, D)
+        summary = torch.cat([image.mean(1), words, x[:, N - 1]], -1)                    # (B, 3D)
         loss = align_loss(z_hat, z_target, z_mask) if (z_target is not None and z_hat is not None) else None
         return {"z_hat": z_hat, "prefix_kv": prefix_kv, "prefix_valid": valid, "summary": summary}, loss
 
