@@ -33,6 +33,12 @@ class VLMConfig:
     # Its weights are position-specific (like a CNN's dense head), which a probe showed learns
     # "where is the block" far faster than attention over patch tokens.
     global_token: bool = True
+    # FiLM (arXiv 1709.07871; RT-1, arXiv 2212.06817): the instruction scales and shifts every
+    # stem channel, so the image features already say where *the named* block is. Without it
+    # a probe (regress the named block's xy from the first frame, 1500 scenes) never beat the
+    # mean on held-out scenes (11 cm); with it, 0.75 cm after 1200 steps.
+    film: bool = True
+    film_dim: int = 16       # per-word embedding; the FiLM text code is all word slots, flattened
     n_cams: int = 2
     width: int = 128
     heads: int = 4
@@ -116,6 +122,15 @@ class VLM(nn.Module):
         for c in cfg.stem:
             convs += [nn.Conv2d(c_in, c, 3, 2, 1), nn.GELU(approximate="tanh")]
             c_in = c
+        if cfg.film:
+            # Flattened word slots keep the word order ("stack A on B" != "stack B on A"); a mean
+            # of words cannot, and a one-layer text transformer generalised 4x worse in the probe.
+            self.film_words = nn.Embedding(len(self.tokenizer.itos), cfg.film_dim, padding_idx=0)
+            self.film_text = nn.Sequential(nn.Linear(cfg.film_dim * cfg.max_text, D), nn.GELU(approximate="tanh"))
+            self.film = nn.ModuleList([nn.Linear(D, 2 * c) for c in cfg.stem])
+            for f in self.film:           # zero init: training starts from the plain stem
+                nn.init.zeros_(f.weight)
+                nn.init.zeros_(f.bias)
         rest = cfg.patch // 2 ** len(cfg.stem)                  # what the stem leaves to the patchify
         if rest < 1 or rest * 2 ** len(cfg.stem) != cfg.patch:
             raise ValueError(f"patch {cfg.patch} must be 2**len(stem) ({2 ** len(cfg.stem)}) times a whole number")
@@ -133,8 +148,19 @@ class VLM(nn.Module):
         self.blocks = nn.ModuleList([Block(D, cfg.heads) for _ in range(cfg.layers)])
         self.z_head = nn.Sequential(nn.LayerNorm(D), nn.Linear(D, cfg.latent_dim))       # W_z LN(h_q)
 
-    def embed_images(self, images):
-        """images uint8 (B, V, H, W, 3) -> tokens (B, V*P, D)."""
+    def stem(self, x, text):
+        """x (B*V, 3(+2), H, W) -> stem feature map (B*V, c, H/2**n, W/2**n), FiLM-ed by text (B, L)."""
+        if not self.cfg.film:
+            return self.patch[:-1](x)
+        V = x.shape[0] // text.shape[0]
+        code = self.film_text(self.film_words(text).flatten(1)).repeat_interleave(V, 0)    # (B*V, D)
+        for i, film in enumerate(self.film):
+            gamma, beta = film(code)[..., None, None].chunk(2, 1)                        # (B*V, c, 1, 1) each
+            x = self.patch[2 * i + 1](self.patch[2 * i](x) * (1 + gamma) + beta)         # conv, FiLM, GELU
+        return x
+
+    def embed_images(self, images, text):
+        """images uint8 (B, V, H, W, 3), text long (B, L) -> tokens (B, V*(P+1), D)."""
         B, V = images.shape[:2]
         x = images.permute(0, 1, 4, 2, 3).reshape(B * V, 3, *images.shape[2:4]).float() / 127.5 - 1.0
         if self.cfg.coords:
@@ -142,7 +168,7 @@ class VLM(nn.Module):
             yy, xx = torch.meshgrid(torch.linspace(-1, 1, H, device=x.device), torch.linspace(-1, 1, W, device=x.device),
                                     indexing="ij")
             x = torch.cat([x, torch.stack([xx, yy]).expand(B * V, -1, -1, -1)], 1)        # (B*V, 5, H, W)
-        feat = self.patch[:-1](x)                                                      # (B*V, c, h, w) stem map
+        feat = self.stem(x, text)                                                      # (B*V, c, h, w)
         x = self.patch[-1](feat).flatten(2).transpose(1, 2) + self.patch_pos            # (B*V, P, D)
         for blk in self.vit:
             x, _ = blk(x)
@@ -169,7 +195,7 @@ class VLM(nn.Module):
         Returns ({z_hat (B, K, C) | None, prefix_kv [(k, v) per layer, each (B, h, N, d)],
         prefix_valid (B, N), summary (B, 3D)}, align loss | None)."""
         B = images.shape[0]
-        x = torch.cat([self.embed_images(images), self.word_emb(text) + self.text_pos[:text.shape[1]],
+        x = torch.cat([self.embed_images(images, text), self.word_emb(text) + self.text_pos[:text.shape[1]],
                        self.state_in(state)[:, None], self.queries.expand(B, -1, -1)], 1)  # (B, N+K, D)
         mask, valid = self.attention_mask(text != 0)
         N, prefix_kv = valid.shape[1], []

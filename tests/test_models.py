@@ -42,6 +42,22 @@ def test_prefix_never_reads_the_queries():
     assert vlm.patch[0].weight.grad.abs().max() > 0                         # the check itself can fail
 
 
+def test_film_conditions_the_stem_on_word_order():
+    torch.manual_seed(0)
+    vlm = VLM(tiny_vlm())
+    img = tiny_batch(B=2)["images"][:1].expand(2, -1, -1, -1, -1)          # one image, two instructions
+    text = vlm.tokenizer(["stack the red block on the blue block", "stack the blue block on the red block"])
+    same = vlm.embed_images(img, text)
+    assert torch.equal(same[0], same[1])                                 # zero init: FiLM starts as identity
+    same.sum().backward()
+    assert all(f.weight.grad.abs().max() > 0 for f in vlm.film)          # ...and still learns
+    with torch.no_grad():
+        for f in vlm.film:
+            f.weight.normal_(0, 0.1)
+    tok = vlm.embed_images(img, text)                                    # same words, other order
+    assert (tok[0] - tok[1]).abs().max() > 1e-3
+
+
 def test_queries_reach_the_expert_only_through_z_hat():
     p = tiny_policy()
     b = tiny_batch()
