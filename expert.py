@@ -32,6 +32,7 @@ class ExpertConfig:
     action_dim: int = 5
     flow_steps: int = 10
     align_weight: float = 0.1    # lambda_align (CAC-VLA Sec. 3.4)
+    ground_weight: float = 1.0   # weight of the VLM's grounding loss (vlm.VLMConfig.ground_dim), when targets are given
     mem_noise_std: float = 0.05  # training memory z_oat + noise on a fraction of samples (authors' code)
     mem_noise_frac: float = 0.2
     # Fraction of training samples whose memory is the VLM's own z_hat (detached) instead of
@@ -165,7 +166,8 @@ class CACPolicy(nn.Module):
 
     def forward(self, batch):
         """batch: images u8 (B, V, H, W, 3), text (B, L), state (B, S), actions (B, H, A) normalised,
-        action_mask (B, H), z_oat (B, K, C). Returns ({l_act, l_align, gate, strength}, loss)."""
+        action_mask (B, H), z_oat (B, K, C), optional objects (B, ground_dim) normalised xy of the named
+        objects. Returns ({l_act, l_align, l_ground, gate}, loss)."""
         a = batch["actions"]
         B = a.shape[0]
         z_oat = batch.get("z_oat") if self.latent else None
@@ -184,7 +186,13 @@ class CACPolicy(nn.Module):
         m = batch["action_mask"].float()
         l_act = (((v - (eps - a)) ** 2).mean(-1) * m).sum() / m.sum().clamp(min=1)
         loss = l_act if l_align is None else l_act + self.cfg.align_weight * l_align
+        l_ground = None
+        if out["ground"] is not None and "objects" in batch and self.cfg.ground_weight > 0:
+            # Named objects' xy, normalised by the caller; SmoothL1 as for the latents.
+            l_ground = F.smooth_l1_loss(out["ground"], batch["objects"])
+            loss = loss + self.cfg.ground_weight * l_ground
         info = {"l_act": l_act.detach(), "l_align": None if l_align is None else l_align.detach(),
+                "l_ground": None if l_ground is None else l_ground.detach(),
                 "gate": [s["gate"].mean().item() for s in stats]}
         return info, loss
 

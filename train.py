@@ -26,7 +26,7 @@ from expert import VARIANTS, CACPolicy, ExpertConfig
 from oat import OAT, OATConfig
 from vlm import VLMConfig
 
-DATA_VERSION = 4          # bump when the sim or the demo format changes (4: 5 cm blocks, closer front camera)
+DATA_VERSION = 5          # bump when the sim or the demo format changes (5: named objects' xy per frame)
 OAT_VERSION = 2           # bump when the tokenizer's inputs change (2: normaliser fit on relative chunks)
 
 
@@ -49,6 +49,8 @@ def parse_args(argv=None):
     p.add_argument("--layers", type=int, default=3, help="VLM transformer depth (the expert matches it)")
     p.add_argument("--mem-self-frac", type=float, default=0.0,
                    help="fraction of samples trained with the VLM's own z_hat as the expert's memory")
+    p.add_argument("--ground-weight", type=float, default=1.0,
+                   help="weight of the VLM's grounding loss on the named objects' xy (0 = off, the paper's loss only)")
     p.add_argument("--save-every", type=int, default=500, help="checkpoint interval in steps")
     return p.parse_args(argv)
 
@@ -56,7 +58,7 @@ def parse_args(argv=None):
 def generate_demos(task, seeds, image_size=64, noise=0.005):
     """Run the scripted expert on each seed; keep successes. Returns a dict of arrays."""
     env = sim_ur7e.UR7eEnv(task, image_size=image_size)
-    cols = {k: [] for k in ("images", "state", "actions", "episode", "phase")}
+    cols = {k: [] for k in ("images", "state", "actions", "episode", "phase", "objects")}
     instructions = []
     for seed in seeds:
         expert = sim_ur7e.ScriptedExpert(env, noise=noise, seed=seed)
@@ -64,14 +66,17 @@ def generate_demos(task, seeds, image_size=64, noise=0.005):
         rows = []
         for _ in range(env.cfg.max_steps):
             act = expert.act(obs)
-            rows.append((obs["images"], obs["state"], expert.clean_action.astype(np.float32), expert.phase))
+            # objects: xy of the named block and of where it must go (base block / basket), for
+            # the VLM's grounding loss; the policy never reads them.
+            where = np.concatenate([env.block_pose(env.target)[0][:2], env.place_target()[:2]]).astype(np.float32)
+            rows.append((obs["images"], obs["state"], expert.clean_action.astype(np.float32), expert.phase, where))
             obs, _, term, trunc, info = env.step(act)
             if term or trunc:
                 break
         if not info["success"]:
             continue
-        for img, st, a, ph in rows:
-            for k, v in zip(cols, (img, st, a, len(instructions), ("approach", "grasp", "move", "drop").index(ph))):
+        for img, st, a, ph, where in rows:
+            for k, v in zip(cols, (img, st, a, len(instructions), ("approach", "grasp", "move", "drop").index(ph), where)):
                 cols[k].append(v)
         instructions.append(env.instruction)
     env.close()
@@ -226,8 +231,10 @@ def main(argv=None):
     chunks[..., :origin.shape[1]] -= origin[:, None]          # relative to the TCP pose at frame t
 
     # 2. Policy config and the action normaliser (stored in every checkpoint).
-    vlm_cfg = VLMConfig(width=args.width, layers=args.layers, vocab=tuple(sim_ur7e.instruction_vocabulary()))
-    cfg = ExpertConfig(variant=args.variant, vlm=vlm_cfg, action_dim=chunks.shape[-1], mem_self_frac=args.mem_self_frac)
+    vlm_cfg = VLMConfig(width=args.width, layers=args.layers, vocab=tuple(sim_ur7e.instruction_vocabulary()),
+                        ground_dim=data["objects"].shape[1] if args.ground_weight > 0 else 0)
+    cfg = ExpertConfig(variant=args.variant, vlm=vlm_cfg, action_dim=chunks.shape[-1], mem_self_frac=args.mem_self_frac,
+                       ground_weight=args.ground_weight)
     torch.manual_seed(args.seed)
     policy = CACPolicy(cfg).to(device)
     policy.normalizer.fit(chunks[masks].to(device))          # stats of what the model predicts: relative chunks
@@ -247,6 +254,8 @@ def main(argv=None):
     images = torch.from_numpy(data["images"])                                     # (N, V, H, W, 3) u8
     state = torch.from_numpy(data["state"][:, list(cfg.state_indices)])
     text = policy.vlm.tokenizer(list(data["instructions"]))[torch.from_numpy(data["episode"])]
+    objects = torch.from_numpy(data["objects"])
+    objects = ((objects - objects.mean(0)) / objects.std(0).clamp(min=1e-3)).to(device)  # (N, 4) grounding targets
     masks = masks.to(device)
 
     # 4. Optimiser, EMA, resume.
@@ -293,7 +302,7 @@ def main(argv=None):
         i = torch.randint(len(images), (local_b,), generator=gen)
         batch = {"images": augment(images[i], gen).to(device), "text": text[i].to(device),
                  "state": state[i].to(device), "actions": norm_chunks[i.to(device)],
-                 "action_mask": masks[i.to(device)], "z_oat": z_oat[i.to(device)]}
+                 "action_mask": masks[i.to(device)], "z_oat": z_oat[i.to(device)], "objects": objects[i.to(device)]}
         info, loss = model(batch)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -307,14 +316,17 @@ def main(argv=None):
         if rank == 0 and (step % 50 == 0 or step == args.steps):
             el = time.time() - t0
             rec = {"step": step, "loss": loss.item(), "l_act": info["l_act"].item(),
-                   "l_align": None if info["l_align"] is None else info["l_align"].item(), "lr": lr_at(step - 1, args),
+                   "l_align": None if info["l_align"] is None else info["l_align"].item(),
+                   "l_ground": None if info["l_ground"] is None else info["l_ground"].item(), "lr": lr_at(step - 1, args),
                    "gate": info["gate"], "step_ms": 1000 * el / max(1, step - step0)}
             log_f.write(json.dumps(rec) + "\n")
             log_f.flush()
             if step % 250 == 0 or step == args.steps:
                 eta = el / max(1, step - step0) * (args.steps - step)
-                log(f"step {step}/{args.steps} loss {rec['loss']:.4f} l_act {rec['l_act']:.4f} "
-                    f"l_align {rec['l_align']} gate {[round(g, 4) for g in rec['gate']]} eta {eta / 60:.1f} min")
+                num = lambda v: "-" if v is None else f"{v:.4f}"
+                log(f"step {step}/{args.steps} loss {num(rec['loss'])} l_act {num(rec['l_act'])} l_align "
+                    f"{num(rec['l_align'])} l_ground {num(rec['l_ground'])} gate {[round(g, 4) for g in rec['gate']]} "
+                    f"eta {eta / 60:.1f} min")
         if step % args.save_every == 0 or step == args.steps:
             save(step)
     log(f"trained {args.steps} steps in {(time.time() - t0) / 60:.1f} min; checkpoint {ckpt_path}")

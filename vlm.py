@@ -45,6 +45,12 @@ class VLMConfig:
     vit_layers: int = 1      # per-camera blocks before fusion; 2 learned localisation slower in a probe
     layers: int = 3          # transformer over [image | text | state | queries]; the expert matches it
     n_queries: int = 8       # K; 0 gives the pi0.5-style baseline with no latent path
+    # Grounding head: the prefix summary also predicts the table xy of the objects the
+    # instruction names (training only, from the sim's true state). It stands in for the
+    # pretrained VLM the paper starts from, which already knows where "the red block" is;
+    # from scratch, 6000 action-loss steps left 5 of 25 stacking rollouts grasping the base
+    # block instead of the named one. 0 switches it off.
+    ground_dim: int = 4
     latent_dim: int = 4
     state_dim: int = 1
     max_text: int = 16
@@ -147,6 +153,7 @@ class VLM(nn.Module):
         self.queries = nn.Parameter(torch.randn(cfg.n_queries, D) * 0.02)
         self.blocks = nn.ModuleList([Block(D, cfg.heads) for _ in range(cfg.layers)])
         self.z_head = nn.Sequential(nn.LayerNorm(D), nn.Linear(D, cfg.latent_dim))       # W_z LN(h_q)
+        self.ground = nn.Sequential(nn.LayerNorm(3 * D), nn.Linear(3 * D, cfg.ground_dim)) if cfg.ground_dim else None
 
     def stem(self, x, text):
         """x (B*V, 3(+2), H, W) -> stem feature map (B*V, c, H/2**n, W/2**n), FiLM-ed by text (B, L)."""
@@ -193,7 +200,7 @@ class VLM(nn.Module):
     def forward(self, images, text, state, z_target=None, z_mask=None):
         """images uint8 (B, V, H, W, 3), text long (B, L), state (B, S), z_target (B, K, C).
         Returns ({z_hat (B, K, C) | None, prefix_kv [(k, v) per layer, each (B, h, N, d)],
-        prefix_valid (B, N), summary (B, 3D)}, align loss | None)."""
+        prefix_valid (B, N), summary (B, 3D), ground (B, ground_dim) | None}, align loss | None)."""
         B = images.shape[0]
         x = torch.cat([self.embed_images(images, text), self.word_emb(text) + self.text_pos[:text.shape[1]],
                        self.state_in(state)[:, None], self.queries.expand(B, -1, -1)], 1)  # (B, N+K, D)
@@ -212,7 +219,8 @@ class VLM(nn.Module):
         image = per_cam[:, :, -1] if self.cfg.global_token else per_cam.mean(2)         # (B, V, D)
         summary = torch.cat([image.mean(1), words, x[:, N - 1]], -1)                    # (B, 3D)
         loss = align_loss(z_hat, z_target, z_mask) if (z_target is not None and z_hat is not None) else None
-        return {"z_hat": z_hat, "prefix_kv": prefix_kv, "prefix_valid": valid, "summary": summary}, loss
+        ground = self.ground(summary) if self.ground is not None else None                  # (B, ground_dim)
+        return {"z_hat": z_hat, "prefix_kv": prefix_kv, "prefix_valid": valid, "summary": summary, "ground": ground}, loss
 
 
 if __name__ == "__main__":

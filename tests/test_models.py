@@ -249,3 +249,16 @@ def test_tokenizer_handles_unseen_words():
     tok = VLM(tiny_vlm()).tokenizer
     ids = tok(["Stack the PURPLE block!", ""])
     assert ids.shape == (2, 8) and ids[0, 2] == 1 and ids[1].sum() == 0
+
+
+def test_grounding_loss_only_with_targets_and_weight():
+    b = tiny_batch()
+    objects = torch.rand(4, 4)
+    for weight, given, expect in ((1.0, True, True), (1.0, False, False), (0.0, True, False)):
+        torch.manual_seed(0)
+        p = CACPolicy(ExpertConfig(vlm=tiny_vlm(), ground_weight=weight))
+        p.normalizer.fit(torch.rand(50, 5) * 2 - 1)
+        info, loss = p({**b, "objects": objects} if given else b)
+        assert (info["l_ground"] is not None) == expect
+        loss.backward()
+        assert bool(p.vlm.ground[1].weight.grad is not None and p.vlm.ground[1].weight.grad.abs().max() > 0) == expect
