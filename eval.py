@@ -189,6 +189,8 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=EVAL_SEED0, help=f"first evaluation seed (>= {EVAL_SEED0})")
     p.add_argument("--perturb", nargs="*", metavar="DIM=SEVERITY", help=f"any of {sim_ur7e.PERTURBATIONS}")
     p.add_argument("--video", action="store_true", help="save GIFs of one success and one failure")
+    p.add_argument("--compile", action="store_true",
+                   help="torch.compile the sampler (tens of seconds per batch size; ms/chunk is then compiled)")
     args = p.parse_args(argv)
     if args.seed < EVAL_SEED0:
         raise SystemExit(f"--seed {args.seed} overlaps training seeds; use >= {EVAL_SEED0}")
@@ -200,6 +202,8 @@ def main(argv=None):
     rows = []
     for path in paths:
         policy, ck = load_checkpoint(path)
+        if args.compile:
+            policy.compile_sampler()
         task, variant = ck["meta"]["task"], policy.cfg.variant
         res = evaluate(policy, task, args.episodes, args.seed, perturb, keep_frames=args.video)
         res["ms_per_chunk"] = chunk_ms(policy, task)
@@ -209,14 +213,14 @@ def main(argv=None):
             save_gif(frames, gif)
             print(f"wrote {gif}")
         rows.append({"task": task, "variant": variant, "checkpoint": path, "step": ck["step"],
-                     "perturb": perturb, **res})
+                     "perturb": perturb, "compiled": args.compile, **res})
     metric = {"stack": "Stacking SR", "pick_place": "Full SR"}
     lines = ["| task | variant | episodes | success (95% CI) | task score | mean length | ms/chunk |",
              "|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['task']} | {r['variant']} | {r['episodes']} | {metric[r['task']]} {r['success']:.0%} "
                      f"[{r['ci95'][0]:.0%}, {r['ci95'][1]:.0%}] | {r['task_score']:.2f} | {r['mean_length']:.1f} | "
-                     f"{r['ms_per_chunk']:.1f} |")
+                     f"{r['ms_per_chunk']:.1f}{' (compiled)' if r['compiled'] else ''} |")
     table = "\n".join(lines)
     print(table)
     for r in rows:

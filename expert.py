@@ -213,36 +213,51 @@ class CACPolicy(nn.Module):
         R = len(self.cfg.relative_indices)
         return torch.cat([chunk[..., :R] + origin[:, None], chunk[..., R:]], -1)
 
-    @torch.no_grad()
-    def predict_action_chunk(self, batch, use_cache=True, return_stats=False):
-        """images/text/state/origin -> absolute actions (B, H, A) in env units. The VLM runs once; its prefix
-        K/V and z_hat are reused by all Euler steps (use_cache=False recomputes them per step)."""
-        run_vlm = lambda: self.vlm(batch["images"], batch["text"], batch["state"])[0]
-        out = run_vlm()
-        mem = self.memory(out["z_hat"])
-        B = batch["images"].shape[0]
-        noise = torch.randn(B, self.cfg.horizon, self.cfg.action_dim, device=batch["images"].device)
-        trace = []
-
-        # Everything that does not depend on x_t is computed once: the adaLN modulation of all
-        # Euler times in one batch, and the CAC K/V of the memory.
-        S = self.cfg.flow_steps
+    def sample(self, images, text, state, noise):
+        """The cached sampler on normalised actions: the VLM runs once; its prefix K/V, the CAC K/V of
+        phi_c(z_hat) and the adaLN modulation of all Euler times (none depends on x_t) are reused by
+        every step. noise (B, H, A) -> (x_0 (B, H, A), per step the per-layer gate stats). Plain tensor
+        code, so torch.compile can trace all 10 steps as one graph (compile_sampler)."""
+        out = self.vlm(images, text, state)[0]
+        B, S = noise.shape[0], self.cfg.flow_steps
         times = 1.0 - torch.arange(S, device=noise.device).repeat_interleave(B) / S            # (S*B,)
         mods = self.expert.modulation(times, out["summary"].repeat(S, 1))
-        mem_kv = self.expert.memory_kv(mem)
-        steps = iter([[tuple(m[i * B:(i + 1) * B] for m in layer) for layer in mods] for i in range(S)])
+        mem_kv = self.expert.memory_kv(self.memory(out["z_hat"]))
+        trace = []
 
         def velocity(x, t):
-            if use_cache:
-                v, stats = self.expert(x, t, out, None, (next(steps), mem_kv))
-            else:                                  # the slow path the benchmark compares against
-                o = run_vlm()
-                v, stats = self.expert(x, t, o, self.memory(o["z_hat"]))
+            i = len(trace)                                                   # Euler step index
+            v, stats = self.expert(x, t, out, None, ([tuple(m[i * B:(i + 1) * B] for m in layer) for layer in mods],
+                                                     mem_kv))
             trace.append(stats)
             return v
+        return euler_sample(velocity, noise, S), trace
 
-        actions = self.to_absolute(self.normalizer.unnormalize(euler_sample(velocity, noise, self.cfg.flow_steps)),
-                                   batch["origin"])
+    def compile_sampler(self):
+        """Replace sample() by a torch.compile-d copy (one graph for the VLM and all Euler steps, like
+        openpi's jitted sampler). Compiling takes tens of seconds; each new batch size recompiles."""
+        self.sample = torch.compile(self.sample, dynamic=False)
+        return self
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch, use_cache=True, return_stats=False, noise=None):
+        """images/text/state/origin -> absolute actions (B, H, A) in env units. use_cache=False reruns
+        the VLM at every Euler step (the slow path the benchmark compares against)."""
+        B = batch["images"].shape[0]
+        if noise is None:
+            noise = torch.randn(B, self.cfg.horizon, self.cfg.action_dim, device=batch["images"].device)
+        if use_cache:
+            x, trace = self.sample(batch["images"], batch["text"], batch["state"], noise)
+        else:
+            trace = []
+
+            def velocity(x, t):
+                o = self.vlm(batch["images"], batch["text"], batch["state"])[0]
+                v, stats = self.expert(x, t, o, self.memory(o["z_hat"]))
+                trace.append(stats)
+                return v
+            x = euler_sample(velocity, noise, self.cfg.flow_steps)
+        actions = self.to_absolute(self.normalizer.unnormalize(x), batch["origin"])
         return (actions, trace) if return_stats else actions
 
     def reset(self):

@@ -28,7 +28,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--batch-size", type=int, default=64, help="training batch (train.py's default)")
     ap.add_argument("--variant", default="cac", help="policy variant")
-    ap.add_argument("--compile", action="store_true", help="also time the chunk with torch.compile (slow to start)")
+    ap.add_argument("--compile", action="store_true", help="also time the chunk with the torch.compile-d sampler (slow to start)")
     args = ap.parse_args()
     torch.manual_seed(0)
     policy = CACPolicy(ExpertConfig(variant=args.variant, vlm=VLMConfig(vocab=tuple(sim_ur7e.instruction_vocabulary()))))
@@ -49,14 +49,13 @@ def main():
     ms = 1000 * timed(lambda: policy.predict_action_chunk(one), 30)
     print(f"action chunk, batch 1, KV cache, 1 thread: {ms:.1f} ms")
     if args.compile:
-        policy.vlm.forward = torch.compile(policy.vlm.forward, dynamic=False)
-        policy.expert.forward = torch.compile(policy.expert.forward, dynamic=False)
+        policy.compile_sampler()
         t0 = time.perf_counter()
         policy.predict_action_chunk(one)
         start = time.perf_counter() - t0
         ms = 1000 * timed(lambda: policy.predict_action_chunk(one), 30)
         print(f"action chunk, batch 1, KV cache, 1 thread, torch.compile: {ms:.1f} ms (compiling took {start:.0f} s)")
-        del policy.vlm.forward, policy.expert.forward          # back to the eager methods for the training step
+        del policy.sample                                       # back to the eager sampler
     torch.set_num_threads(threads)
     policy.train()
     opt = torch.optim.AdamW(policy.parameters(), 1e-4)

@@ -151,6 +151,16 @@ def test_cached_sampling_equals_recomputing_everything():
     assert not torch.allclose(fast, other, atol=1e-3)              # the comparison can fail
 
 
+@pytest.mark.slow
+def test_compiled_sampler_matches_eager():
+    p = tiny_policy().eval()
+    b = tiny_batch()
+    noise = torch.randn(4, 10, 5)
+    eager = p.predict_action_chunk(b, noise=noise)
+    compiled = p.compile_sampler().predict_action_chunk(b, noise=noise)
+    assert torch.allclose(eager, compiled, atol=1e-4)
+
+
 def test_fsq_codes_lie_on_the_grid_and_ids_are_unique():
     levels = (8, 5, 5, 5)
     z = fsq_quantize(torch.randn(1000, 4) * 3, levels)
