@@ -58,7 +58,7 @@ def main():
         del policy.sample                                       # back to the eager sampler
     torch.set_num_threads(threads)
     policy.train()
-    opt = torch.optim.AdamW(policy.parameters(), 1e-4)
+    opt = torch.optim.AdamW(policy.parameters(), 1e-4, fused=True)  # as train.py
 
     def step():
         _, loss = policy(batch)
