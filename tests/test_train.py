@@ -63,6 +63,19 @@ def test_checkpoint_errors_are_clear(data_dir, tmp_path):
         E.load_checkpoint(str(bad))
 
 
+def test_checkpoints_from_before_film_and_grounding_still_load(data_dir, tmp_path):
+    out = tmp_path / "run"
+    T.main(TINY + ["--steps", "1", "--data", str(data_dir), "--out", str(out)])
+    ck = torch.load(out / "stack_cac" / "ckpt.pt", weights_only=True)
+    meta = json.loads(ck["config"])
+    for key in ("film", "ground_dim"):                   # configs written before these switches existed
+        del meta["policy"]["vlm"][key]
+    old = E.CACPolicy(E.config_from_json(json.dumps(meta)))
+    assert not old.vlm.cfg.film and old.vlm.ground is None
+    torch.save({**ck, "config": json.dumps(meta), "model": old.state_dict()}, tmp_path / "old.pt")
+    assert E.load_checkpoint(str(tmp_path / "old.pt"))[0].vlm.ground is None
+
+
 def test_eval_cli_writes_table_and_videos(data_dir, tmp_path, capsys):
     out = tmp_path / "o"
     T.main(TINY + ["--steps", "2", "--data", str(data_dir), "--out", str(out)])
