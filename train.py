@@ -267,7 +267,7 @@ def main(argv=None):
     for n, p in policy.named_parameters():
         (no_decay if p.ndim < 2 or "pos" in n or "queries" in n or "slot" in n else decay).append(p)
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": 0.01}, {"params": no_decay, "weight_decay": 0.0}],
-                            lr=args.lr, betas=(0.9, 0.95), fused=True)  # fused: 12.8 -> 2.3 ms a step on CPU
+                            lr=args.lr, betas=(0.9, 0.95), fused=True)  # optimiser step alone: 12.8 -> 2.3 ms
     gen = torch.Generator().manual_seed(args.seed * 1000 + rank)
     step = 0
     if args.resume and os.path.exists(ckpt_path):

@@ -34,9 +34,9 @@ class VLMConfig:
     # "where is the block" far faster than attention over patch tokens.
     global_token: bool = True
     # FiLM (arXiv 1709.07871; RT-1, arXiv 2212.06817): the instruction scales and shifts every
-    # stem channel, so the image features already say where *the named* block is. Without it
-    # a probe (regress the named block's xy from the first frame, 1500 scenes) never beat the
-    # mean on held-out scenes (11 cm); with it, 0.75 cm after 1200 steps.
+    # stem channel, so the image features already say where *the named* block is.
+    # benchmarks/probe_vision.py (regress the named block's xy from the first frame, 1500
+    # scenes, 1200 steps): held-out error 8.9 cm without FiLM (the mean: 10.6 cm), 0.57 cm with.
     film: bool = True
     film_dim: int = 16       # per-word embedding; the FiLM text code is all word slots, flattened
     n_cams: int = 2
@@ -130,7 +130,8 @@ class VLM(nn.Module):
             c_in = c
         if cfg.film:
             # Flattened word slots keep the word order ("stack A on B" != "stack B on A"); a mean
-            # of words cannot, and a one-layer text transformer generalised 4x worse in the probe.
+            # of words cannot; a one-layer text transformer generalised worse in a throwaway
+            # version of the probe (stack, held-out: 3.5 cm vs 0.6 cm).
             self.film_words = nn.Embedding(len(self.tokenizer.itos), cfg.film_dim, padding_idx=0)
             self.film_text = nn.Sequential(nn.Linear(cfg.film_dim * cfg.max_text, D), nn.GELU(approximate="tanh"))
             self.film = nn.ModuleList([nn.Linear(D, 2 * c) for c in cfg.stem])
