@@ -51,7 +51,7 @@ class Probe(nn.Module):
         return self.head(torch.cat([tok[:, :, -1].flatten(1), self.words(text).flatten(1)], -1))   # global tokens
 
 
-def error_cm(model, images, text, y, mu, sd):
+def error_cm(model, images, text, y, sd):
     with torch.no_grad():
         pred = torch.cat([model(images[i:i + 256], text[i:i + 256]) for i in range(0, len(images), 256)])
     return (((pred - y) * sd).reshape(-1, 2, 2).norm(dim=-1).mean(0) * 100).tolist()   # cm per named object
@@ -83,8 +83,8 @@ def main():
             opt.zero_grad()
             loss.backward()
             opt.step()
-        err = error_cm(model, te[0], text_te, (te[2] - mu) / sd, mu, sd)
-        fit = error_cm(model, tr[0][:args.test], text_tr[:args.test], (tr[2][:args.test] - mu) / sd, mu, sd)
+        err = error_cm(model, te[0], text_te, (te[2] - mu) / sd, sd)
+        fit = error_cm(model, tr[0][:args.test], text_tr[:args.test], (tr[2][:args.test] - mu) / sd, sd)
         print(f"FiLM {'on ' if film else 'off'}: held-out error {err[0]:.2f} / {err[1]:.2f} cm "
               f"(training scenes {fit[0]:.2f} / {fit[1]:.2f} cm), {args.steps} steps in {time.time() - t0:.0f} s")
 
