@@ -40,7 +40,7 @@ class ExpertConfig:
     # scratch it is not, and an expert fed only the true z_oat learns to read the answer from
     # it and to ignore the cameras, then gets an uninformative z_hat at inference.
     mem_self_frac: float = 0.0
-    n_action_steps: int = 3      # actions executed from each chunk before replanning (react to the wrist view)
+    n_action_steps: int = 2      # actions executed per chunk before replanning; 2 beat 1, 3 and 4 on validation seeds
     state_indices: tuple = (4,)  # which sim state entries the policy sees (gripper opening only: DESIGN.md)
     # Chunks are predicted relative to the TCP pose at the chunk's first frame (x, y, z, yaw =
     # state 0-3) and turned back into absolute targets at execution, like a robot controller
@@ -166,8 +166,8 @@ class CACPolicy(nn.Module):
 
     def forward(self, batch):
         """batch: images u8 (B, V, H, W, 3), text (B, L), state (B, S), actions (B, H, A) normalised,
-        action_mask (B, H), z_oat (B, K, C), optional objects (B, ground_dim) normalised xy of the named
-        objects. Returns ({l_act, l_align, l_ground, gate}, loss)."""
+        action_mask (B, H), z_oat (B, K, C), optional objects (B, ground_dim) normalised grounding
+        targets (named objects' poses, train.grounding_targets). Returns ({l_act, l_align, l_ground, gate}, loss)."""
         a = batch["actions"]
         B = a.shape[0]
         z_oat = batch.get("z_oat") if self.latent else None
@@ -188,7 +188,7 @@ class CACPolicy(nn.Module):
         loss = l_act if l_align is None else l_act + self.cfg.align_weight * l_align
         l_ground = None
         if out["ground"] is not None and "objects" in batch and self.cfg.ground_weight > 0:
-            # Named objects' xy, normalised by the caller; SmoothL1 as for the latents.
+            # Named objects' poses, normalised by the caller; SmoothL1 as for the latents.
             l_ground = F.smooth_l1_loss(out["ground"], batch["objects"])
             loss = loss + self.cfg.ground_weight * l_ground
         info = {"l_act": l_act.detach(), "l_align": None if l_align is None else l_align.detach(),

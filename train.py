@@ -26,7 +26,7 @@ from expert import VARIANTS, CACPolicy, ExpertConfig
 from oat import OAT, OATConfig
 from vlm import VLMConfig
 
-DATA_VERSION = 5          # bump when the sim or the demo format changes (5: named objects' xy per frame)
+DATA_VERSION = 6          # bump when the sim or the demo format changes (6: + gripper-relative pose of the named block)
 OAT_VERSION = 2           # bump when the tokenizer's inputs change (2: normaliser fit on relative chunks)
 
 
@@ -50,7 +50,7 @@ def parse_args(argv=None):
     p.add_argument("--mem-self-frac", type=float, default=0.0,
                    help="fraction of samples trained with the VLM's own z_hat as the expert's memory")
     p.add_argument("--ground-weight", type=float, default=1.0,
-                   help="weight of the VLM's grounding loss on the named objects' xy (0 = off, the paper's loss only)")
+                   help="weight of the VLM's grounding loss on the named objects' poses (0 = off, the paper's loss only)")
     p.add_argument("--save-every", type=int, default=500, help="checkpoint interval in steps")
     return p.parse_args(argv)
 
@@ -66,9 +66,7 @@ def generate_demos(task, seeds, image_size=64, noise=0.005):
         rows = []
         for _ in range(env.cfg.max_steps):
             act = expert.act(obs)
-            # objects: xy of the named block and of where it must go (base block / basket), for
-            # the VLM's grounding loss; the policy never reads them.
-            where = np.concatenate([env.block_pose(env.target)[0][:2], env.place_target()[:2]]).astype(np.float32)
+            where = grounding_targets(env)
             rows.append((obs["images"], obs["state"], expert.clean_action.astype(np.float32), expert.phase, where))
             obs, _, term, trunc, info = env.step(act)
             if term or trunc:
@@ -83,6 +81,18 @@ def generate_demos(task, seeds, image_size=64, noise=0.005):
     out = {k: np.stack(v) for k, v in cols.items()}
     out["instructions"] = np.array(instructions)
     return out
+
+
+def grounding_targets(env):
+    """What the VLM's grounding head regresses (training only; the policy never reads it), (9,):
+    table xy of the named block and of its goal (base block / basket); the block relative to
+    the TCP (xyz); the block's yaw relative to the gripper as cos/sin of 4x the angle (a cube
+    looks the same every 90 deg). The relative terms were added after 8 of 9 failed stacking
+    rollouts (validation seeds) sat at the block 10-30 deg off in yaw, never closing."""
+    p, byaw = env.block_pose(env.target)
+    tcp, tyaw = env.tcp_pose()
+    rel = 4 * (byaw - tyaw)
+    return np.array([*p[:2], *env.place_target()[:2], *(p - tcp), math.cos(rel), math.sin(rel)], dtype=np.float32)
 
 
 def _demo_worker(job):
@@ -255,7 +265,7 @@ def main(argv=None):
     state = torch.from_numpy(data["state"][:, list(cfg.state_indices)])
     text = policy.vlm.tokenizer(list(data["instructions"]))[torch.from_numpy(data["episode"])]
     objects = torch.from_numpy(data["objects"])
-    objects = ((objects - objects.mean(0)) / objects.std(0).clamp(min=1e-3)).to(device)  # (N, 4) grounding targets
+    objects = ((objects - objects.mean(0)) / objects.std(0).clamp(min=1e-3)).to(device)  # (N, 9) grounding targets
     masks = masks.to(device)
 
     # 4. Optimiser, EMA, resume.

@@ -45,8 +45,8 @@ class VLMConfig:
     vit_layers: int = 1      # per-camera blocks before fusion; 2 learned localisation slower in a probe
     layers: int = 3          # transformer over [image | text | state | queries]; the expert matches it
     n_queries: int = 8       # K; 0 gives the pi0.5-style baseline with no latent path
-    # Grounding head: the prefix summary also predicts the table xy of the objects the
-    # instruction names (training only, from the sim's true state). It stands in for the
+    # Grounding head: the prefix summary also predicts the poses of the objects the
+    # instruction names (training only, from the sim's true state; train.grounding_targets). It stands in for the
     # pretrained VLM the paper starts from, which already knows where "the red block" is;
     # from scratch, 6000 action-loss steps left 5 of 25 stacking rollouts grasping the base
     # block instead of the named one. 0 switches it off.
