@@ -193,6 +193,8 @@ def main(argv=None):
     p.add_argument("--video", action="store_true", help="save GIFs of one success and one failure")
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the sampler (tens of seconds per batch size; ms/chunk is then compiled)")
+    p.add_argument("--n-action-steps", type=int, default=None,
+                   help="actions executed per chunk before replanning (default: the checkpoint's)")
     args = p.parse_args(argv)
     if args.seed < EVAL_SEED0:
         raise SystemExit(f"--seed {args.seed} overlaps training seeds; use >= {EVAL_SEED0}")
@@ -204,6 +206,10 @@ def main(argv=None):
     rows = []
     for path in paths:
         policy, ck = load_checkpoint(path)
+        if args.n_action_steps is not None:
+            if not 1 <= args.n_action_steps <= policy.cfg.horizon:
+                raise SystemExit(f"--n-action-steps {args.n_action_steps}: choose 1..{policy.cfg.horizon} (the chunk)")
+            policy.cfg.n_action_steps = args.n_action_steps
         if args.compile:
             policy.compile_sampler()
         task, variant = ck["meta"]["task"], policy.cfg.variant
@@ -215,6 +221,7 @@ def main(argv=None):
             save_gif(frames, gif)
             print(f"wrote {gif}")
         rows.append({"task": task, "variant": variant, "checkpoint": path, "step": ck["step"],
+                     "n_action_steps": policy.cfg.n_action_steps,
                      "perturb": perturb, "compiled": args.compile, **res})
     metric = {"stack": "Stacking SR", "pick_place": "Full SR"}
     lines = ["| task | variant | episodes | success (95% CI) | task score | mean length | ms/chunk |",

@@ -450,7 +450,7 @@ class ScriptedExpert:
         self.reset()
 
     def reset(self):
-        self.phase, self.timer, self.cmd, self.drift = "approach", 0, None, np.zeros(3)
+        self.phase, self.timer, self.cmd, self.drift = "approach", 0, None, np.zeros(4)
         self.speed = self.rng.uniform(0.035, 0.05)      # metres per 0.1 s step
         self.hover = self.rng.uniform(0.08, 0.12)
 
@@ -513,10 +513,12 @@ class ScriptedExpert:
             # DART (arXiv 1703.09327): execute a perturbed action, label the clean one. Besides
             # white noise, a drift resampled every second pushes the arm off its path while it is
             # still > 3 cm from the phase goal, so the demos show how to recover from misalignment.
+            # The drift turns the gripper too (0.25 rad std at noise 0.005): without it no demo
+            # showed a gripper yawed off its block, and policies descended 15-35 deg off, never closing.
             if env.steps % 10 == 0:
-                self.drift = self.rng.normal(0, 4 * self.noise, 3)
+                self.drift = self.rng.normal(0, 4 * self.noise, 4) * [1, 1, 1, 12.5]
             far = self.phase in ("approach", "move") and np.linalg.norm(self.goal - self.cmd[:3]) > 0.03
-            act[:3] += self.drift * far
+            act[:4] += self.drift * far
             act[:4] += self.rng.normal(0, self.noise, 4) * [1, 1, 1, 3]
         return np.clip(act, ACTION_LOW, ACTION_HIGH)
 

@@ -26,8 +26,8 @@ from expert import VARIANTS, CACPolicy, ExpertConfig
 from oat import OAT, OATConfig
 from vlm import VLMConfig
 
-DATA_VERSION = 6          # bump when the sim or the demo format changes (6: + gripper-relative pose of the named block)
-OAT_VERSION = 2           # bump when the tokenizer's inputs change (2: normaliser fit on relative chunks)
+DATA_VERSION = 7          # bump when the sim or the demo format changes (7: the DART drift also yaws the gripper)
+OAT_VERSION = 3           # bump when the tokenizer's training changes (3: gradient clipping, own seed)
 
 
 def parse_args(argv=None):
@@ -145,7 +145,9 @@ def train_oat(chunks, masks, normalizer, args, key, device, log):
     """Fit OAT on normalised demo chunks (cached), then freeze it (CAC-VLA Sec. 3.4)."""
     cfg = OATConfig(action_dim=chunks.shape[-1], horizon=chunks.shape[1])
     path = os.path.join(args.data, f"oat_{key}_{args.oat_steps}_v{OAT_VERSION}.pt")
-    oat = OAT(cfg).to(device)
+    with torch.random.fork_rng():         # the tokenizer's init depends on --seed only, not on the policy config
+        torch.manual_seed(args.seed)
+        oat = OAT(cfg).to(device)
     if os.path.exists(path):
         try:
             oat.load_state_dict(torch.load(path, map_location=device, weights_only=True))
@@ -166,6 +168,9 @@ def train_oat(chunks, masks, normalizer, args, key, device, log):
         _, loss = oat(x[i], m[i])
         opt.zero_grad()
         loss.backward()
+        # Without clipping, one of two inits (stack demos) lost the ordering: held-out MSE k=1..8
+        # 0.0166, 0.0162, 0.0164, 0.0177; with it 0.0114, 0.0108, 0.0103, 0.0101.
+        torch.nn.utils.clip_grad_norm_(oat.parameters(), 1.0)
         opt.step()
         sched.step()
     oat.eval()

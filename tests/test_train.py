@@ -79,13 +79,16 @@ def test_checkpoints_from_before_film_and_grounding_still_load(data_dir, tmp_pat
 def test_eval_cli_writes_table_and_videos(data_dir, tmp_path, capsys):
     out = tmp_path / "o"
     T.main(TINY + ["--steps", "2", "--data", str(data_dir), "--out", str(out)])
-    E.main(["--out", str(out), "--episodes", "1", "--video", "--perturb", "noise=0.5"])
+    E.main(["--out", str(out), "--episodes", "1", "--video", "--perturb", "noise=0.5", "--n-action-steps", "4"])
     rows = json.load(open(out / "eval_noise0.5.json"))
     assert rows[0]["episodes"] == 1 and 0 <= rows[0]["ci95"][0] <= rows[0]["ci95"][1] <= 1
+    assert rows[0]["n_action_steps"] == 4
     assert "Stacking SR" in (out / "eval_noise0.5.md").read_text()
     assert list((out / "stack_cac").glob("rollout_*.gif"))
     with pytest.raises(SystemExit):
         E.main(["--out", str(out), "--perturb", "gravity=1"])
+    with pytest.raises(SystemExit, match="choose 1..10"):
+        E.main(["--out", str(out), "--n-action-steps", "11"])
 
 
 def test_sensitivity_catches_a_policy_that_ignores_its_cameras(data_dir, tmp_path):
