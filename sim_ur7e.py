@@ -479,10 +479,7 @@ class ScriptedExpert:
         if self.phase in ("move", "drop") and lost:
             self.phase, self.timer = "approach", 0        # dropped it on the way: start over
         if self.phase == "approach":
-            # Turn to the block's yaw only once above it: from afar the block is a few pixels in the
-            # front view and policies rotated the wrong way; from above the wrist camera shows it.
-            near = np.linalg.norm(p[:2] - self.cmd[:2]) < 0.04
-            if self._toward(p + [0, 0, self.hover], byaw if near else self.cmd[3], 0.0):
+            if self._toward(p + [0, 0, self.hover], byaw, 0.0):
                 self.phase = "grasp"
         elif self.phase == "grasp":
             if self.timer == 0 and self._toward(p + [0, 0, -0.005], byaw, 0.0):

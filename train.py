@@ -26,7 +26,7 @@ from expert import VARIANTS, CACPolicy, ExpertConfig
 from oat import OAT, OATConfig
 from vlm import VLMConfig
 
-DATA_VERSION = 8          # bump when the sim or the demo format changes (8: the expert turns to the block above it)
+DATA_VERSION = 7          # bump when the sim or the demo format changes (7: the DART drift also yaws the gripper)
 OAT_VERSION = 3           # bump when the tokenizer's training changes (3: gradient clipping, own seed)
 
 
@@ -39,7 +39,7 @@ def parse_args(argv=None):
     p.add_argument("--batch-size", type=int, default=64, help="global batch size (split across DDP ranks)")
     p.add_argument("--lr", type=float, default=5e-4, help="peak AdamW learning rate (warmup + cosine)")
     p.add_argument("--demos", type=int, default=1000, help="scripted demonstrations to generate")
-    p.add_argument("--oat-steps", type=int, default=2000, help="OAT tokenizer training steps (the paper: 2k)")
+    p.add_argument("--oat-steps", type=int, default=1500, help="OAT tokenizer training steps")
     p.add_argument("--eval-episodes", type=int, default=20, help="held-out episodes at the end (0 = skip)")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"), help="auto picks CUDA if present")
     p.add_argument("--out", default="out", help="output folder (checkpoints, logs)")
