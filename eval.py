@@ -188,7 +188,9 @@ def main(argv=None):
     p.add_argument("--checkpoint", nargs="*", help="checkpoint files (default: every out/*/ckpt.pt)")
     p.add_argument("--out", default="out", help="folder searched for checkpoints and written with results")
     p.add_argument("--episodes", type=int, default=100, help="held-out episodes per checkpoint")
-    p.add_argument("--seed", type=int, default=EVAL_SEED0, help=f"first evaluation seed (>= {EVAL_SEED0})")
+    p.add_argument("--seed", type=int, default=EVAL_SEED0,
+                   help=f"first evaluation seed ({EVAL_SEED0} and up: the held-out test seeds; lower seeds, e.g. "
+                        "500000 for validation, are refused where they meet the checkpoint's training seeds)")
     p.add_argument("--perturb", nargs="*", metavar="DIM=SEVERITY", help=f"any of {sim_ur7e.PERTURBATIONS}")
     p.add_argument("--video", action="store_true", help="save GIFs of one success and one failure")
     p.add_argument("--compile", action="store_true",
@@ -196,8 +198,6 @@ def main(argv=None):
     p.add_argument("--n-action-steps", type=int, default=None,
                    help="actions executed per chunk before replanning (default: the checkpoint's)")
     args = p.parse_args(argv)
-    if args.seed < EVAL_SEED0:
-        raise SystemExit(f"--seed {args.seed} overlaps training seeds; use >= {EVAL_SEED0}")
     perturb = parse_perturb(args.perturb)
     paths = args.checkpoint or sorted(glob.glob(os.path.join(args.out, "*", "ckpt.pt")))
     if not paths:
@@ -213,6 +213,11 @@ def main(argv=None):
         if args.compile:
             policy.compile_sampler()
         task, variant = ck["meta"]["task"], policy.cfg.variant
+        run = ck["meta"]["run"]
+        first = run["seed"] * 100_000                                  # train.py's training seeds
+        if args.seed < EVAL_SEED0 and args.seed < first + run["demos"] and first < args.seed + args.episodes:
+            raise SystemExit(f"seeds {args.seed}..{args.seed + args.episodes - 1} overlap {path}'s training seeds "
+                             f"{first}..{first + run['demos'] - 1}; use >= {EVAL_SEED0} (test) or a disjoint range")
         res = evaluate(policy, task, args.episodes, args.seed, perturb, keep_frames=args.video)
         res["ms_per_chunk"] = chunk_ms(policy, task)
         res["sensitivity_cm"] = sensitivity(policy, task, seed0=args.seed)

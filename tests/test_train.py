@@ -89,6 +89,8 @@ def test_eval_cli_writes_table_and_videos(data_dir, tmp_path, capsys):
         E.main(["--out", str(out), "--perturb", "gravity=1"])
     with pytest.raises(SystemExit, match="choose 1..10"):
         E.main(["--out", str(out), "--n-action-steps", "11"])
+    with pytest.raises(SystemExit, match="overlap"):                # training seeds are 0..N-1 for --seed 0
+        E.main(["--out", str(out), "--seed", "0", "--episodes", "1"])
 
 
 def test_sensitivity_catches_a_policy_that_ignores_its_cameras(data_dir, tmp_path):
