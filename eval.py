@@ -24,6 +24,11 @@ from vlm import VLMConfig
 EVAL_SEED0 = 10**6        # training seeds are seed * 100_000 + i < 10**6 (checked in train.py)
 
 
+def training_seeds(seed, demos):
+    """The scene seeds train.py makes demos from (train.py refuses any that reach EVAL_SEED0)."""
+    return range(seed * 100_000, seed * 100_000 + demos)
+
+
 def save_atomic(obj, path):
     """torch.save to a temp file, then rename: an interrupted save never leaves a torn file."""
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
@@ -206,6 +211,11 @@ def main(argv=None):
     rows = []
     for path in paths:
         policy, ck = load_checkpoint(path)
+        train_seeds = training_seeds(ck["meta"]["run"]["seed"], ck["meta"]["run"]["demos"])
+        if args.seed < EVAL_SEED0 and range(max(args.seed, train_seeds.start),
+                                            min(args.seed + args.episodes, train_seeds.stop)):
+            raise SystemExit(f"seeds {args.seed}..{args.seed + args.episodes - 1} overlap {path}'s training seeds "
+                             f"{train_seeds.start}..{train_seeds.stop - 1}; use >= {EVAL_SEED0} (test) or a disjoint range")
         if args.n_action_steps is not None:
             if not 1 <= args.n_action_steps <= policy.cfg.horizon:
                 raise SystemExit(f"--n-action-steps {args.n_action_steps}: choose 1..{policy.cfg.horizon} (the chunk)")
@@ -213,11 +223,6 @@ def main(argv=None):
         if args.compile:
             policy.compile_sampler()
         task, variant = ck["meta"]["task"], policy.cfg.variant
-        run = ck["meta"]["run"]
-        first = run["seed"] * 100_000                                  # train.py's training seeds
-        if args.seed < EVAL_SEED0 and args.seed < first + run["demos"] and first < args.seed + args.episodes:
-            raise SystemExit(f"seeds {args.seed}..{args.seed + args.episodes - 1} overlap {path}'s training seeds "
-                             f"{first}..{first + run['demos'] - 1}; use >= {EVAL_SEED0} (test) or a disjoint range")
         res = evaluate(policy, task, args.episodes, args.seed, perturb, keep_frames=args.video)
         res["ms_per_chunk"] = chunk_ms(policy, task)
         res["sensitivity_cm"] = sensitivity(policy, task, seed0=args.seed)

@@ -21,7 +21,7 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel as DDP
 
 import sim_ur7e
-from eval import evaluate, load_checkpoint, save_atomic, config_from_json
+from eval import EVAL_SEED0, evaluate, load_checkpoint, save_atomic, config_from_json, training_seeds
 from expert import VARIANTS, CACPolicy, ExpertConfig
 from oat import OAT, OATConfig
 from vlm import VLMConfig
@@ -112,7 +112,7 @@ def load_or_make_demos(args, log):
             return data, key
         except Exception as e:  # a partial or corrupt cache: rebuild rather than train on garbage
             log(f"demos: cache {path} unreadable ({e!r}); rebuilding")
-    seeds = [args.seed * 100_000 + i for i in range(args.demos)]  # training seeds; eval uses 10**6 and up
+    seeds = list(training_seeds(args.seed, args.demos))        # eval uses EVAL_SEED0 and up
     t0 = time.time()
     jobs = [(args.task, seeds[i::2]) for i in range(2)]
     with torch.multiprocessing.get_context("spawn").Pool(2) as pool:
@@ -230,7 +230,7 @@ def main(argv=None):
     log = (lambda msg: print(msg, flush=True)) if rank == 0 else (lambda msg: None)
     if args.batch_size % world:
         raise SystemExit(f"--batch-size {args.batch_size} must divide by the {world} DDP processes")
-    if args.seed * 100_000 + args.demos >= 10**6:
+    if training_seeds(args.seed, args.demos).stop >= EVAL_SEED0:
         raise SystemExit("training seeds would reach the held-out evaluation seeds (>= 10**6): lower --seed/--demos")
     t_start = time.time()
 
