@@ -48,6 +48,10 @@ class ExpertConfig:
     # gripper, which the wrist camera shows directly. Absolute targets measured 1.7 cm / 0.2 rad
     # error even on training frames after 4000 steps, and 0% stacking.
     relative_indices: tuple = (0, 1, 2, 3)
+    # Action normaliser range: the 1% / 99% quantiles (openpi's q01/q99), not DESIGN.md's min/max.
+    # Rare fast moves set the min/max of the relative x/y chunks 5x wider than their std, so the
+    # flow noise swamped the centimetres a grasp needs: stack validation 76% (min/max) -> 92%.
+    norm_quantile: float = 0.01
     variant: str = "cac"
     vlm: VLMConfig = field(default_factory=VLMConfig)
 
@@ -158,7 +162,7 @@ class CACPolicy(nn.Module):
         self.expert = ActionExpert(cfg)
         self.phi_c = LatentProjector(CACConfig(width=cfg.vlm.width, latent_dim=cfg.vlm.latent_dim,
                                                n_tokens=max(cfg.vlm.n_queries, 1)))
-        self.normalizer = Normalizer(cfg.action_dim)
+        self.normalizer = Normalizer(cfg.action_dim, quantile=cfg.norm_quantile)
         self._queue = deque()
 
     def memory(self, z):
@@ -193,7 +197,7 @@ class CACPolicy(nn.Module):
             loss = loss + self.cfg.ground_weight * l_ground
         info = {"l_act": l_act.detach(), "l_align": None if l_align is None else l_align.detach(),
                 "l_ground": None if l_ground is None else l_ground.detach(),
-                "gate": [s["gate"].mean().item() for s in stats]}
+                "gate": torch.stack([s["gate"].mean() for s in stats]).detach()}      # (layers,), no host sync
         return info, loss
 
     def mem_noise(self):

@@ -30,17 +30,22 @@ class OATConfig:
 
 class Normalizer(nn.Module):
     """Per-dimension min/max scaling of actions to [-1, 1]; stats live in buffers so they
-    travel inside every checkpoint."""
+    travel inside every checkpoint. With quantile q > 0 the range is the q / 1-q quantiles
+    instead (openpi's q01/q99 for pi0.5): values past them map beyond +-1, exactly invertible."""
 
-    def __init__(self, action_dim, eps=1e-4):
+    def __init__(self, action_dim, eps=1e-4, quantile=0.0):
         super().__init__()
-        self.eps = eps
+        self.eps, self.quantile = eps, quantile
         self.register_buffer("low", torch.full((action_dim,), float("nan")))
         self.register_buffer("high", torch.full((action_dim,), float("nan")))
 
     def fit(self, actions):
         """actions (N, A). A dimension that never changes cannot be scaled: say so."""
-        low, high = actions.min(0).values, actions.max(0).values
+        if self.quantile > 0:
+            q = torch.tensor([self.quantile, 1 - self.quantile], dtype=actions.dtype, device=actions.device)
+            low, high = torch.quantile(actions, q, dim=0)
+        else:
+            low, high = actions.min(0).values, actions.max(0).values
         flat = (high - low) < self.eps
         if flat.any():
             raise ValueError(f"action dimensions {flat.nonzero().flatten().tolist()} are constant in the data; "
@@ -96,6 +101,10 @@ class OAT(nn.Module):
         self.cfg = cfg
         D, K, H = cfg.width, cfg.n_tokens, cfg.horizon
         self.normalizer = Normalizer(cfg.action_dim)
+        # Per-dimension weights of the reconstruction loss (set_loss_weight). In min/max units
+        # the gripper's variance is ~30x that of x or yaw, and unweighted OAT on our demos never
+        # learnt x and yaw at all (held-out error = their variance), so z carried no position.
+        self.register_buffer("loss_weight", torch.ones(cfg.action_dim))
         self.act_in = nn.Linear(cfg.action_dim, D)
         self.register_buffer("act_pos", sincos(H, D), persistent=False)
         self.registers = nn.Parameter(torch.randn(K, D) * 0.02)
@@ -121,6 +130,13 @@ class OAT(nn.Module):
         # left held-out MSE at 0.26 after 400 steps against 0.058 with the default init.
         nn.init.zeros_(self.dec_head[1].weight)
         nn.init.zeros_(self.dec_head[1].bias)
+
+    def set_loss_weight(self, actions, mask):
+        """Weight each dimension by 1 / its variance (mean weight 1), so every dimension's
+        error counts relative to its spread. actions (N, H, A) normalised, mask (N, H)."""
+        var = actions[mask].var(0).clamp(min=1e-6)                                            # (A,)
+        self.loss_weight.copy_((1 / var) / (1 / var).mean())
+        return self
 
     def encode(self, actions, return_ids=False):
         """actions (B, H, A) normalised -> z (B, K, C) FSQ codes [, ids (B, K)]."""
@@ -151,7 +167,7 @@ class OAT(nn.Module):
         choices = torch.tensor(self.cfg.keep_choices, device=actions.device)
         keep = choices[torch.randint(len(choices), (actions.shape[0],), device=actions.device)]
         recon = self.decode(z, keep)
-        err = (recon - actions).pow(2).mean(-1)                                                   # (B, H)
+        err = ((recon - actions).pow(2) * self.loss_weight).mean(-1)                              # (B, H)
         mask = torch.ones_like(err) if mask is None else mask.float()
         return recon, (err * mask).sum() / mask.sum().clamp(min=1)
 

@@ -460,9 +460,11 @@ class ScriptedExpert:
         self.cmd[:3] += delta * min(1.0, self.speed / max(n, 1e-9))
         self.cmd[3] += np.clip(yaw - self.cmd[3], -0.15, 0.15)
         self.cmd[4], self.goal = grip, goal
-        tcp, tyaw = self.env.tcp_pose()                 # wait for the arm, not just the command
+        tcp, _ = self.env.tcp_pose()                    # wait for the arm's position, not just the command;
+        # not for its yaw: a 5 cm cube fits the 8 cm opening up to 45 deg off, and with the yaw
+        # drift below the demos must show closing on a block the gripper is not square to.
         return (np.linalg.norm(goal - self.cmd[:3]) < 1e-3 and abs(yaw - self.cmd[3]) < 1e-3
-                and np.linalg.norm(goal - tcp) < 0.008 and abs(yaw - tyaw) < 0.05)
+                and np.linalg.norm(goal - tcp) < 0.008)
 
     def act(self, obs):
         env = self.env
@@ -513,12 +515,14 @@ class ScriptedExpert:
             # DART (arXiv 1703.09327): execute a perturbed action, label the clean one. Besides
             # white noise, a drift resampled every second pushes the arm off its path while it is
             # still > 3 cm from the phase goal, so the demos show how to recover from misalignment.
-            # The drift turns the gripper too (0.25 rad std at noise 0.005): without it no demo
-            # showed a gripper yawed off its block, and policies descended 15-35 deg off, never closing.
+            # The drift turns the gripper too (0.25 rad std at noise 0.005), and keeps turning it
+            # through the descent and the close: policies sat at the block 10-35 deg off in yaw
+            # and never closed, a state no demo showed while the expert waited to be square.
             if env.steps % 10 == 0:
                 self.drift = self.rng.normal(0, 4 * self.noise, 4) * [1, 1, 1, 12.5]
             far = self.phase in ("approach", "move") and np.linalg.norm(self.goal - self.cmd[:3]) > 0.03
-            act[:4] += self.drift * far
+            act[:3] += self.drift[:3] * far
+            act[3] += self.drift[3] * (far or self.phase in ("approach", "grasp"))
             act[:4] += self.rng.normal(0, self.noise, 4) * [1, 1, 1, 3]
         return np.clip(act, ACTION_LOW, ACTION_HIGH)
 

@@ -26,8 +26,8 @@ from expert import VARIANTS, CACPolicy, ExpertConfig
 from oat import OAT, OATConfig
 from vlm import VLMConfig
 
-DATA_VERSION = 7          # bump when the sim or the demo format changes (7: the DART drift also yaws the gripper)
-OAT_VERSION = 3           # bump when the tokenizer's training changes (3: gradient clipping, own seed)
+DATA_VERSION = 8          # bump when the demo format changes (8: the sim's source joins the cache key)
+OAT_VERSION = 4           # bump when the tokenizer's training changes (4: loss weighted per dimension)
 
 
 def parse_args(argv=None):
@@ -51,6 +51,9 @@ def parse_args(argv=None):
                    help="fraction of samples trained with the VLM's own z_hat as the expert's memory")
     p.add_argument("--ground-weight", type=float, default=1.0,
                    help="weight of the VLM's grounding loss on the named objects' poses (0 = off, the paper's loss only)")
+    p.add_argument("--norm-quantile", type=float, default=0.01,
+                   help="action normaliser range: the q / 1-q quantiles (openpi's q01/q99), or min/max with 0")
+    p.add_argument("--compile", action="store_true", help="torch.compile the training step (compiles for a minute first)")
     p.add_argument("--save-every", type=int, default=500, help="checkpoint interval in steps")
     return p.parse_args(argv)
 
@@ -101,7 +104,11 @@ def _demo_worker(job):
 
 def load_or_make_demos(args, log):
     """Demos are cached under a key of the settings that make them; a bad cache is rebuilt."""
-    key = hashlib.sha1(json.dumps([DATA_VERSION, args.task, args.demos, args.seed]).encode()).hexdigest()[:10]
+    # The sim's source is part of the key: an edited expert or scene must never reuse old demos
+    # (a reused DATA_VERSION once loaded the demos of a reverted expert).
+    with open(sim_ur7e.__file__, "rb") as f:
+        sim_src = hashlib.sha1(f.read()).hexdigest()
+    key = hashlib.sha1(json.dumps([DATA_VERSION, args.task, args.demos, args.seed, sim_src]).encode()).hexdigest()[:10]
     path = os.path.join(args.data, f"demos_{args.task}_{args.demos}_{key}.npz")
     if os.path.exists(path):
         try:
@@ -144,7 +151,8 @@ def make_chunks(data, horizon):
 def train_oat(chunks, masks, normalizer, args, key, device, log):
     """Fit OAT on normalised demo chunks (cached), then freeze it (CAC-VLA Sec. 3.4)."""
     cfg = OATConfig(action_dim=chunks.shape[-1], horizon=chunks.shape[1])
-    path = os.path.join(args.data, f"oat_{key}_{args.oat_steps}_v{OAT_VERSION}.pt")
+    stats = hashlib.sha1(torch.cat([normalizer.low, normalizer.high]).cpu().numpy().tobytes()).hexdigest()[:6]
+    path = os.path.join(args.data, f"oat_{key}_{stats}_{args.oat_steps}_v{OAT_VERSION}.pt")  # per data and normaliser
     with torch.random.fork_rng():         # the tokenizer's init depends on --seed only, not on the policy config
         torch.manual_seed(args.seed)
         oat = OAT(cfg).to(device)
@@ -159,6 +167,9 @@ def train_oat(chunks, masks, normalizer, args, key, device, log):
     x, m = normalizer.normalize(chunks).to(device), masks.to(device)
     g = torch.Generator().manual_seed(args.seed)
     n_val = max(len(x) // 10, 1)                  # last 10% of frames (whole episodes) held out
+    # Weighted: stack demos, held-out MSE k=1..8 0.0181, 0.0175, 0.0171, 0.0174 unweighted (x, yaw
+    # not learnt) -> 0.0148, 0.0127, 0.0073, 0.0062, every dimension within 9% of its variance.
+    oat.set_loss_weight(x[:-n_val], m[:-n_val])
     opt = torch.optim.AdamW(oat.parameters(), 1e-3, weight_decay=0.0)  # 2e-3 measured 4x worse at 400 steps
     sched = torch.optim.lr_scheduler.LambdaLR(  # 50-step warmup, cosine decay
         opt, lambda s: min(1.0, (s + 1) / 50) * 0.5 * (1 + math.cos(math.pi * s / args.oat_steps)))
@@ -177,7 +188,9 @@ def train_oat(chunks, masks, normalizer, args, key, device, log):
     with torch.no_grad():
         z = oat.encode(x[-n_val:])
         errs = {k: round(((oat.decode(z, k) - x[-n_val:]) ** 2).mean().item(), 5) for k in cfg.keep_choices}
-    log(f"oat: {args.oat_steps} steps in {time.time() - t0:.0f}s; held-out MSE by prefix k {errs}")
+        worst = ((oat.decode(z) - x[-n_val:]) ** 2)[m[-n_val:]].mean(0) / x[-n_val:][m[-n_val:]].var(0)
+    log(f"oat: {args.oat_steps} steps in {time.time() - t0:.0f}s; held-out MSE by prefix k {errs}; "
+        f"unexplained variance per dimension at k=8 {[round(v, 3) for v in worst.tolist()]}")
     save_atomic(oat.state_dict(), path)
     return oat.requires_grad_(False)
 
@@ -202,7 +215,7 @@ def lr_at(step, args):
 
 def run_key(args):
     """The settings a checkpoint must share with the run that resumes it."""
-    skip = {"resume", "save_every", "eval_episodes", "device", "out", "data"}
+    skip = {"resume", "save_every", "eval_episodes", "device", "out", "data", "compile"}
     return {k: v for k, v in sorted(vars(args).items()) if k not in skip}
 
 
@@ -249,7 +262,7 @@ def main(argv=None):
     vlm_cfg = VLMConfig(width=args.width, layers=args.layers, vocab=tuple(sim_ur7e.instruction_vocabulary()),
                         ground_dim=data["objects"].shape[1] if args.ground_weight > 0 else 0)
     cfg = ExpertConfig(variant=args.variant, vlm=vlm_cfg, action_dim=chunks.shape[-1], mem_self_frac=args.mem_self_frac,
-                       ground_weight=args.ground_weight)
+                       ground_weight=args.ground_weight, norm_quantile=args.norm_quantile)
     torch.manual_seed(args.seed)
     policy = CACPolicy(cfg).to(device)
     policy.normalizer.fit(chunks[masks].to(device))          # stats of what the model predicts: relative chunks
@@ -295,6 +308,8 @@ def main(argv=None):
         step = ck["step"]
         log(f"resumed {ckpt_path} at step {step}")
     model = DDP(policy, find_unused_parameters=policy.mode == "none") if world > 1 else policy  # gate unused
+    if args.compile:
+        model = torch.compile(model)
     log_f = open(os.path.join(run_dir, "log.jsonl"), "a" if args.resume else "w") if rank == 0 else None
     n_params = sum(p.numel() for p in policy.parameters())
     log(f"policy: {args.variant}, {n_params / 1e6:.2f}M params, {len(images)} frames, batch {args.batch_size} "
@@ -332,7 +347,7 @@ def main(argv=None):
             rec = {"step": step, "loss": loss.item(), "l_act": info["l_act"].item(),
                    "l_align": None if info["l_align"] is None else info["l_align"].item(),
                    "l_ground": None if info["l_ground"] is None else info["l_ground"].item(), "lr": lr_at(step - 1, args),
-                   "gate": info["gate"], "step_ms": 1000 * el / max(1, step - step0)}
+                   "gate": info["gate"].tolist(), "step_ms": 1000 * el / max(1, step - step0)}
             log_f.write(json.dumps(rec) + "\n")
             log_f.flush()
             if step % 250 == 0 or step == args.steps:

@@ -29,6 +29,7 @@ def main():
     ap.add_argument("--batch-size", type=int, default=64, help="training batch (train.py's default)")
     ap.add_argument("--variant", default="cac", help="policy variant")
     ap.add_argument("--compile", action="store_true", help="also time the chunk with the torch.compile-d sampler (slow to start)")
+    ap.add_argument("--compile-train", action="store_true", help="also time the torch.compile-d training step (slow to start)")
     args = ap.parse_args()
     torch.manual_seed(0)
     policy = CACPolicy(ExpertConfig(variant=args.variant, vlm=VLMConfig(vocab=tuple(sim_ur7e.instruction_vocabulary()))))
@@ -65,6 +66,18 @@ def main():
         opt.zero_grad()
         loss.backward()
         opt.step()
+    if args.compile_train:
+        compiled = torch.compile(policy)
+
+        def step_compiled():
+            _, loss = compiled(batch)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        t0 = time.perf_counter()
+        step_compiled()
+        start = time.perf_counter() - t0
+        csec = timed(step_compiled, 10)
     with FlopCounterMode(display=False) as fc:
         _, loss = policy(batch)
         loss.backward()
@@ -75,6 +88,9 @@ def main():
     mm = 2 * n ** 3 / timed(lambda: a @ b, 10)
     print(f"training step, batch {B}: {1000 * sec:.0f} ms, {flops / 1e9:.1f} GFLOP -> {flops / sec / 1e9:.0f} GFLOP/s; "
           f"fp32 {n}^3 matmul {mm / 1e9:.0f} GFLOP/s; ratio {flops / sec / mm:.0%}")
+    if args.compile_train:
+        print(f"training step, batch {B}, torch.compile: {1000 * csec:.0f} ms -> {flops / csec / 1e9:.0f} GFLOP/s; "
+              f"ratio {flops / csec / mm:.0%} (compiling took {start:.0f} s)")
 
 
 if __name__ == "__main__":

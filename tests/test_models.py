@@ -196,6 +196,28 @@ def test_normalizer_round_trip_and_errors():
         Normalizer(2).fit(torch.stack([torch.randn(10), torch.ones(10)], 1))
 
 
+def test_quantile_normalizer_scales_the_bulk_and_still_round_trips():
+    a = torch.randn(10_000, 2)
+    a[:50, 0] = 40.0                                     # rare outliers must not squash the bulk
+    x = Normalizer(2, quantile=0.01).fit(a).normalize(a)
+    assert (x[50:, 0].abs() < 1.5).float().mean() > 0.97 and x[:50, 0].min() > 10
+    assert torch.allclose(Normalizer(2, quantile=0.01).fit(a).unnormalize(x), a, atol=1e-4)
+    assert Normalizer(2).fit(a).normalize(a)[50:, 0].std() < 0.1 < 0.3 < x[50:, 0].std()   # min/max squashes the bulk
+
+
+def test_oat_loss_weight_is_inverse_variance_and_enters_the_loss():
+    torch.manual_seed(0)
+    oat = OAT(OATConfig(width=32, heads=2, dec_layers=2))
+    x = torch.randn(64, 10, 5) * torch.tensor([1.0, 0.1, 0.1, 0.1, 0.1])   # like ours: gripper dwarfs x, y, z, yaw
+    oat.set_loss_weight(x, torch.ones(64, 10, dtype=torch.bool))
+    w = oat.loss_weight
+    assert abs(w.mean().item() - 1) < 1e-5 and 70 < (w[1:] / w[0]).min() and (w[1:] / w[0]).max() < 140
+    torch.manual_seed(1)
+    recon, loss = oat(x)
+    assert torch.allclose(loss, ((recon - x) ** 2 * w).mean(), rtol=1e-5)
+    assert "loss_weight" in oat.state_dict()                       # a cached tokenizer keeps its weights
+
+
 def test_euler_with_exact_velocity_recovers_the_target():
     a = torch.randn(3, 10, 5)
     x = euler_sample(lambda x, t: (x - a) / t[:, None, None], torch.randn(3, 10, 5), steps=10)
