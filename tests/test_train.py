@@ -129,3 +129,27 @@ def test_torchrun_two_cpu_processes(data_dir, tmp_path):
     assert "on 2 x cpu" in r.stdout
     ck = torch.load(tmp_path / "stack_cac" / "ckpt.pt", weights_only=True)
     assert ck["step"] == 3 and len(ck["rng"]) == 2
+
+
+def test_ddp_gradient_is_the_global_batch_gradient(tmp_path):
+    """Why DDP gives one process's model quality at the same global batch: its averaged gradient
+    is the gradient of the global batch's mean loss (same samples, same noise draws)."""
+    sys.path.insert(0, os.path.join(ROOT, "tests"))
+    import ddp_step
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29518",
+           os.path.join(ROOT, "tests", "ddp_step.py"), str(tmp_path / "grads.pt")]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    ddp = torch.load(tmp_path / "grads.pt", weights_only=True)
+    policy, batch = ddp_step.tiny_policy(), ddp_step.global_batch()
+    for rank in range(2):
+        torch.manual_seed(100 + rank)
+        (policy(ddp_step.half(batch, rank))[1] / 2).backward()
+    ref = {n: p.grad for n, p in policy.named_parameters() if p.grad is not None}
+    assert ref.keys() == ddp.keys() and len(ref) > 20
+    for n in ref:
+        assert torch.allclose(ddp[n], ref[n], rtol=1e-4, atol=1e-6), n
+    torch.manual_seed(7)                                    # a different noise draw gives another gradient
+    other = ddp_step.tiny_policy()
+    other(batch)[1].backward()
+    assert not all(torch.allclose(p.grad, ref[n], rtol=1e-4, atol=1e-6) for n, p in other.named_parameters() if n in ref)
