@@ -56,6 +56,9 @@ def main():
         start = time.perf_counter() - t0
         ms = 1000 * timed(lambda: policy.predict_action_chunk(one), 30)
         print(f"action chunk, batch 1, KV cache, 1 thread, torch.compile: {ms:.1f} ms (compiling took {start:.0f} s)")
+        torch.set_num_threads(threads)
+        ms = min(1000 * timed(lambda: policy.predict_action_chunk(one), 30) for _ in range(3))
+        print(f"action chunk, batch 1, KV cache, {threads} threads, torch.compile: {ms:.1f} ms (best of 3 x 30)")
         del policy.sample                                       # back to the eager sampler
     torch.set_num_threads(threads)
     policy.train()
