@@ -41,9 +41,9 @@ class Normalizer(nn.Module):
 
     def fit(self, actions):
         """actions (N, A). A dimension that never changes cannot be scaled: say so."""
-        if self.quantile > 0:
-            q = torch.tensor([self.quantile, 1 - self.quantile], dtype=actions.dtype, device=actions.device)
-            low, high = torch.quantile(actions, q, dim=0)
+        if self.quantile > 0:          # nearest-rank quantiles: torch.quantile refuses > 2^24 elements
+            ranked, n = actions.sort(0).values, len(actions) - 1
+            low, high = ranked[round(self.quantile * n)], ranked[round((1 - self.quantile) * n)]
         else:
             low, high = actions.min(0).values, actions.max(0).values
         flat = (high - low) < self.eps
