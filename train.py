@@ -167,8 +167,8 @@ def train_oat(chunks, masks, normalizer, args, key, device, log):
     x, m = normalizer.normalize(chunks).to(device), masks.to(device)
     g = torch.Generator().manual_seed(args.seed)
     n_val = max(len(x) // 10, 1)                  # last 10% of frames (whole episodes) held out
-    # Weighted: stack demos, held-out MSE k=1..8 0.0181, 0.0175, 0.0171, 0.0174 unweighted (x, yaw
-    # not learnt) -> 0.0148, 0.0127, 0.0073, 0.0062, every dimension within 9% of its variance.
+    # Weighted (stack demos, min/max units, 1500 steps): held-out MSE k=1..8 0.0231, 0.0230, 0.0231,
+    # 0.0232 unweighted (x, yaw not learnt) -> 0.0188, 0.0169, 0.0119, 0.0102, every dimension within 7%.
     oat.set_loss_weight(x[:-n_val], m[:-n_val])
     opt = torch.optim.AdamW(oat.parameters(), 1e-3, weight_decay=0.0)  # 2e-3 measured 4x worse at 400 steps
     sched = torch.optim.lr_scheduler.LambdaLR(  # 50-step warmup, cosine decay

@@ -7,13 +7,13 @@ import sys
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from test_models import tiny_batch, tiny_policy  # noqa: E402
+from test_models import tiny_batch, tiny_policy, tiny_vlm  # noqa: E402
 
 
 def global_batch(B=8):
     """tiny_batch plus grounding targets: DDP needs every parameter used (train.py always passes them)."""
     batch = tiny_batch(B)
-    batch["objects"] = torch.rand(B, tiny_policy().cfg.vlm.ground_dim, generator=torch.Generator().manual_seed(1))
+    batch["objects"] = torch.rand(B, tiny_vlm().ground_dim, generator=torch.Generator().manual_seed(1))
     return batch
 
 
