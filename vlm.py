@@ -93,8 +93,12 @@ class Attention(nn.Module):
 
 
 class MLP(nn.Sequential):
+    """Exact (erf) GELU, as in ViT. PyTorch's tanh approximation (GPT-2's, Gemma's) costs 4.7x as
+    much here (1.9M activations, forward + backward: 3.9 ms vs 1.4 ms on this 2-core CPU): the
+    training step went 208 -> 191 ms."""
+
     def __init__(self, dim):
-        super().__init__(nn.Linear(dim, 4 * dim), nn.GELU(approximate="tanh"), nn.Linear(4 * dim, dim))
+        super().__init__(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim))
 
 
 class Block(nn.Module):
@@ -126,14 +130,14 @@ class VLM(nn.Module):
         self.tokenizer = WordTokenizer(cfg.vocab, cfg.max_text)
         convs, c_in = [], 3 + 2 * cfg.coords
         for c in cfg.stem:
-            convs += [nn.Conv2d(c_in, c, 3, 2, 1), nn.GELU(approximate="tanh")]
+            convs += [nn.Conv2d(c_in, c, 3, 2, 1), nn.GELU()]
             c_in = c
         if cfg.film:
             # Flattened word slots keep the word order ("stack A on B" != "stack B on A"); a mean
             # of words cannot; a one-layer text transformer generalised worse in a throwaway
             # version of the probe (stack, held-out: 3.5 cm vs 0.6 cm).
             self.film_words = nn.Embedding(len(self.tokenizer.itos), cfg.film_dim, padding_idx=0)
-            self.film_text = nn.Sequential(nn.Linear(cfg.film_dim * cfg.max_text, D), nn.GELU(approximate="tanh"))
+            self.film_text = nn.Sequential(nn.Linear(cfg.film_dim * cfg.max_text, D), nn.GELU())
             self.film = nn.ModuleList([nn.Linear(D, 2 * c) for c in cfg.stem])
             for f in self.film:           # zero init: training starts from the plain stem
                 nn.init.zeros_(f.weight)
@@ -169,14 +173,15 @@ class VLM(nn.Module):
 
     def embed_images(self, images, text):
         """images uint8 (B, V, H, W, 3), text long (B, L) -> tokens (B, V*(P+1), D)."""
-        B, V = images.shape[:2]
-        x = images.permute(0, 1, 4, 2, 3).reshape(B * V, 3, *images.shape[2:4]).float() / 127.5 - 1.0
+        B, V, H, W = images.shape[:4]
+        x = images.reshape(B * V, H, W, 3).float() / 127.5 - 1.0                        # (B*V, H, W, 3)
         if self.cfg.coords:
-            H, W = x.shape[2:]
             yy, xx = torch.meshgrid(torch.linspace(-1, 1, H, device=x.device), torch.linspace(-1, 1, W, device=x.device),
                                     indexing="ij")
-            x = torch.cat([x, torch.stack([xx, yy]).expand(B * V, -1, -1, -1)], 1)        # (B*V, 5, H, W)
-        feat = self.stem(x, text)                                                      # (B*V, c, h, w)
+            x = torch.cat([x, torch.stack([xx, yy], -1).expand(B * V, -1, -1, -1)], -1)   # (B*V, H, W, 5)
+        # Channels-last memory (the images arrive as (H, W, 3)), viewed as NCHW: oneDNN's
+        # convolutions run ~2x faster on it here (stem forward + backward 39 -> 19 ms at batch 64).
+        feat = self.stem(x.permute(0, 3, 1, 2), text)                                   # (B*V, c, h, w)
         x = self.patch[-1](feat).flatten(2).transpose(1, 2) + self.patch_pos            # (B*V, P, D)
         for blk in self.vit:
             x, _ = blk(x)

@@ -8,11 +8,21 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import torch  # noqa: E402
-from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
+from torch.utils.flop_counter import FlopCounterMode, sdpa_backward_flop_count, sdpa_flop_count  # noqa: E402
 
 import sim_ur7e  # noqa: E402
 from expert import CACPolicy, ExpertConfig  # noqa: E402
 from vlm import VLMConfig  # noqa: E402
+
+
+# FlopCounterMode knows the CUDA attention kernels but not the CPU flash kernel that
+# F.scaled_dot_product_attention runs here, so it would count attention as free (~6% of the
+# step's FLOPs). Count it with torch's own formulas for the other kernels.
+CPU_ATTENTION_FLOPS = {
+    torch.ops.aten._scaled_dot_product_flash_attention_for_cpu:
+        lambda q, k, v, *args, out_shape=None, **kw: sdpa_flop_count(q, k, v),
+    torch.ops.aten._scaled_dot_product_flash_attention_for_cpu_backward:
+        lambda g, q, k, v, *args, out_shape=None, **kw: sdpa_backward_flop_count(g, q, k, v)}
 
 
 def timed(fn, reps):
@@ -81,7 +91,7 @@ def main():
         step_compiled()
         start = time.perf_counter() - t0
         csec = timed(step_compiled, 10)
-    with FlopCounterMode(display=False) as fc:
+    with FlopCounterMode(display=False, custom_mapping=CPU_ATTENTION_FLOPS) as fc:
         _, loss = policy(batch)
         loss.backward()
     flops = fc.get_total_flops()
