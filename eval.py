@@ -41,7 +41,7 @@ def config_from_json(text):
     d = json.loads(text)["policy"]
     # A switch missing from an older checkpoint's config means its feature did not exist yet.
     d = {"norm_quantile": 0.0, **d}
-    d["vlm"] = {"film": False, "ground_dim": 0, **d["vlm"]}
+    d["vlm"] = {"film": False, "ground_dim": 0, "gelu": "tanh", **d["vlm"]}
     d["vlm"] = VLMConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["vlm"].items()})
     return ExpertConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 

@@ -55,6 +55,10 @@ class VLMConfig:
     state_dim: int = 1
     max_text: int = 16
     vocab: tuple = ()        # instruction words; see sim_ur7e.instruction_vocabulary()
+    # GELU everywhere (VLM, stem, expert): "none" = exact erf, as in ViT. PyTorch's "tanh"
+    # approximation (GPT-2's, Gemma's; checkpoints before session 6) costs 4.7x as much on this
+    # CPU (1.9M activations, forward + backward 3.9 vs 1.4 ms): training step 208 -> 191 ms.
+    gelu: str = "none"
 
 
 class WordTokenizer:
@@ -93,20 +97,16 @@ class Attention(nn.Module):
 
 
 class MLP(nn.Sequential):
-    """Exact (erf) GELU, as in ViT. PyTorch's tanh approximation (GPT-2's, Gemma's) costs 4.7x as
-    much here (1.9M activations, forward + backward: 3.9 ms vs 1.4 ms on this 2-core CPU): the
-    training step went 208 -> 191 ms."""
-
-    def __init__(self, dim):
-        super().__init__(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim))
+    def __init__(self, dim, gelu="none"):
+        super().__init__(nn.Linear(dim, 4 * dim), nn.GELU(approximate=gelu), nn.Linear(4 * dim, dim))
 
 
 class Block(nn.Module):
     """Pre-LN transformer block."""
 
-    def __init__(self, dim, heads):
+    def __init__(self, dim, heads, gelu="none"):
         super().__init__()
-        self.ln1, self.attn, self.ln2, self.mlp = nn.LayerNorm(dim), Attention(dim, heads), nn.LayerNorm(dim), MLP(dim)
+        self.ln1, self.attn, self.ln2, self.mlp = nn.LayerNorm(dim), Attention(dim, heads), nn.LayerNorm(dim), MLP(dim, gelu)
 
     def forward(self, x, mask=None):
         a, kv = self.attn(self.ln1(x), mask)
@@ -130,14 +130,14 @@ class VLM(nn.Module):
         self.tokenizer = WordTokenizer(cfg.vocab, cfg.max_text)
         convs, c_in = [], 3 + 2 * cfg.coords
         for c in cfg.stem:
-            convs += [nn.Conv2d(c_in, c, 3, 2, 1), nn.GELU()]
+            convs += [nn.Conv2d(c_in, c, 3, 2, 1), nn.GELU(approximate=cfg.gelu)]
             c_in = c
         if cfg.film:
             # Flattened word slots keep the word order ("stack A on B" != "stack B on A"); a mean
             # of words cannot; a one-layer text transformer generalised worse in a throwaway
             # version of the probe (stack, held-out: 3.5 cm vs 0.6 cm).
             self.film_words = nn.Embedding(len(self.tokenizer.itos), cfg.film_dim, padding_idx=0)
-            self.film_text = nn.Sequential(nn.Linear(cfg.film_dim * cfg.max_text, D), nn.GELU())
+            self.film_text = nn.Sequential(nn.Linear(cfg.film_dim * cfg.max_text, D), nn.GELU(approximate=cfg.gelu))
             self.film = nn.ModuleList([nn.Linear(D, 2 * c) for c in cfg.stem])
             for f in self.film:           # zero init: training starts from the plain stem
                 nn.init.zeros_(f.weight)
@@ -150,13 +150,13 @@ class VLM(nn.Module):
         self.global_in = nn.Linear(c_in * side * side, D) if cfg.global_token else None
         self.patch_pos = nn.Parameter(torch.randn(P, D) * 0.02)
         self.cam_emb = nn.Parameter(torch.randn(cfg.n_cams, 1, D) * 0.02)
-        self.vit = nn.ModuleList([Block(D, cfg.heads) for _ in range(cfg.vit_layers)])
+        self.vit = nn.ModuleList([Block(D, cfg.heads, cfg.gelu) for _ in range(cfg.vit_layers)])
         self.vit_ln = nn.LayerNorm(D)
         self.word_emb = nn.Embedding(len(self.tokenizer.itos), D)
         self.text_pos = nn.Parameter(torch.randn(cfg.max_text, D) * 0.02)
         self.state_in = nn.Linear(cfg.state_dim, D)
         self.queries = nn.Parameter(torch.randn(cfg.n_queries, D) * 0.02)
-        self.blocks = nn.ModuleList([Block(D, cfg.heads) for _ in range(cfg.layers)])
+        self.blocks = nn.ModuleList([Block(D, cfg.heads, cfg.gelu) for _ in range(cfg.layers)])
         self.z_head = nn.Sequential(nn.LayerNorm(D), nn.Linear(D, cfg.latent_dim))       # W_z LN(h_q)
         self.ground = nn.Sequential(nn.LayerNorm(3 * D), nn.Linear(3 * D, cfg.ground_dim)) if cfg.ground_dim else None
 

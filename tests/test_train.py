@@ -68,12 +68,17 @@ def test_checkpoints_from_before_film_and_grounding_still_load(data_dir, tmp_pat
     T.main(TINY + ["--steps", "1", "--data", str(data_dir), "--out", str(out)])
     ck = torch.load(out / "stack_cac" / "ckpt.pt", weights_only=True)
     meta = json.loads(ck["config"])
-    for key in ("film", "ground_dim"):                   # configs written before these switches existed
+    for key in ("film", "ground_dim", "gelu"):           # configs written before these switches existed
         del meta["policy"]["vlm"][key]
     old = E.CACPolicy(E.config_from_json(json.dumps(meta)))
     assert not old.vlm.cfg.film and old.vlm.ground is None
+    assert old.expert.layers[0].mlp[1].approximate == "tanh"    # the GELU those checkpoints were trained with
     torch.save({**ck, "config": json.dumps(meta), "model": old.state_dict()}, tmp_path / "old.pt")
     assert E.load_checkpoint(str(tmp_path / "old.pt"))[0].vlm.ground is None
+    # Resuming it with today's defaults (same flags, other model) must refuse, not switch the model.
+    os.replace(tmp_path / "old.pt", out / "stack_cac" / "ckpt.pt")
+    with pytest.raises(ValueError, match="another model config"):
+        T.main(TINY + ["--steps", "1", "--data", str(data_dir), "--out", str(out), "--resume"])
 
 
 def test_eval_cli_writes_table_and_videos(data_dir, tmp_path, capsys):
