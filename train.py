@@ -53,6 +53,8 @@ def parse_args(argv=None):
                    help="weight of the VLM's grounding loss on the named objects' poses (0 = off, the paper's loss only)")
     p.add_argument("--norm-quantile", type=float, default=0.01,
                    help="action normaliser range: the q / 1-q quantiles (openpi's q01/q99), or min/max with 0")
+    p.add_argument("--light-aug", type=float, default=0.0,
+                   help="brightness augmentation: gain exp(U(-x, x)) per training image (0 = off)")
     p.add_argument("--compile", action="store_true", help="torch.compile the training step (compiles for a minute first)")
     p.add_argument("--save-every", type=int, default=500, help="checkpoint interval in steps")
     return p.parse_args(argv)
@@ -195,14 +197,20 @@ def train_oat(chunks, masks, normalizer, args, key, device, log):
     return oat.requires_grad_(False)
 
 
-def augment(images, g, pad=4):
+def augment(images, g, pad=4, light=0.0):
     """Random shift per image (pad by edge replication, crop back): DrQ's cheap augmentation.
+    light > 0 also scales each image's brightness by exp(U(-light, light)): the sim's lighting
+    perturbation at severity 1 (sun x0.25 or x1.9) scales the median pixel by x0.61 or x1.47
+    (6 scenes), and policies trained on one lighting failed every episode under it.
     images u8 (B, V, H, W, 3) -> same shape."""
     B, V, H, W, _ = images.shape
     x = images.reshape(B * V, H, W, 3).permute(0, 3, 1, 2).float()                      # (B*V, 3, H, W)
     padded = torch.nn.functional.pad(x, (pad,) * 4, mode="replicate")
     dx, dy = torch.randint(0, 2 * pad + 1, (2, B * V), generator=g).tolist()
     out = torch.stack([padded[k, :, dy[k]:dy[k] + H, dx[k]:dx[k] + W] for k in range(B * V)])
+    if light > 0:
+        gain = torch.exp((torch.rand(B * V, 1, 1, 1, generator=g) * 2 - 1) * light)     # (B*V, 1, 1, 1)
+        out = (out * gain).clamp(0, 255).round()
     return out.permute(0, 2, 3, 1).reshape(B, V, H, W, 3).to(torch.uint8)
 
 
@@ -337,7 +345,7 @@ def main(argv=None):
         for gp in opt.param_groups:
             gp["lr"] = lr_at(step, args)
         i = torch.randint(len(images), (local_b,), generator=gen)
-        batch = {"images": augment(images[i], gen).to(device), "text": text[i].to(device),
+        batch = {"images": augment(images[i], gen, light=args.light_aug).to(device), "text": text[i].to(device),
                  "state": state[i].to(device), "actions": norm_chunks[i.to(device)],
                  "action_mask": masks[i.to(device)], "z_oat": z_oat[i.to(device)], "objects": objects[i.to(device)]}
         info, loss = model(batch)

@@ -1,5 +1,6 @@
 """End to end: tiny demos -> OAT -> policy -> checkpoint -> resume -> eval; bad input; DDP."""
 import json
+import math
 import os
 import subprocess
 import sys
@@ -158,3 +159,14 @@ def test_ddp_gradient_is_the_global_batch_gradient(tmp_path):
     other = ddp_step.tiny_policy()
     other(batch)[1].backward()
     assert not all(torch.allclose(p.grad, ref[n], rtol=1e-4, atol=1e-6) for n, p in other.named_parameters() if n in ref)
+
+
+def test_light_augmentation_scales_each_image_within_its_range():
+    images = torch.full((16, 2, 12, 12, 3), 100, dtype=torch.uint8)
+    g = torch.Generator().manual_seed(0)
+    assert torch.equal(T.augment(images, g, pad=2), images)              # shifts of a flat image change nothing
+    out = T.augment(images, g, pad=2, light=0.5).float()
+    per_image = out.mean((2, 3, 4))                                      # (16, 2): one gain per image
+    assert torch.equal(out.amax((2, 3, 4)), out.amin((2, 3, 4)))         # uniform within an image
+    assert per_image.min() >= 100 * math.exp(-0.5) - 1 and per_image.max() <= 100 * math.exp(0.5) + 1
+    assert per_image.std() > 10                                          # and the gains differ
