@@ -13,6 +13,7 @@ import json
 import math
 import os
 import time
+from dataclasses import asdict
 
 import numpy as np
 import torch
@@ -46,9 +47,11 @@ def config_from_json(text):
     return ExpertConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
-def load_checkpoint(path, device="cpu", expect_run=None):
+def load_checkpoint(path, device="cpu", expect_run=None, expect_policy=None):
     """-> (EMA policy in eval mode, raw checkpoint dict). weights_only=True: a checkpoint
-    cannot run code. Corrupt files and mismatched configs get a clear error."""
+    cannot run code. Corrupt files and mismatched configs get a clear error. expect_policy
+    (an ExpertConfig): same flags but other code defaults would silently switch the model, so
+    a resumed run's resolved config must match too."""
     try:
         ck = torch.load(path, map_location=device, weights_only=True)
     except Exception as e:
@@ -60,7 +63,14 @@ def load_checkpoint(path, device="cpu", expect_run=None):
         diff = sorted(k for k in set(meta["run"]) | set(expect_run) if meta["run"].get(k) != expect_run.get(k))
         raise ValueError(f"checkpoint {path} was made with other settings ({', '.join(diff)}): "
                          f"{ {k: meta['run'].get(k) for k in diff} } vs { {k: expect_run.get(k) for k in diff} }")
-    policy = CACPolicy(config_from_json(ck["config"])).to(device)
+    cfg = config_from_json(ck["config"])
+    if expect_policy is not None:
+        theirs, ours = (json.loads(json.dumps(asdict(c))) for c in (cfg, expect_policy))
+        if theirs != ours:
+            diff = sorted(k for k in ours if theirs.get(k) != ours[k])
+            raise ValueError(f"checkpoint {path} has another model config ({', '.join(diff)}); "
+                             f"use another --out or delete it")
+    policy = CACPolicy(cfg).to(device)
     try:
         policy.load_state_dict(ck["model"])
     except RuntimeError as e:

@@ -307,14 +307,7 @@ def main(argv=None):
     gen = torch.Generator().manual_seed(args.seed * 1000 + rank)
     step = 0
     if args.resume and os.path.exists(ckpt_path):
-        ck = load_checkpoint(ckpt_path, device, expect_run=run_key(args))[1]
-        # Same flags but other code defaults (e.g. a new config field) would silently switch
-        # the model mid-run; the resolved configs must match too.
-        theirs, ours = (json.loads(json.dumps(asdict(c))) for c in (config_from_json(ck["config"]), cfg))
-        if theirs != ours:
-            diff = sorted(k for k in ours if theirs.get(k) != ours[k])
-            raise ValueError(f"checkpoint {ckpt_path} has another model config ({', '.join(diff)}); "
-                             f"use another --out or delete it")
+        ck = load_checkpoint(ckpt_path, device, expect_run=run_key(args), expect_policy=cfg)[1]
         policy.load_state_dict(ck["train_model"])
         ema.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
