@@ -25,7 +25,7 @@ class CACConfig:
     width: int = 128
     latent_dim: int = 4
     n_tokens: int = 8
-    heads: int = 4
+    heads: int = 4          # the policy passes the VLM's
     mode: str = "gated"
     gate_bias: float = -5.0
 

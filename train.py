@@ -47,6 +47,7 @@ def parse_args(argv=None):
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     p.add_argument("--width", type=int, default=128, help="transformer width D")
     p.add_argument("--layers", type=int, default=3, help="VLM transformer depth (the expert matches it)")
+    p.add_argument("--heads", type=int, default=VLMConfig.heads, help="attention heads (VLM, expert and CAC)")
     p.add_argument("--mem-self-frac", type=float, default=0.0,
                    help="fraction of samples trained with the VLM's own z_hat as the expert's memory")
     p.add_argument("--ground-weight", type=float, default=1.0,
@@ -267,7 +268,8 @@ def main(argv=None):
     chunks[..., :origin.shape[1]] -= origin[:, None]          # relative to the TCP pose at frame t
 
     # 2. Policy config and the action normaliser (stored in every checkpoint).
-    vlm_cfg = VLMConfig(width=args.width, layers=args.layers, vocab=tuple(sim_ur7e.instruction_vocabulary()),
+    vlm_cfg = VLMConfig(width=args.width, layers=args.layers, heads=args.heads,
+                        vocab=tuple(sim_ur7e.instruction_vocabulary()),
                         ground_dim=data["objects"].shape[1] if args.ground_weight > 0 else 0)
     cfg = ExpertConfig(variant=args.variant, vlm=vlm_cfg, action_dim=chunks.shape[-1], mem_self_frac=args.mem_self_frac,
                        ground_weight=args.ground_weight, norm_quantile=args.norm_quantile)

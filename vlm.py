@@ -41,6 +41,9 @@ class VLMConfig:
     film_dim: int = 16       # per-word embedding; the FiLM text code is all word slots, flattened
     n_cams: int = 2
     width: int = 128
+    # 4 heads of 32. 2 of 64 trains ~5% faster a step here (CPU attention costs per head) but
+    # a stack run with them scored 89% [84%, 93%] on 200 validation episodes against 92%
+    # [87%, 95%] and the whole run took 19.8 instead of 20.1 min: not worth switching.
     heads: int = 4
     vit_layers: int = 1      # per-camera blocks before fusion; 2 learned localisation slower in a probe
     layers: int = 3          # transformer over [image | text | state | queries]; the expert matches it

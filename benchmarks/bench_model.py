@@ -38,11 +38,14 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--batch-size", type=int, default=64, help="training batch (train.py's default)")
     ap.add_argument("--variant", default="cac", help="policy variant")
+    ap.add_argument("--width", type=int, default=VLMConfig.width, help="transformer width D (the FLOP rate grows with it)")
+    ap.add_argument("--heads", type=int, default=VLMConfig.heads, help="attention heads")
     ap.add_argument("--compile", action="store_true", help="also time the chunk with the torch.compile-d sampler (slow to start)")
     ap.add_argument("--compile-train", action="store_true", help="also time the torch.compile-d training step (slow to start)")
     args = ap.parse_args()
     torch.manual_seed(0)
-    policy = CACPolicy(ExpertConfig(variant=args.variant, vlm=VLMConfig(vocab=tuple(sim_ur7e.instruction_vocabulary()))))
+    policy = CACPolicy(ExpertConfig(variant=args.variant, vlm=VLMConfig(
+        width=args.width, heads=args.heads, vocab=tuple(sim_ur7e.instruction_vocabulary()))))
     policy.normalizer.fit(torch.rand(100, 5))
     B = args.batch_size
     batch = {"images": torch.randint(0, 256, (B, 2, 64, 64, 3), dtype=torch.uint8),
