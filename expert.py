@@ -38,8 +38,9 @@ class ExpertConfig:
     # Fraction of training samples whose memory is the VLM's own z_hat (detached) instead of
     # z_oat. The paper's VLM is pretrained, so z_hat is close to z_oat early; trained from
     # scratch it is not, and an expert fed only the true z_oat learns to read the answer from
-    # it and to ignore the cameras, then gets an uninformative z_hat at inference.
-    mem_self_frac: float = 0.0
+    # it, then acts on a z_hat that says less at inference (deviation from the paper's z_oat-only
+    # memory). Stack, 200 validation episodes: 0.0 -> 92% [87%, 95%], 0.5 -> 98% [95%, 99%].
+    mem_self_frac: float = 0.5
     n_action_steps: int = 2      # actions executed per chunk before replanning; 2 beat 1, 3 and 4 on validation seeds
     state_indices: tuple = (4,)  # which sim state entries the policy sees (gripper opening only: DESIGN.md)
     # Chunks are predicted relative to the TCP pose at the chunk's first frame (x, y, z, yaw =

@@ -48,8 +48,8 @@ def parse_args(argv=None):
     p.add_argument("--width", type=int, default=128, help="transformer width D")
     p.add_argument("--layers", type=int, default=3, help="VLM transformer depth (the expert matches it)")
     p.add_argument("--heads", type=int, default=VLMConfig.heads, help="attention heads (VLM, expert and CAC)")
-    p.add_argument("--mem-self-frac", type=float, default=0.0,
-                   help="fraction of samples trained with the VLM's own z_hat as the expert's memory")
+    p.add_argument("--mem-self-frac", type=float, default=ExpertConfig.mem_self_frac,
+                   help="fraction of samples trained with the VLM's own z_hat (not z_oat) as the expert's memory")
     p.add_argument("--ground-weight", type=float, default=1.0,
                    help="weight of the VLM's grounding loss on the named objects' poses (0 = off, the paper's loss only)")
     p.add_argument("--norm-quantile", type=float, default=0.01,

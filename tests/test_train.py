@@ -5,6 +5,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 
@@ -159,6 +160,20 @@ def test_ddp_gradient_is_the_global_batch_gradient(tmp_path):
     other = ddp_step.tiny_policy()
     other(batch)[1].backward()
     assert not all(torch.allclose(p.grad, ref[n], rtol=1e-4, atol=1e-6) for n, p in other.named_parameters() if n in ref)
+
+
+def test_shift_augmentation_is_an_edge_padded_crop_per_image():
+    images = torch.randint(0, 256, (8, 2, 10, 12, 3), dtype=torch.uint8)
+    out = T.augment(images, torch.Generator().manual_seed(1), pad=3)
+    shifts = set()
+    for b in range(8):
+        for v in range(2):
+            padded = np.pad(images[b, v].numpy(), ((3, 3), (3, 3), (0, 0)), mode="edge")
+            crops = [(dy, dx) for dy in range(7) for dx in range(7)
+                     if np.array_equal(padded[dy:dy + 10, dx:dx + 12], out[b, v].numpy())]
+            assert crops, "each output must be one crop of its own edge-padded image"
+            shifts.add(crops[0])
+    assert len(shifts) > 4                                               # and the shifts differ
 
 
 def test_light_augmentation_scales_each_image_within_its_range():
