@@ -45,14 +45,14 @@ def parse_args(argv=None):
     p.add_argument("--out", default="out", help="output folder (checkpoints, logs)")
     p.add_argument("--data", default="data", help="cache folder for demos and the tokenizer")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
-    p.add_argument("--width", type=int, default=128, help="transformer width D")
-    p.add_argument("--layers", type=int, default=3, help="VLM transformer depth (the expert matches it)")
+    p.add_argument("--width", type=int, default=VLMConfig.width, help="transformer width D")
+    p.add_argument("--layers", type=int, default=VLMConfig.layers, help="VLM transformer depth (the expert matches it)")
     p.add_argument("--heads", type=int, default=VLMConfig.heads, help="attention heads (VLM, expert and CAC)")
     p.add_argument("--mem-self-frac", type=float, default=ExpertConfig.mem_self_frac,
                    help="fraction of samples trained with the VLM's own z_hat (not z_oat) as the expert's memory")
-    p.add_argument("--ground-weight", type=float, default=1.0,
+    p.add_argument("--ground-weight", type=float, default=ExpertConfig.ground_weight,
                    help="weight of the VLM's grounding loss on the named objects' poses (0 = off, the paper's loss only)")
-    p.add_argument("--norm-quantile", type=float, default=0.01,
+    p.add_argument("--norm-quantile", type=float, default=ExpertConfig.norm_quantile,
                    help="action normaliser range: the q / 1-q quantiles (openpi's q01/q99), or min/max with 0")
     p.add_argument("--light-aug", type=float, default=0.0,
                    help="brightness augmentation: gain exp(U(-x, x)) per training image (0 = off)")
