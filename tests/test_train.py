@@ -17,6 +17,24 @@ TINY = ["--task", "stack", "--demos", "2", "--oat-steps", "5", "--batch-size", "
         "--layers", "1", "--eval-episodes", "0", "--save-every", "3"]
 
 
+# A torchrun launch on this image aborts a gloo rank at teardown ("terminate called without an
+# active exception", SIGABRT) about once in a hundred launches, after its work is done (once in
+# CI, once in ~150 launches here; not reproduced under load or with injected delays). That crash
+# is not what these tests check, so such a launch is retried once; any other failure, or the
+# same abort twice in a row, fails the test.
+TEARDOWN_ABORT = "terminate called without an active exception"
+
+
+def torchrun(args):
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2"] + args
+    for attempt in range(2):
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
+        if r.returncode == 0 or TEARDOWN_ABORT not in r.stderr:
+            break
+    assert r.returncode == 0, r.stderr[-3000:]
+    return r
+
+
 @pytest.fixture(scope="module")
 def data_dir(tmp_path_factory):
     d = tmp_path_factory.mktemp("data")
@@ -129,10 +147,8 @@ def test_wilson_interval():
 
 
 def test_torchrun_two_cpu_processes(data_dir, tmp_path):
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
-           os.path.join(ROOT, "train.py")] + TINY + ["--steps", "3", "--data", str(data_dir), "--out", str(tmp_path)]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
-    assert r.returncode == 0, r.stderr[-3000:]
+    r = torchrun(["--master_port", "29517", os.path.join(ROOT, "train.py")] + TINY
+                 + ["--steps", "3", "--data", str(data_dir), "--out", str(tmp_path)])
     assert "on 2 x cpu" in r.stdout
     ck = torch.load(tmp_path / "stack_cac" / "ckpt.pt", weights_only=True)
     assert ck["step"] == 3 and len(ck["rng"]) == 2
@@ -143,10 +159,7 @@ def test_ddp_gradient_is_the_global_batch_gradient(tmp_path):
     is the gradient of the global batch's mean loss (same samples, same noise draws)."""
     sys.path.insert(0, os.path.join(ROOT, "tests"))
     import ddp_step
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29518",
-           os.path.join(ROOT, "tests", "ddp_step.py"), str(tmp_path / "grads.pt")]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
-    assert r.returncode == 0, r.stderr[-3000:]
+    torchrun(["--master_port", "29518", os.path.join(ROOT, "tests", "ddp_step.py"), str(tmp_path / "grads.pt")])
     ddp = torch.load(tmp_path / "grads.pt", weights_only=True)
     policy, batch = ddp_step.tiny_policy(), ddp_step.global_batch()
     for rank in range(2):
