@@ -17,11 +17,11 @@ TINY = ["--task", "stack", "--demos", "2", "--oat-steps", "5", "--batch-size", "
         "--layers", "1", "--eval-episodes", "0", "--save-every", "3"]
 
 
-# A torchrun launch on this image aborts a gloo rank at teardown ("terminate called without an
-# active exception", SIGABRT) about once in a hundred launches, after its work is done (once in
-# CI, once in ~150 launches here; not reproduced under load or with injected delays). That crash
-# is not what these tests check, so such a launch is retried once; any other failure, or the
-# same abort twice in a row, fails the test.
+# Rarely a torchrun launch aborts a gloo rank with "terminate called without an active
+# exception" (SIGABRT): once in CI, once in ~150 launches of the DDP step here, not reproduced
+# under load or with injected delays, so where it happens is not pinned down. That crash is not
+# what these tests check, so such a launch is retried once; any other failure, or the same abort
+# twice in a row, fails the test.
 TEARDOWN_ABORT = "terminate called without an active exception"
 
 
