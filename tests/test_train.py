@@ -18,7 +18,7 @@ TINY = ["--task", "stack", "--demos", "2", "--oat-steps", "5", "--batch-size", "
 
 
 # Rarely a torchrun launch aborts a gloo rank with "terminate called without an active
-# exception" (SIGABRT): once in CI, once in ~150 launches of the DDP step here, not reproduced
+# exception" (SIGABRT): once in CI, once in ~200 launches of the DDP step here, not reproduced
 # under load or with injected delays, so where it happens is not pinned down. That crash is not
 # what these tests check, so such a launch is retried once; any other failure, or the same abort
 # twice in a row, fails the test.
