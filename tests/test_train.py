@@ -22,14 +22,14 @@ TINY = ["--task", "stack", "--demos", "2", "--oat-steps", "5", "--batch-size", "
 # under load or with injected delays, so where it happens is not pinned down. That crash is not
 # what these tests check, so such a launch is retried once; any other failure, or the same abort
 # twice in a row, fails the test.
-TEARDOWN_ABORT = "terminate called without an active exception"
+GLOO_ABORT = "terminate called without an active exception"
 
 
 def torchrun(args):
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2"] + args
-    for attempt in range(2):
+    for _ in range(2):
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
-        if r.returncode == 0 or TEARDOWN_ABORT not in r.stderr:
+        if r.returncode == 0 or GLOO_ABORT not in r.stderr:
             break
     assert r.returncode == 0, r.stderr[-3000:]
     return r
