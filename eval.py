@@ -12,71 +12,56 @@ import glob
 import json
 import math
 import os
+import platform
+import sys
 import time
-from dataclasses import asdict
+from dataclasses import replace
 
 import numpy as np
 import torch
 
 import sim_ur7e
-from expert import CACPolicy, ExpertConfig
-from vlm import VLMConfig
+from expert import CACPolicy
 
-EVAL_SEED0 = 10**6        # training seeds are seed * 100_000 + i < 10**6 (checked in train.py)
-
-
-def training_seeds(seed, demos):
-    """The scene seeds train.py makes demos from (train.py refuses any that reach EVAL_SEED0)."""
-    return range(seed * 100_000, seed * 100_000 + demos)
+TEST_SEED0 = sim_ur7e.TEST_SEED0
 
 
-def save_atomic(obj, path):
-    """torch.save to a temp file, then rename: an interrupted save never leaves a torn file."""
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    tmp = f"{path}.tmp{os.getpid()}"
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+class Progress:
+    """What a long phase is doing, with an ETA: a live line on a terminal, and a plain line
+    every `every` seconds when stdout is a file (a log must not look hung, nor fill with bars)."""
+
+    def __init__(self, what, total, every=15.0, enabled=True):
+        self.what, self.total, self.every, self.enabled = what, total, every, enabled
+        self.tty = enabled and sys.stdout.isatty()
+        self.t0 = self.last = time.time()
+
+    def update(self, done, extra=""):
+        now = time.time()
+        finished = done >= self.total
+        if not self.enabled or (not finished and now - self.last < (0.5 if self.tty else self.every)):
+            return
+        self.last, elapsed = now, now - self.t0
+        eta = elapsed / done * (self.total - done) if done else float("nan")
+        msg = f"{self.what}: {done}/{self.total} ({done / max(self.total, 1):.0%}) {elapsed / 60:.1f} min, " \
+              f"eta {eta / 60:.1f} min{' ' + extra if extra else ''}"
+        print(("\r" + msg + "\x1b[K") if self.tty else msg, end="\n" if finished or not self.tty else "", flush=True)
 
 
-def config_from_json(text):
-    d = json.loads(text)["policy"]
-    # A switch missing from an older checkpoint's config means its feature did not exist yet.
-    d = {"norm_quantile": 0.0, **d}
-    d["vlm"] = {"film": False, "ground_dim": 0, "gelu": "tanh", **d["vlm"]}
-    d["vlm"] = VLMConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["vlm"].items()})
-    return ExpertConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
-
-
-def load_checkpoint(path, device="cpu", expect_run=None, expect_policy=None):
-    """-> (EMA policy in eval mode, raw checkpoint dict). weights_only=True: a checkpoint
-    cannot run code. Corrupt files and mismatched configs get a clear error. expect_policy
-    (an ExpertConfig): same flags but other code defaults would silently switch the model, so
-    a resumed run's resolved config must match too."""
-    try:
-        ck = torch.load(path, map_location=device, weights_only=True)
-    except Exception as e:
-        raise ValueError(f"checkpoint {path} is corrupt or not a torch file: {type(e).__name__}: {e}") from None
-    if not isinstance(ck, dict) or ck.get("format") != "nanovla-1":
-        raise ValueError(f"{path} is not a nanoVLA checkpoint (no 'format': 'nanovla-1')")
-    meta = json.loads(ck["config"])
-    if expect_run is not None and meta["run"] != json.loads(json.dumps(expect_run)):
-        diff = sorted(k for k in set(meta["run"]) | set(expect_run) if meta["run"].get(k) != expect_run.get(k))
-        raise ValueError(f"checkpoint {path} was made with other settings ({', '.join(diff)}): "
-                         f"{ {k: meta['run'].get(k) for k in diff} } vs { {k: expect_run.get(k) for k in diff} }")
-    cfg = config_from_json(ck["config"])
-    if expect_policy is not None:
-        theirs, ours = (json.loads(json.dumps(asdict(c))) for c in (cfg, expect_policy))
-        if theirs != ours:
-            diff = sorted(k for k in ours if theirs.get(k) != ours[k])
-            raise ValueError(f"checkpoint {path} has another model config ({', '.join(diff)}); "
-                             f"use another --out or delete it")
-    policy = CACPolicy(cfg).to(device)
-    try:
-        policy.load_state_dict(ck["model"])
-    except RuntimeError as e:
-        raise ValueError(f"checkpoint {path} does not match its own config: {e}") from None
-    ck["meta"] = meta
-    return policy.eval(), ck
+def machine_line(seconds=1.0):
+    """CPU model, threads and the fp32 matmul rate measured for about `seconds` (no global RNG)."""
+    model = platform.processor() or "unknown CPU"
+    if os.path.exists("/proc/cpuinfo"):
+        with open("/proc/cpuinfo") as f:
+            model = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), model)
+    n, g = 1024, torch.Generator().manual_seed(0)
+    a, b = torch.randn(n, n, generator=g), torch.randn(n, n, generator=g)
+    a @ b
+    reps, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        a @ b
+        reps += 1
+    gflops = 2 * n ** 3 * reps / (time.perf_counter() - t0) / 1e9
+    return f"{model}, {torch.get_num_threads()} threads, fp32 matmul {gflops:.0f} GFLOP/s"
 
 
 def wilson(k, n, z=1.96):
@@ -90,11 +75,14 @@ def wilson(k, n, z=1.96):
 
 
 @torch.no_grad()
-def evaluate(policy, task, episodes=100, seed0=EVAL_SEED0, perturb=None, lockstep=25, keep_frames=False):
-    """Roll `episodes` held-out episodes, `lockstep` environments at a time with batched
-    inference. Returns aggregate metrics and, if asked, frames of one success and one failure."""
+def evaluate(policy, task, episodes=100, seed0=TEST_SEED0, perturb=None, lockstep=25, keep_frames=False,
+             progress=True):
+    """Roll `episodes` episodes on seeds seed0, seed0 + 1, ..., `lockstep` environments at a time
+    with batched inference. Returns aggregate metrics, per-episode outcomes and, if asked, the
+    frames of one success and one failure."""
     envs = [sim_ur7e.UR7eEnv(task, perturb=perturb) for _ in range(min(lockstep, episodes))]
     results, frames, profile = [], {}, {}
+    bar = Progress(f"eval {task}", episodes, enabled=progress)
     for start in range(0, episodes, len(envs)):
         group = envs[:min(len(envs), episodes - start)]
         obs = [e.reset(seed=seed0 + start + j)[0] for j, e in enumerate(group)]
@@ -111,10 +99,11 @@ def evaluate(policy, task, episodes=100, seed0=EVAL_SEED0, perturb=None, lockste
                     movie[j].append(obs[j]["images"])
                 obs[j], _, term, trunc, infos[j] = e.step(acts[j])
                 done[j] = term or trunc
+            bar.update(start + sum(done), f"{sum(r['success'] for r in results + [i for i in infos if i])} successes")
             if all(done):
                 break
         for j, info in enumerate(infos):
-            results.append(info)
+            results.append({"seed": seed0 + start + j, **info})
             kind = "success" if info["success"] else "failure"
             if keep_frames and kind not in frames:
                 frames[kind] = (start + j, movie[j])
@@ -125,6 +114,7 @@ def evaluate(policy, task, episodes=100, seed0=EVAL_SEED0, perturb=None, lockste
     return {"episodes": len(results), "success": k / len(results), "ci95": [lo, hi], "seed0": seed0,
             "task_score": float(np.mean([r["task_score"] for r in results])),
             "mean_length": float(np.mean([r["steps"] for r in results])), "frames": frames,
+            "outcomes": [{k: r[k] for k in ("seed", "success", "task_score", "steps")} for r in results],
             "gate_profile": {ph: {"gate": (d["gate"] / d["n"]).tolist(), "strength": (d["strength"] / d["n"]).tolist(),
                                   "chunks": d["n"]} for ph, d in profile.items()}}
 
@@ -143,7 +133,7 @@ def record_gates(profile, trace, phases, done):
 def chunk_ms(policy, task, reps=20):
     """Wall-clock ms for one action chunk (VLM once + Euler steps with the KV cache), batch 1."""
     env = sim_ur7e.UR7eEnv(task)
-    obs, _ = env.reset(seed=EVAL_SEED0)
+    obs, _ = env.reset(seed=TEST_SEED0)
     env.close()
     batch = policy.obs_to_batch([obs])
     for _ in range(3):
@@ -155,7 +145,7 @@ def chunk_ms(policy, task, reps=20):
 
 
 @torch.no_grad()
-def sensitivity(policy, task, n=32, seed0=EVAL_SEED0):
+def sensitivity(policy, task, n=32, seed0=TEST_SEED0):
     """Does the policy look? Mean shift (cm) of the first chunk's xy path on n held-out first
     frames when one input is swapped with another episode's, next to the shift from a new
     flow-noise seed. A policy that ignores its cameras moves more with the noise than with
@@ -199,51 +189,41 @@ def parse_perturb(items):
     return out
 
 
-def main(argv=None):
+def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", nargs="*", help="checkpoint files (default: every out/*/ckpt.pt)")
     p.add_argument("--out", default="out", help="folder searched for checkpoints and written with results")
     p.add_argument("--episodes", type=int, default=100, help="held-out episodes per checkpoint")
-    p.add_argument("--seed", type=int, default=EVAL_SEED0,
-                   help=f"first evaluation seed ({EVAL_SEED0} and up: the held-out test seeds; lower seeds, e.g. "
-                        "500000 for validation, are refused where they meet the checkpoint's training seeds)")
+    p.add_argument("--seed", type=int, default=TEST_SEED0,
+                   help=f"first evaluation seed ({TEST_SEED0} and up: the held-out test seeds; validation seeds start "
+                        f"at {sim_ur7e.VAL_SEED0}; seeds that meet the checkpoint's training seeds are refused)")
     p.add_argument("--perturb", nargs="*", metavar="DIM=SEVERITY", help=f"any of {sim_ur7e.PERTURBATIONS}")
     p.add_argument("--video", action="store_true", help="save GIFs of one success and one failure")
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the sampler (tens of seconds per batch size; ms/chunk is then compiled)")
     p.add_argument("--n-action-steps", type=int, default=None,
                    help="actions executed per chunk before replanning (default: the checkpoint's)")
-    args = p.parse_args(argv)
-    perturb = parse_perturb(args.perturb)
-    paths = args.checkpoint or sorted(glob.glob(os.path.join(args.out, "*", "ckpt.pt")))
-    if not paths:
-        raise SystemExit(f"no checkpoints found under {args.out}/*/ckpt.pt; run python train.py first")
-    torch.manual_seed(0)
-    rows = []
-    for path in paths:
-        policy, ck = load_checkpoint(path)
-        train_seeds = training_seeds(ck["meta"]["run"]["seed"], ck["meta"]["run"]["demos"])
-        if args.seed < EVAL_SEED0 and range(max(args.seed, train_seeds.start),
-                                            min(args.seed + args.episodes, train_seeds.stop)):
-            raise SystemExit(f"seeds {args.seed}..{args.seed + args.episodes - 1} overlap {path}'s training seeds "
-                             f"{train_seeds.start}..{train_seeds.stop - 1}; use >= {EVAL_SEED0} (test) or a disjoint range")
-        if args.n_action_steps is not None:
-            if not 1 <= args.n_action_steps <= policy.cfg.horizon:
-                raise SystemExit(f"--n-action-steps {args.n_action_steps}: choose 1..{policy.cfg.horizon} (the chunk)")
-            policy.cfg.n_action_steps = args.n_action_steps
-        if args.compile:
-            policy.compile_sampler()
-        task, variant = ck["meta"]["task"], policy.cfg.variant
-        res = evaluate(policy, task, args.episodes, args.seed, perturb, keep_frames=args.video)
-        res["ms_per_chunk"] = chunk_ms(policy, task)
-        res["sensitivity_cm"] = sensitivity(policy, task, seed0=args.seed)
-        for kind, (ep, frames) in res.pop("frames").items():
-            gif = os.path.join(os.path.dirname(path), f"rollout_{kind}_seed{args.seed + ep}.gif")
-            save_gif(frames, gif)
-            print(f"wrote {gif}")
-        rows.append({"task": task, "variant": variant, "checkpoint": path, "step": ck["step"],
-                     "n_action_steps": policy.cfg.n_action_steps,
-                     "perturb": perturb, "compiled": args.compile, **res})
+    return p.parse_args(argv)
+
+
+def load_for_eval(path, args):
+    """The checkpoint's EMA policy, checked against the requested seeds and overrides."""
+    policy, ck = CACPolicy.from_checkpoint(path)
+    train_seeds = sim_ur7e.training_seeds(ck["meta"]["run"]["seed"], ck["meta"]["run"]["demos"])
+    if range(max(args.seed, train_seeds.start), min(args.seed + args.episodes, train_seeds.stop)):
+        raise SystemExit(f"seeds {args.seed}..{args.seed + args.episodes - 1} overlap {path}'s training seeds "
+                         f"{train_seeds.start}..{train_seeds.stop - 1}; use >= {TEST_SEED0} (test) or a disjoint range")
+    if args.n_action_steps is not None:
+        if not 1 <= args.n_action_steps <= policy.cfg.horizon:
+            raise SystemExit(f"--n-action-steps {args.n_action_steps}: choose 1..{policy.cfg.horizon} (the chunk)")
+        policy.cfg = replace(policy.cfg, n_action_steps=args.n_action_steps)
+    if args.compile:
+        policy.compile_sampler()
+    return policy, ck
+
+
+def print_report(rows):
+    """The results table, the input-sensitivity line and the gate profile; returns the table."""
     metric = {"stack": "Stacking SR", "pick_place": "Full SR"}
     lines = ["| task | variant | episodes | success (95% CI) | task score | mean length | ms/chunk |",
              "|---|---|---|---|---|---|---|"]
@@ -262,6 +242,31 @@ def main(argv=None):
                 gate, st = np.array(g["gate"]), np.array(g["strength"])          # (flow steps, layers)
                 print(f"{r['task']}/{r['variant']} {ph:8s} gate per layer {gate.mean(0).round(3).tolist()}  "
                       f"||g*u||/||x|| first->last flow step {st.mean(1)[0]:.3f} -> {st.mean(1)[-1]:.3f}")
+    return table
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    perturb = parse_perturb(args.perturb)
+    paths = args.checkpoint or sorted(glob.glob(os.path.join(args.out, "*", "ckpt.pt")))
+    if not paths:
+        raise SystemExit(f"no checkpoints found under {args.out}/*/ckpt.pt; run python train.py first")
+    print(f"machine: {machine_line()}", flush=True)
+    torch.manual_seed(0)
+    rows = []
+    for path in paths:
+        policy, ck = load_for_eval(path, args)
+        task = ck["meta"]["task"]
+        res = evaluate(policy, task, args.episodes, args.seed, perturb, keep_frames=args.video)
+        res["ms_per_chunk"] = chunk_ms(policy, task)
+        res["sensitivity_cm"] = sensitivity(policy, task, seed0=args.seed)
+        for kind, (ep, frames) in res.pop("frames").items():
+            gif = os.path.join(os.path.dirname(path), f"rollout_{kind}_seed{args.seed + ep}.gif")
+            save_gif(frames, gif)
+            print(f"wrote {gif}")
+        rows.append({"task": task, "variant": policy.cfg.variant, "checkpoint": path, "step": ck["step"],
+                     "n_action_steps": policy.cfg.n_action_steps, "perturb": perturb, "compiled": args.compile, **res})
+    table = print_report(rows)
     os.makedirs(args.out, exist_ok=True)
     tag = "_".join(f"{k}{v}" for k, v in perturb.items()) or "clean"
     with open(os.path.join(args.out, f"eval_{tag}.json"), "w") as f:

@@ -1,4 +1,5 @@
-"""Flow-matching action expert and the CAC-VLA policy (VLM + gate + expert).
+"""Flow-matching action expert and the CAC-VLA policy (VLM + gate + expert), with its
+checkpoint format.
 
 The expert has its own weights and the VLM's depth. In every layer its action tokens
 attend jointly to [that layer's prefix K/V ; their own K/V] (pi0's mixture of weights,
@@ -7,11 +8,13 @@ latent actions; then the FFN. Flow matching follows openpi: t ~ Beta(1.5, 1), t 
 noise, x_t = t*eps + (1-t)*a, target u = eps - a, 10 Euler steps from t = 1 to 0.
 
 Shapes: B batch, H chunk (H_e), A action dim, K latent tokens, C latent dim, N prefix
-tokens, D width, h heads, d head dim.
+tokens, D width, h heads, d head dim, R relative action dims (TCP x, y, z, yaw), S state dim.
 """
+import json
 import math
+import os
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 import torch
@@ -20,38 +23,37 @@ import torch.nn.functional as F
 
 from cac_gate import CACConfig, CACLayer, LatentProjector
 from oat import Normalizer
-from vlm import MLP, VLM, Attention, VLMConfig
+from vlm import MLP, VLM, Attention, VLMConfig, align_loss
 
 VARIANTS = {  # variant -> (CAC mode, latent queries + alignment loss)
     "cac": ("gated", True), "no_gate": ("ungated", True), "no_latent": ("none", True), "baseline": ("none", False)}
+CHECKPOINT_FORMAT = "nanovla-1"
 
 
 @dataclass
-class ExpertConfig:
+class PolicyConfig:
+    """The whole policy: the VLM's config, the expert's and the losses'."""
     horizon: int = 10            # H_e
     action_dim: int = 5
     flow_steps: int = 10
-    align_weight: float = 0.1    # lambda_align (CAC-VLA Sec. 3.4)
+    align_weight: float = 0.1    # lambda_align (CAC-VLA Eq. 12)
     ground_weight: float = 1.0   # weight of the VLM's grounding loss (vlm.VLMConfig.ground_dim), when targets are given
-    mem_noise_std: float = 0.05  # training memory z_oat + noise on a fraction of samples (authors' code)
+    mem_noise_std: float = 0.05  # training memory z_oat + noise on a fraction of samples (the authors' code)
     mem_noise_frac: float = 0.2
     # Fraction of training samples whose memory is the VLM's own z_hat (detached) instead of
-    # z_oat. The paper's VLM is pretrained, so z_hat is close to z_oat early; trained from
-    # scratch it is not, and an expert fed only the true z_oat learns to read the answer from
-    # it, then acts on a z_hat that says less at inference (deviation from the paper's z_oat-only
-    # memory). Stack, 200 validation episodes: 0.0 -> 92% [87%, 95%], 0.5 -> 98% [95%, 99%].
+    # z_oat (the paper: z_oat always). Trained from scratch, z_hat is a worse guess of z_oat
+    # than a pretrained VLM's, and an expert that only ever saw z_oat leant on it.
     mem_self_frac: float = 0.5
-    n_action_steps: int = 2      # actions executed per chunk before replanning; 2 beat 1, 3 and 4 on validation seeds
-    state_indices: tuple = (4,)  # which sim state entries the policy sees (gripper opening only: DESIGN.md)
+    n_action_steps: int = 2      # actions executed per chunk before replanning
+    state_indices: tuple = (4,)  # which sim state entries the policy sees: the gripper opening only
     # Chunks are predicted relative to the TCP pose at the chunk's first frame (x, y, z, yaw =
-    # state 0-3) and turned back into absolute targets at execution, like a robot controller
+    # state 0-3) and turned back into absolute targets at execution, as a robot controller
     # would. The network never reads the pose: it must see where the block is relative to the
-    # gripper, which the wrist camera shows directly. Absolute targets measured 1.7 cm / 0.2 rad
-    # error even on training frames after 4000 steps, and 0% stacking.
+    # gripper (the wrist camera shows it), instead of replaying a path from where it started.
     relative_indices: tuple = (0, 1, 2, 3)
-    # Action normaliser range: the 1% / 99% quantiles (openpi's q01/q99), not DESIGN.md's min/max.
-    # Rare fast moves set the min/max of the relative x/y chunks 5x wider than their std, so the
-    # flow noise swamped the centimetres a grasp needs: stack validation 76% (min/max) -> 92%.
+    # Action normaliser range: the 1% / 99% quantiles (openpi's q01/q99), or min/max with 0.
+    # Rare fast moves widen the min/max far past the bulk, and the flow noise then swamps the
+    # centimetres a grasp needs.
     norm_quantile: float = 0.01
     variant: str = "cac"
     vlm: VLMConfig = field(default_factory=VLMConfig)
@@ -101,7 +103,7 @@ class ExpertLayer(nn.Module):
 
 
 class ActionExpert(nn.Module):
-    def __init__(self, cfg: ExpertConfig):
+    def __init__(self, cfg: PolicyConfig):
         super().__init__()
         v = cfg.vlm
         D, mode = v.width, VARIANTS[cfg.variant][0]
@@ -128,7 +130,7 @@ class ActionExpert(nn.Module):
 
     def memory_kv(self, c):
         """c (B, K, D) | None -> per layer the CAC K/V (or None): fixed for a whole chunk."""
-        return [None if c is None or layer.cac.cfg.mode == "none" else layer.cac.memory_kv(c) for layer in self.layers]
+        return [None if c is None else layer.cac.memory_kv(c) for layer in self.layers]
 
     def forward(self, x_t, t, prefix, c, cache=None):
         """x_t (B, H, A), t (B,), prefix: the VLM's output {prefix_kv [(k, v) (B, h, N, d)] per layer,
@@ -147,18 +149,13 @@ class ActionExpert(nn.Module):
 
 
 class CACPolicy(nn.Module):
-    """VLM + latent projector + gated expert. forward(batch) -> (out, loss) for training;
-    predict_action_chunk / select_action for control."""
+    """VLM + latent projector phi_c + gated expert. forward(batch) -> (info, loss) for training;
+    predict_action_chunk / select_action for control; from_checkpoint to load a trained one."""
 
-    def __init__(self, cfg: ExpertConfig):
+    def __init__(self, cfg: PolicyConfig):
         super().__init__()
-        if cfg.variant not in VARIANTS:
-            raise ValueError(f"unknown variant {cfg.variant!r}; choose one of {tuple(VARIANTS)}")
-        self.cfg = cfg
-        self.mode, self.latent = VARIANTS[cfg.variant]
-        if not self.latent:
-            cfg.vlm.n_queries = 0
-        cfg.vlm.state_dim = len(cfg.state_indices)
+        self.cfg = cfg = resolved(cfg)             # a copy: the caller's config is never changed
+        self.mode, self.latent = VARIANTS[cfg.variant]             # a copy: the caller's config is never changed
         self.vlm = VLM(cfg.vlm)
         self.expert = ActionExpert(cfg)
         self.phi_c = LatentProjector(CACConfig(width=cfg.vlm.width, latent_dim=cfg.vlm.latent_dim,
@@ -166,74 +163,92 @@ class CACPolicy(nn.Module):
         self.normalizer = Normalizer(cfg.action_dim, quantile=cfg.norm_quantile)
         self._queue = deque()
 
+    # ------------------------------------------------------------------ training
     def memory(self, z):
+        """c = phi_c(z) (CAC-VLA Eq. 7): latent actions (B, K, C) -> conditioning tokens (B, K, D)."""
         return None if (self.mode == "none" or z is None) else self.phi_c(z)
 
+    def training_memory(self, z_oat, z_hat):
+        """Which latents the expert reads in training (Eq. 7's training branch, and ours): z_oat,
+        plus small noise on mem_noise_frac of the samples (the authors' code), and on
+        mem_self_frac of them the VLM's own detached z_hat, as at inference. (B, K, C) each."""
+        if z_oat is None or not self.training:
+            return z_oat
+        B, z = z_oat.shape[0], z_oat
+        if self.cfg.mem_noise_std > 0:
+            noisy = (torch.rand(B, 1, 1, device=z.device) < self.cfg.mem_noise_frac).float()
+            z = z + noisy * self.cfg.mem_noise_std * torch.randn_like(z)
+        if self.cfg.mem_self_frac > 0:
+            own = (torch.rand(B, 1, 1, device=z.device) < self.cfg.mem_self_frac).float()
+            z = own * z_hat.detach() + (1 - own) * z
+        return z
+
     def forward(self, batch):
-        """batch: images u8 (B, V, H, W, 3), text (B, L), state (B, S), actions (B, H, A) normalised,
+        """batch: images u8 (B, V, H, W, 3), text (B, L), state (B, S'), actions (B, H, A) normalised,
         action_mask (B, H), z_oat (B, K, C), optional objects (B, ground_dim) normalised grounding
-        targets (named objects' poses, train.grounding_targets). Returns ({l_act, l_align, l_ground, gate}, loss)."""
-        a = batch["actions"]
-        B = a.shape[0]
+        targets. Returns ({l_act, l_align, l_ground, gate (layers,)}, loss)."""
+        a, mask = batch["actions"], batch["action_mask"].float()
         z_oat = batch.get("z_oat") if self.latent else None
-        out, l_align = self.vlm(batch["images"], batch["text"], batch["state"], z_oat)
-        z_mem = z_oat
-        if z_mem is not None and self.mem_noise():
-            noisy = (torch.rand(B, 1, 1, device=a.device) < self.cfg.mem_noise_frac).float()
-            z_mem = z_mem + noisy * self.cfg.mem_noise_std * torch.randn_like(z_mem)
-        if z_mem is not None and self.training and self.cfg.mem_self_frac > 0:
-            own = (torch.rand(B, 1, 1, device=a.device) < self.cfg.mem_self_frac).float()
-            z_mem = own * out["z_hat"].detach() + (1 - own) * z_mem
-        t = sample_time(B, a.device)
+        out, _ = self.vlm(batch["images"], batch["text"], batch["state"])
+        c = self.memory(self.training_memory(z_oat, out["z_hat"]))
+        # Flow matching: the expert regresses the velocity u = eps - a at x_t = t*eps + (1-t)*a.
+        t = sample_time(a.shape[0], a.device)
         eps = torch.randn_like(a)
         x_t = t[:, None, None] * eps + (1 - t[:, None, None]) * a
-        v, stats = self.expert(x_t, t, out, self.memory(z_mem))
-        m = batch["action_mask"].float()
-        l_act = (((v - (eps - a)) ** 2).mean(-1) * m).sum() / m.sum().clamp(min=1)
+        v, stats = self.expert(x_t, t, out, c)
+        # The losses side by side: L = L_act + lambda_align * L_align (Eq. 12) + our grounding term.
+        l_act = (((v - (eps - a)) ** 2).mean(-1) * mask).sum() / mask.sum().clamp(min=1)     # real steps only
+        l_align = align_loss(out["z_hat"], z_oat) if z_oat is not None else None             # Eq. 6
+        use_ground = out["ground"] is not None and "objects" in batch and self.cfg.ground_weight > 0
+        l_ground = F.smooth_l1_loss(out["ground"], batch["objects"]) if use_ground else None
         loss = l_act if l_align is None else l_act + self.cfg.align_weight * l_align
-        l_ground = None
-        if out["ground"] is not None and "objects" in batch and self.cfg.ground_weight > 0:
-            # Named objects' poses, normalised by the caller; SmoothL1 as for the latents.
-            l_ground = F.smooth_l1_loss(out["ground"], batch["objects"])
-            loss = loss + self.cfg.ground_weight * l_ground
-        info = {"l_act": l_act.detach(), "l_align": None if l_align is None else l_align.detach(),
-                "l_ground": None if l_ground is None else l_ground.detach(),
+        loss = loss if l_ground is None else loss + self.cfg.ground_weight * l_ground
+        detach = lambda x: None if x is None else x.detach()
+        info = {"l_act": l_act.detach(), "l_align": detach(l_align), "l_ground": detach(l_ground),
                 "gate": torch.stack([s["gate"].mean() for s in stats]).detach()}      # (layers,), no host sync
         return info, loss
 
-    def mem_noise(self):
-        return self.training and self.cfg.mem_noise_std > 0
+    # ------------------------------------------------------------------ action frames
+    def origin(self, state):
+        """Env state (..., S) -> the pose that chunks are relative to (..., R)."""
+        return state[..., list(self.cfg.relative_indices)]
 
-    def obs_to_batch(self, obs_list, device=None):
-        """Env observations (dicts) -> model inputs."""
-        device = device or self.normalizer.low.device
-        images = torch.from_numpy(np.stack([o["images"] for o in obs_list])).to(device)
-        state = torch.from_numpy(np.stack([o["state"][list(self.cfg.state_indices)] for o in obs_list]))
-        text = self.vlm.tokenizer([o["instruction"] for o in obs_list]).to(device)
-        origin = torch.from_numpy(np.stack([o["state"][list(self.cfg.relative_indices)] for o in obs_list]))
-        return {"images": images, "text": text, "state": state.float().to(device), "origin": origin.float().to(device)}
+    def to_relative(self, chunk, origin):
+        """Absolute chunk (B, H, A) in env units -> relative to origin (B, R) (what the model predicts)."""
+        R = origin.shape[-1]
+        return torch.cat([chunk[..., :R] - origin[:, None], chunk[..., R:]], -1)
 
     def to_absolute(self, chunk, origin):
-        """chunk (B, H, A) in env units relative to origin (B, R) -> absolute targets."""
-        R = len(self.cfg.relative_indices)
+        """The inverse of to_relative: (B, H, A) relative to origin (B, R) -> absolute targets."""
+        R = origin.shape[-1]
         return torch.cat([chunk[..., :R] + origin[:, None], chunk[..., R:]], -1)
 
+    def obs_to_batch(self, obs_list, device=None):
+        """Env observations (dicts) -> model inputs, plus each one's origin (B, R)."""
+        device = device or self.normalizer.low.device
+        images = torch.from_numpy(np.stack([o["images"] for o in obs_list])).to(device)
+        state = torch.from_numpy(np.stack([o["state"] for o in obs_list])).float().to(device)       # (B, S)
+        text = self.vlm.tokenizer([o["instruction"] for o in obs_list]).to(device)
+        return {"images": images, "text": text, "state": state[:, list(self.cfg.state_indices)],
+                "origin": self.origin(state)}
+
+    # ------------------------------------------------------------------ inference
     def sample(self, images, text, state, noise):
-        """The cached sampler on normalised actions: the VLM runs once; its prefix K/V, the CAC K/V of
-        phi_c(z_hat) and the adaLN modulation of all Euler times (none depends on x_t) are reused by
-        every step. noise (B, H, A) -> (x_0 (B, H, A), per step the per-layer gate stats). Plain tensor
-        code, so torch.compile can trace all 10 steps as one graph (compile_sampler)."""
+        """The cached sampler on normalised actions (Sec. 3.4, inference): the VLM runs once, the
+        expert reads c = phi_c(z_hat). Its prefix K/V, the CAC K/V and the adaLN modulation of
+        every Euler time (none depends on x_t) are computed once for all 10 steps.
+        noise (B, H, A) -> (x_0 (B, H, A), per step the per-layer gate stats)."""
         out = self.vlm(images, text, state)[0]
         B, S = noise.shape[0], self.cfg.flow_steps
         times = 1.0 - torch.arange(S, device=noise.device).repeat_interleave(B) / S            # (S*B,)
-        mods = self.expert.modulation(times, out["summary"].repeat(S, 1))
+        mods = self.expert.modulation(times, out["summary"].repeat(S, 1))    # per layer 4 x (S*B, 1, D)
         mem_kv = self.expert.memory_kv(self.memory(out["z_hat"]))
         trace = []
 
         def velocity(x, t):
             i = len(trace)                                                   # Euler step index
-            v, stats = self.expert(x, t, out, None, ([tuple(m[i * B:(i + 1) * B] for m in layer) for layer in mods],
-                                                     mem_kv))
+            step_mods = [tuple(m[i * B:(i + 1) * B] for m in layer) for layer in mods]
+            v, stats = self.expert(x, t, out, None, (step_mods, mem_kv))
             trace.append(stats)
             return v
         return euler_sample(velocity, noise, S), trace
@@ -277,10 +292,87 @@ class CACPolicy(nn.Module):
             self._queue.extend(chunk.cpu().numpy()[:, i] for i in range(self.cfg.n_action_steps))  # (B, A) each
         return self._queue.popleft()
 
+    # ------------------------------------------------------------------ checkpoints
+    @classmethod
+    def from_checkpoint(cls, path, device="cpu", expect_run=None, expect_policy=None):
+        """-> (EMA policy in eval mode, raw checkpoint dict with its parsed config as "meta").
+        weights_only=True: a checkpoint cannot run code. Corrupt files and mismatched configs get
+        a clear error. expect_run (train.py's settings) and expect_policy (a PolicyConfig) guard
+        a resumed run: same flags under other code defaults must not silently switch the model."""
+        try:
+            ck = torch.load(path, map_location=device, weights_only=True)
+        except Exception as e:
+            raise ValueError(f"checkpoint {path} is corrupt or not a torch file: {type(e).__name__}: {e}") from None
+        if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"{path} is not a nanoVLA checkpoint (no 'format': '{CHECKPOINT_FORMAT}')")
+        meta = ck["meta"] = json.loads(ck["config"])
+        if expect_run is not None and meta["run"] != json.loads(json.dumps(expect_run)):
+            diff = sorted(k for k in set(meta["run"]) | set(expect_run) if meta["run"].get(k) != expect_run.get(k))
+            raise ValueError(f"checkpoint {path} was made with other settings ({', '.join(diff)}): "
+                             f"{ {k: meta['run'].get(k) for k in diff} } vs { {k: expect_run.get(k) for k in diff} }")
+        policy = cls(config_from_json(ck["config"])).to(device)
+        if expect_policy is not None:
+            theirs, ours = (json.loads(json.dumps(asdict(c))) for c in (policy.cfg, resolved(expect_policy)))
+            if theirs != ours:
+                diff = sorted(k for k in ours if theirs.get(k) != ours[k])
+                raise ValueError(f"checkpoint {path} has another model config ({', '.join(diff)}); "
+                                 f"use another --out or delete it")
+            if any(k.startswith("vlm.patch.") for k in ck["model"]):
+                raise ValueError(f"checkpoint {path} has the older module layout (vlm.patch.*): it loads for "
+                                 "evaluation but cannot be resumed; use another --out")
+        try:
+            policy.load_state_dict(upgrade_state_dict(ck["model"], len(policy.cfg.vlm.stem)))
+        except RuntimeError as e:
+            raise ValueError(f"checkpoint {path} does not match its own config: {e}") from None
+        return policy.eval(), ck
+
+
+def resolved(cfg):
+    """The config a policy is built from (and stores in its checkpoints): the VLM's query count
+    and state width follow the variant and the state indices."""
+    if cfg.variant not in VARIANTS:
+        raise ValueError(f"unknown variant {cfg.variant!r}; choose one of {tuple(VARIANTS)}")
+    n_queries = cfg.vlm.n_queries if VARIANTS[cfg.variant][1] else 0
+    return replace(cfg, vlm=replace(cfg.vlm, n_queries=n_queries, state_dim=len(cfg.state_indices)))
+
+
+def config_from_json(text):
+    """A checkpoint's stored config -> PolicyConfig. A switch missing from an older checkpoint's
+    config means its feature did not exist yet: it loads as it was trained."""
+    d = json.loads(text)["policy"]
+    d = {"norm_quantile": 0.0, **d}
+    d["vlm"] = {"film": False, "ground_dim": 0, "gelu": "tanh", **d["vlm"]}
+    d["vlm"] = VLMConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["vlm"].items()})
+    return PolicyConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+
+def upgrade_state_dict(sd, n_stem):
+    """Older checkpoints kept the stem convs, their GELUs and the patchify in one Sequential
+    `vlm.patch` (conv i at index 2i, the patchify last) and FiLM beside it: rename to
+    vlm.stem.convs.i / vlm.patchify / vlm.stem.film*."""
+    out = {}
+    for k, v in sd.items():
+        if k.startswith("vlm.patch."):
+            i, rest = k[len("vlm.patch."):].split(".", 1)
+            k = f"vlm.patchify.{rest}" if int(i) == 2 * n_stem else f"vlm.stem.convs.{int(i) // 2}.{rest}"
+        elif k.startswith(("vlm.film.", "vlm.film_words.", "vlm.film_text.")):
+            k = "vlm.stem." + k[len("vlm."):]
+        out[k] = v
+    return out
+
+
+def save_atomic(obj, path):
+    """torch.save to a temp file, then rename: an interrupted save never leaves a torn file
+    (train.py removes the temp files a killed save leaves behind)."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = f"{path}.tmp{os.getpid()}"
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
 
 if __name__ == "__main__":
     torch.manual_seed(0)
-    cfg = ExpertConfig(vlm=VLMConfig(vocab=("stack", "the", "red", "blue", "block", "on")))
+    cfg = PolicyConfig(vlm=VLMConfig(vocab=("stack", "the", "red", "blue", "block", "on")))
     policy = CACPolicy(cfg)
     B = 8
     actions = torch.rand(B, 10, 5) * 2 - 1

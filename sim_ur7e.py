@@ -61,6 +61,15 @@ ACTION_HIGH = np.array([0.75, 0.35, 0.45, math.pi / 2, 1.0])
 HOME_TCP = np.array([0.45, 0.0, 0.25])
 BLOCK_X, BLOCK_Y = (0.35, 0.58), (-0.2, 0.12)      # training range of block centres
 PARK = np.array([-2.0, 2.0, HALF])                   # unused blocks wait out of view
+# Episode seeds (one seed, one scene and one expert trajectory) in three disjoint ranges:
+# training demos of `--seed s` use s * 10^5 + i, choices are made on validation seeds from
+# 5 * 10^5, results are reported on test seeds from 10^6, which no training seed may reach.
+TRAIN_SEED_STRIDE, VAL_SEED0, TEST_SEED0 = 100_000, 500_000, 1_000_000
+
+
+def training_seeds(seed, demos):
+    """The scene seeds of `demos` training demonstrations for training seed `seed`."""
+    return range(seed * TRAIN_SEED_STRIDE, seed * TRAIN_SEED_STRIDE + demos)
 
 
 def instruction_vocabulary():

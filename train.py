@@ -3,11 +3,16 @@
     python train.py --task stack
     torchrun --nproc_per_node 2 train.py --task stack      # DDP, same global batch
 
-Data flow of one step (DESIGN.md): sample t in a demo; a[t:t+H] (masked past the end) is
-the expert's target and, through the frozen OAT encoder, z_oat (B, 8, 4); the VLM reads
-images, instruction and state and predicts z_hat; loss = L_act + 0.1 * L_align.
+One training step (CACPolicy.forward): sample frames t of the demos; a[t:t+H] (padded and
+masked past the episode's end, relative to the TCP pose at t) is the expert's target and,
+through the frozen OAT encoder, z_oat (B, 8, 4). The VLM reads both cameras, the
+instruction and the gripper opening and predicts z_hat; the expert denoises the chunk
+reading the VLM's prefix K/V and, through the context gate, phi_c of the training memory.
+loss = L_act (flow matching) + 0.1 * L_align (z_hat vs z_oat) + L_ground (the named
+objects' poses, our stand-in for a pretrained VLM).
 """
 import argparse
+import glob
 import hashlib
 import json
 import math
@@ -21,13 +26,14 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel as DDP
 
 import sim_ur7e
-from eval import EVAL_SEED0, evaluate, load_checkpoint, save_atomic, config_from_json, training_seeds
-from expert import VARIANTS, CACPolicy, ExpertConfig
+from eval import Progress, evaluate, machine_line
+from expert import CHECKPOINT_FORMAT, VARIANTS, CACPolicy, PolicyConfig, config_from_json, save_atomic
 from oat import OAT, OATConfig
 from vlm import VLMConfig
 
-DATA_VERSION = 8          # bump when the demo format changes (8: the sim's source joins the cache key)
-OAT_VERSION = 4           # bump when the tokenizer's training changes (4: loss weighted per dimension)
+DATA_VERSION = 8          # bump when the demo format changes
+OAT_VERSION = 5           # bump when the tokenizer's training changes (5: its own seeded RNG stream)
+CHUNK = 10                # H_e = H_l: the chunk the expert predicts and OAT encodes
 
 
 def parse_args(argv=None):
@@ -48,11 +54,11 @@ def parse_args(argv=None):
     p.add_argument("--width", type=int, default=VLMConfig.width, help="transformer width D")
     p.add_argument("--layers", type=int, default=VLMConfig.layers, help="VLM transformer depth (the expert matches it)")
     p.add_argument("--heads", type=int, default=VLMConfig.heads, help="attention heads (VLM, expert and CAC)")
-    p.add_argument("--mem-self-frac", type=float, default=ExpertConfig.mem_self_frac,
+    p.add_argument("--mem-self-frac", type=float, default=PolicyConfig.mem_self_frac,
                    help="fraction of samples trained with the VLM's own z_hat (not z_oat) as the expert's memory")
-    p.add_argument("--ground-weight", type=float, default=ExpertConfig.ground_weight,
+    p.add_argument("--ground-weight", type=float, default=PolicyConfig.ground_weight,
                    help="weight of the VLM's grounding loss on the named objects' poses (0 = off, the paper's loss only)")
-    p.add_argument("--norm-quantile", type=float, default=ExpertConfig.norm_quantile,
+    p.add_argument("--norm-quantile", type=float, default=PolicyConfig.norm_quantile,
                    help="action normaliser range: the q / 1-q quantiles (openpi's q01/q99), or min/max with 0")
     p.add_argument("--light-aug", type=float, default=0.0,
                    help="brightness augmentation: gain exp(U(-x, x)) per training image (0 = off)")
@@ -61,7 +67,8 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
-def generate_demos(task, seeds, image_size=64, noise=0.005):
+# ---------------------------------------------------------------------------- 1. demonstrations
+def generate_demos(task, seeds, image_size=64, noise=0.005, counter=None):
     """Run the scripted expert on each seed; keep successes. Returns a dict of arrays."""
     env = sim_ur7e.UR7eEnv(task, image_size=image_size)
     cols = {k: [] for k in ("images", "state", "actions", "episode", "phase", "objects")}
@@ -77,6 +84,9 @@ def generate_demos(task, seeds, image_size=64, noise=0.005):
             obs, _, term, trunc, info = env.step(act)
             if term or trunc:
                 break
+        if counter is not None:
+            with counter.get_lock():
+                counter.value += 1
         if not info["success"]:
             continue
         for img, st, a, ph, where in rows:
@@ -93,26 +103,34 @@ def grounding_targets(env):
     """What the VLM's grounding head regresses (training only; the policy never reads it), (9,):
     table xy of the named block and of its goal (base block / basket); the block relative to
     the TCP (xyz); the block's yaw relative to the gripper as cos/sin of 4x the angle (a cube
-    looks the same every 90 deg). The relative terms were added after 8 of 9 failed stacking
-    rollouts (validation seeds) sat at the block 10-30 deg off in yaw, never closing."""
+    looks the same every 90 deg)."""
     p, byaw = env.block_pose(env.target)
     tcp, tyaw = env.tcp_pose()
     rel = 4 * (byaw - tyaw)
     return np.array([*p[:2], *env.place_target()[:2], *(p - tcp), math.cos(rel), math.sin(rel)], dtype=np.float32)
 
 
+def _init_worker(counter):
+    global _COUNTER
+    _COUNTER = counter
+
+
 def _demo_worker(job):
-    return generate_demos(*job)
+    return generate_demos(*job, counter=_COUNTER)
 
 
-def load_or_make_demos(args, log):
-    """Demos are cached under a key of the settings that make them; a bad cache is rebuilt."""
-    # The sim's source is part of the key: an edited expert or scene must never reuse old demos
-    # (a reused DATA_VERSION once loaded the demos of a reverted expert).
+def demo_cache(args):
+    """(path, key) of the demo cache: a key of the settings that make the demos. The sim's source
+    is part of it: an edited expert or scene must never reuse old demos."""
     with open(sim_ur7e.__file__, "rb") as f:
         sim_src = hashlib.sha1(f.read()).hexdigest()
     key = hashlib.sha1(json.dumps([DATA_VERSION, args.task, args.demos, args.seed, sim_src]).encode()).hexdigest()[:10]
-    path = os.path.join(args.data, f"demos_{args.task}_{args.demos}_{key}.npz")
+    return os.path.join(args.data, f"demos_{args.task}_{args.demos}_{key}.npz"), key
+
+
+def load_or_make_demos(args, log):
+    """Demos from the cache, or made by the scripted expert on two worker processes; a bad cache is rebuilt."""
+    path, key = demo_cache(args)
     if os.path.exists(path):
         try:
             with np.load(path) as f:
@@ -122,14 +140,17 @@ def load_or_make_demos(args, log):
             return data, key
         except Exception as e:  # a partial or corrupt cache: rebuild rather than train on garbage
             log(f"demos: cache {path} unreadable ({e!r}); rebuilding")
-    seeds = list(training_seeds(args.seed, args.demos))        # eval uses EVAL_SEED0 and up
-    t0 = time.time()
-    jobs = [(args.task, seeds[i::2]) for i in range(2)]
-    with torch.multiprocessing.get_context("spawn").Pool(2) as pool:
-        parts = pool.map(_demo_worker, jobs)
-    data = {}
-    for k in parts[0]:
-        data[k] = np.concatenate([p[k] for p in parts])
+    seeds = list(sim_ur7e.training_seeds(args.seed, args.demos))
+    t0, ctx = time.time(), torch.multiprocessing.get_context("spawn")
+    counter, bar = ctx.Value("i", 0), Progress("demos", args.demos, enabled=log is not None)
+    with ctx.Pool(2, initializer=_init_worker, initargs=(counter,)) as pool:       # one worker per core
+        job = pool.map_async(_demo_worker, [(args.task, seeds[i::2]) for i in range(2)])
+        while not job.ready():
+            job.wait(1.0)
+            bar.update(min(counter.value, args.demos - 1))
+        parts = job.get()
+    bar.update(args.demos)
+    data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     data["episode"] = np.concatenate([parts[0]["episode"], parts[1]["episode"] + len(parts[0]["instructions"])])
     os.makedirs(args.data, exist_ok=True)
     tmp = path + ".tmp.npz"
@@ -151,59 +172,94 @@ def make_chunks(data, horizon):
     return torch.from_numpy(acts[idx]), torch.from_numpy(mask)                       # (N, H, A), (N, H)
 
 
+# ---------------------------------------------------------------------------- 2. tokenizer
 def train_oat(chunks, masks, normalizer, args, key, device, log):
-    """Fit OAT on normalised demo chunks (cached), then freeze it (CAC-VLA Sec. 3.4)."""
+    """Fit OAT on normalised demo chunks (cached), then freeze it (CAC-VLA Sec. 3.4). It draws
+    from its own seeded RNG stream, so a run that trains it and a run that loads it from the
+    cache go on to train the same policy."""
     cfg = OATConfig(action_dim=chunks.shape[-1], horizon=chunks.shape[1])
     stats = hashlib.sha1(torch.cat([normalizer.low, normalizer.high]).cpu().numpy().tobytes()).hexdigest()[:6]
     path = os.path.join(args.data, f"oat_{key}_{stats}_{args.oat_steps}_v{OAT_VERSION}.pt")  # per data and normaliser
-    with torch.random.fork_rng():         # the tokenizer's init depends on --seed only, not on the policy config
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
         torch.manual_seed(args.seed)
         oat = OAT(cfg).to(device)
-    if os.path.exists(path):
-        try:
-            oat.load_state_dict(torch.load(path, map_location=device, weights_only=True))
-            log(f"oat: loaded {path}")
-            return oat.eval().requires_grad_(False)
-        except Exception as e:
-            log(f"oat: cache {path} unreadable ({e!r}); retraining")
-    oat.normalizer.load_state_dict(normalizer.state_dict())
-    x, m = normalizer.normalize(chunks).to(device), masks.to(device)
-    g = torch.Generator().manual_seed(args.seed)
-    n_val = max(len(x) // 10, 1)                  # last 10% of frames (whole episodes) held out
-    # Weighted (stack demos, min/max units, 1500 steps): held-out MSE k=1..8 0.0231, 0.0230, 0.0231,
-    # 0.0232 unweighted (x, yaw not learnt) -> 0.0188, 0.0169, 0.0119, 0.0102, every dimension within 7%.
-    oat.set_loss_weight(x[:-n_val], m[:-n_val])
-    opt = torch.optim.AdamW(oat.parameters(), 1e-3, weight_decay=0.0)  # 2e-3 measured 4x worse at 400 steps
-    sched = torch.optim.lr_scheduler.LambdaLR(  # 50-step warmup, cosine decay
-        opt, lambda s: min(1.0, (s + 1) / 50) * 0.5 * (1 + math.cos(math.pi * s / args.oat_steps)))
-    t0 = time.time()
-    for step in range(args.oat_steps):
-        i = torch.randint(len(x) - n_val, (128,), generator=g)
-        _, loss = oat(x[i], m[i])
-        opt.zero_grad()
-        loss.backward()
-        # Without clipping, one of two inits (stack demos) lost the ordering: held-out MSE k=1..8
-        # 0.0166, 0.0162, 0.0164, 0.0177; with it 0.0114, 0.0108, 0.0103, 0.0101.
-        torch.nn.utils.clip_grad_norm_(oat.parameters(), 1.0)
-        opt.step()
-        sched.step()
+        if os.path.exists(path):
+            try:
+                oat.load_state_dict(torch.load(path, map_location=device, weights_only=True))
+                log(f"oat: loaded {path}")
+                return oat.eval().requires_grad_(False)
+            except Exception as e:
+                log(f"oat: cache {path} unreadable ({e!r}); retraining")
+        oat.normalizer.load_state_dict(normalizer.state_dict())
+        x, m = normalizer.normalize(chunks).to(device), masks.to(device)
+        n_val = max(len(x) // 10, 1)                  # last 10% of frames (whole episodes) held out
+        oat.set_loss_weight(x[:-n_val], m[:-n_val])
+        fit_oat(oat, x[:-n_val], m[:-n_val], args, log)
     oat.eval()
     with torch.no_grad():
         z = oat.encode(x[-n_val:])
         errs = {k: round(((oat.decode(z, k) - x[-n_val:]) ** 2).mean().item(), 5) for k in cfg.keep_choices}
         worst = ((oat.decode(z) - x[-n_val:]) ** 2)[m[-n_val:]].mean(0) / x[-n_val:][m[-n_val:]].var(0)
-    log(f"oat: {args.oat_steps} steps in {time.time() - t0:.0f}s; held-out MSE by prefix k {errs}; "
-        f"unexplained variance per dimension at k=8 {[round(v, 3) for v in worst.tolist()]}")
+    log(f"oat: held-out MSE by prefix k {errs}; unexplained variance per dimension at k=8 "
+        f"{[round(v, 3) for v in worst.tolist()]}")
     save_atomic(oat.state_dict(), path)
     return oat.requires_grad_(False)
 
 
+def fit_oat(oat, x, m, args, log):
+    """AdamW on the nested-dropout reconstruction loss; warmup, cosine decay, clipped gradients
+    (without clipping one of two inits lost the coarse-to-fine ordering)."""
+    opt = torch.optim.AdamW(oat.parameters(), 1e-3, weight_decay=0.0)
+    sched = torch.optim.lr_scheduler.LambdaLR(  # 50-step warmup, cosine decay
+        opt, lambda s: min(1.0, (s + 1) / 50) * 0.5 * (1 + math.cos(math.pi * s / args.oat_steps)))
+    g = torch.Generator().manual_seed(args.seed)
+    bar, t0 = Progress("oat", args.oat_steps, enabled=log is not None), time.time()
+    for step in range(args.oat_steps):
+        i = torch.randint(len(x), (128,), generator=g)
+        _, loss = oat(x[i], m[i])
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(oat.parameters(), 1.0)
+        opt.step()
+        sched.step()
+        bar.update(step + 1, f"loss {loss.item():.4f}")
+    log(f"oat: {args.oat_steps} steps in {time.time() - t0:.0f}s")
+
+
+# ---------------------------------------------------------------------------- 3. policy
+def build_policy(args, data, device):
+    """The policy, its config and its action normaliser, fitted on relative chunks."""
+    vlm_cfg = VLMConfig(width=args.width, layers=args.layers, heads=args.heads,
+                        vocab=tuple(sim_ur7e.instruction_vocabulary()),
+                        ground_dim=data["objects"].shape[1] if args.ground_weight > 0 else 0)
+    cfg = PolicyConfig(variant=args.variant, vlm=vlm_cfg, action_dim=data["actions"].shape[-1],
+                       mem_self_frac=args.mem_self_frac, ground_weight=args.ground_weight,
+                       norm_quantile=args.norm_quantile, horizon=CHUNK)
+    torch.manual_seed(args.seed)
+    policy = CACPolicy(cfg).to(device)
+    chunks, masks = make_chunks(data, CHUNK)
+    chunks = policy.to_relative(chunks, policy.origin(torch.from_numpy(data["state"])))   # relative to the pose at t
+    policy.normalizer.fit(chunks[masks].to(device))          # stats of what the model predicts: relative chunks
+    return policy, chunks, masks
+
+
+def training_tensors(data, policy, oat, chunks, masks, device):
+    """Everything a training batch is cut from, indexed by frame."""
+    norm_chunks = policy.normalizer.normalize(chunks.to(device))
+    with torch.no_grad():
+        z_oat = torch.cat([oat.encode(norm_chunks[i:i + 4096]) for i in range(0, len(norm_chunks), 4096)])
+    objects = torch.from_numpy(data["objects"])
+    return {"images": torch.from_numpy(data["images"]),                                  # (N, V, H, W, 3) u8
+            "text": policy.vlm.tokenizer(list(data["instructions"]))[torch.from_numpy(data["episode"])],
+            "state": torch.from_numpy(data["state"][:, list(policy.cfg.state_indices)]),
+            "actions": norm_chunks, "action_mask": masks.to(device), "z_oat": z_oat,
+            "objects": ((objects - objects.mean(0)) / objects.std(0).clamp(min=1e-3)).to(device)}
+
+
 def augment(images, g, pad=4, light=0.0):
     """Random shift per image (pad by edge replication, crop back): DrQ's cheap augmentation.
-    light > 0 also scales each image's brightness by exp(U(-light, light)): the sim's lighting
-    perturbation at severity 1 (sun x0.25 or x1.9) scales the median pixel by x0.61 or x1.47
-    (6 scenes), and policies trained on one lighting failed every episode under it.
-    images u8 (B, V, H, W, 3) -> same shape."""
+    light > 0 also scales each image's brightness by exp(U(-light, light)), so that a policy
+    does not learn one lighting only. images u8 (B, V, H, W, 3) -> same shape."""
     B, V, H, W, _ = images.shape
     x = images.reshape(B * V, H, W, 3).permute(0, 3, 1, 2).float()                      # (B*V, 3, H, W)
     padded = torch.nn.functional.pad(x, (pad,) * 4, mode="replicate")
@@ -213,6 +269,14 @@ def augment(images, g, pad=4, light=0.0):
         gain = torch.exp((torch.rand(B * V, 1, 1, 1, generator=g) * 2 - 1) * light)     # (B*V, 1, 1, 1)
         out = (out * gain).clamp(0, 255).round()
     return out.permute(0, 2, 3, 1).reshape(B, V, H, W, 3).to(torch.uint8)
+
+
+def get_batch(tensors, i, g, args, device):
+    """Frames i (local batch) -> a training batch; images get the shift (and light) augmentation."""
+    j = i.to(device)
+    return {"images": augment(tensors["images"][i], g, light=args.light_aug).to(device),
+            "text": tensors["text"][i].to(device), "state": tensors["state"][i].to(device),
+            **{k: tensors[k][j] for k in ("actions", "action_mask", "z_oat", "objects")}}
 
 
 def lr_at(step, args):
@@ -226,6 +290,119 @@ def run_key(args):
     """The settings a checkpoint must share with the run that resumes it."""
     skip = {"resume", "save_every", "eval_episodes", "device", "out", "data", "compile"}
     return {k: v for k, v in sorted(vars(args).items()) if k not in skip}
+
+
+def make_optimizer(policy, args):
+    """AdamW; no weight decay on norms, biases, position tables, queries and slot embeddings."""
+    decay, no_decay = [], []
+    for n, p in policy.named_parameters():
+        (no_decay if p.ndim < 2 or "pos" in n or "queries" in n or "slot" in n else decay).append(p)
+    return torch.optim.AdamW([{"params": decay, "weight_decay": 0.01}, {"params": no_decay, "weight_decay": 0.0}],
+                             lr=args.lr, betas=(0.9, 0.95), fused=True)  # fused: the optimiser step ~5x faster
+
+
+class Trainer:
+    """The policy, its EMA copy, the optimiser and the batch RNG, and the checkpoint that holds them."""
+
+    def __init__(self, policy, args, task, rank, world, ckpt_path):
+        self.policy, self.args, self.rank, self.world, self.path = policy, args, rank, world, ckpt_path
+        self.config_json = json.dumps({"policy": asdict(policy.cfg), "task": task, "run": run_key(args)})
+        self.ema = CACPolicy(config_from_json(self.config_json)).to(policy.normalizer.low.device)
+        self.ema.load_state_dict(policy.state_dict())
+        self.ema.requires_grad_(False)
+        self.opt = make_optimizer(policy, args)
+        self.gen = torch.Generator().manual_seed(args.seed * 1000 + rank)
+        self.step = 0
+
+    def resume(self, log):
+        device = self.policy.normalizer.low.device
+        ck = CACPolicy.from_checkpoint(self.path, device, expect_run=run_key(self.args),
+                                       expect_policy=self.policy.cfg)[1]
+        self.policy.load_state_dict(ck["train_model"])
+        self.ema.load_state_dict(ck["model"])
+        self.opt.load_state_dict(ck["optimizer"])
+        self.gen.set_state(ck["rng"][self.rank] if self.rank < len(ck["rng"]) else ck["rng"][0])
+        torch.set_rng_state(ck["torch_rng"])
+        self.step = ck["step"]
+        log(f"resumed {self.path} at step {self.step}")
+
+    def save(self):
+        rngs = [torch.zeros_like(self.gen.get_state()) for _ in range(self.world)] if self.world > 1 else [self.gen.get_state()]
+        if self.world > 1:
+            dist.all_gather_object(rngs, self.gen.get_state())
+        if self.rank == 0:
+            save_atomic({"model": self.ema.state_dict(), "train_model": self.policy.state_dict(),
+                         "optimizer": self.opt.state_dict(), "step": self.step, "rng": rngs,
+                         "torch_rng": torch.get_rng_state(), "config": self.config_json, "format": CHECKPOINT_FORMAT},
+                        self.path)
+
+    def update_ema(self):
+        with torch.no_grad():
+            d = min(0.999, (1 + self.step) / (10 + self.step))
+            torch._foreach_lerp_(list(self.ema.parameters()), list(self.policy.parameters()), 1 - d)
+
+
+def train_loop(trainer, model, tensors, args, log_f, log):
+    """The optimisation steps; a log.jsonl record every 50 steps, a checkpoint every save_every."""
+    policy, opt, step0 = trainer.policy, trainer.opt, trainer.step
+    local_b, device = args.batch_size // trainer.world, policy.normalizer.low.device
+    bar, t0 = Progress("policy", args.steps, enabled=log_f is not None), time.time()
+    while trainer.step < args.steps:
+        for gp in opt.param_groups:
+            gp["lr"] = lr_at(trainer.step, args)
+        i = torch.randint(len(tensors["images"]), (local_b,), generator=trainer.gen)
+        info, loss = model(get_batch(tensors, i, trainer.gen, args, device))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+        opt.step()
+        trainer.step += 1
+        trainer.update_ema()
+        step = trainer.step
+        if log_f is not None and (step % 50 == 0 or step == args.steps):
+            num = lambda v: None if v is None else v.item()
+            rec = {"step": step, "loss": loss.item(), "l_act": num(info["l_act"]), "l_align": num(info["l_align"]),
+                   "l_ground": num(info["l_ground"]), "lr": lr_at(step - 1, args), "gate": info["gate"].tolist(),
+                   "step_ms": 1000 * (time.time() - t0) / max(1, step - step0)}
+            log_f.write(json.dumps(rec) + "\n")
+            log_f.flush()
+            fmt = lambda v: "-" if v is None else f"{v:.4f}"
+            bar.update(step, f"loss {fmt(rec['loss'])} l_act {fmt(rec['l_act'])} l_align {fmt(rec['l_align'])} "
+                             f"l_ground {fmt(rec['l_ground'])} gate {[round(g, 4) for g in rec['gate']]}")
+        if step % args.save_every == 0 or step == args.steps:
+            trainer.save()
+    log(f"trained {args.steps} steps in {(time.time() - t0) / 60:.1f} min; checkpoint {trainer.path}")
+
+
+# ---------------------------------------------------------------------------- the pipeline
+def forecast_minutes(args, device):
+    """A rough forecast of the whole run: a few steps of each phase timed here, times their count."""
+    def timed(fn, n):
+        fn()
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        return (time.perf_counter() - t0) / n
+    path, key = demo_cache(args)
+    env = sim_ur7e.UR7eEnv(args.task)
+    episode = timed(lambda: sim_ur7e.run_episode(env, sim_ur7e.ScriptedExpert(env).act, 0), 1)
+    env.close()
+    with torch.random.fork_rng(devices=[]):
+        oat = OAT(OATConfig()).to(device)
+        oat_step = timed(lambda: oat(torch.rand(128, CHUNK, 5, device=device))[1].backward(), 3)
+        vlm = VLMConfig(width=args.width, layers=args.layers, heads=args.heads, vocab=sim_ur7e.instruction_vocabulary())
+        policy = CACPolicy(PolicyConfig(variant=args.variant, vlm=vlm)).to(device)
+        B = args.batch_size
+        batch = {"images": torch.randint(0, 256, (B, 2, 64, 64, 3), dtype=torch.uint8, device=device),
+                 "text": torch.ones(B, vlm.max_text, dtype=torch.long, device=device), "state": torch.rand(B, 1, device=device),
+                 "actions": torch.rand(B, CHUNK, 5, device=device), "action_mask": torch.ones(B, CHUNK, device=device),
+                 "z_oat": torch.rand(B, 8, 4, device=device)}
+        step = timed(lambda: policy(batch)[1].backward(), 2) * 1.1       # + the optimiser and the EMA
+    demos = 0 if os.path.exists(path) else args.demos * episode / 2      # two worker processes
+    tokenizer = 0 if glob.glob(os.path.join(args.data, f"oat_{key}_*_{args.oat_steps}_v{OAT_VERSION}.pt")) \
+        else args.oat_steps * oat_step
+    return {"demos": demos / 60, "oat": tokenizer / 60, "policy": args.steps * step / 60,
+            "eval": args.eval_episodes * 2 * episode / 60}
 
 
 def setup_device(args):
@@ -243,136 +420,58 @@ def setup_device(args):
     return torch.device("cpu"), rank, world
 
 
+def on_rank0_first(rank, world, fn):
+    """Rank 0 builds a cache (demos, tokenizer); the other ranks wait, then read it."""
+    out = fn() if rank == 0 else None
+    if world > 1:
+        dist.barrier()
+        out = fn() if rank else out
+    return out
+
+
+def remove_stale_temp_files(*folders, log):
+    """A save killed midway leaves its temp file (save_atomic, np.savez): remove them."""
+    for folder in folders:
+        for path in glob.glob(os.path.join(folder, "*.tmp*")):
+            os.remove(path)
+            log(f"removed {path}, left by an interrupted save")
+
+
 def main(argv=None):
     args = parse_args(argv)
     device, rank, world = setup_device(args)
     run_dir = os.path.join(args.out, f"{args.task}_{args.variant}")
     os.makedirs(run_dir, exist_ok=True)
-    ckpt_path = os.path.join(run_dir, "ckpt.pt")
     log = (lambda msg: print(msg, flush=True)) if rank == 0 else (lambda msg: None)
     if args.batch_size % world:
         raise SystemExit(f"--batch-size {args.batch_size} must divide by the {world} DDP processes")
-    if training_seeds(args.seed, args.demos).stop >= EVAL_SEED0:
-        raise SystemExit("training seeds would reach the held-out evaluation seeds (>= 10**6): lower --seed/--demos")
+    if sim_ur7e.training_seeds(args.seed, args.demos).stop > sim_ur7e.TEST_SEED0:
+        raise SystemExit("training seeds would reach the held-out test seeds (>= 10**6): lower --seed/--demos")
     t_start = time.time()
-
-    # 1. Demonstrations (rank 0 makes them, the others wait and read the cache).
     if rank == 0:
-        data, key = load_or_make_demos(args, log)
-    if world > 1:
-        dist.barrier()
-        if rank:
-            data, key = load_or_make_demos(args, log)
-    chunks, masks = make_chunks(data, 10)
-    origin = torch.from_numpy(data["state"][:, list(ExpertConfig.relative_indices)])
-    chunks[..., :origin.shape[1]] -= origin[:, None]          # relative to the TCP pose at frame t
-
-    # 2. Policy config and the action normaliser (stored in every checkpoint).
-    vlm_cfg = VLMConfig(width=args.width, layers=args.layers, heads=args.heads,
-                        vocab=tuple(sim_ur7e.instruction_vocabulary()),
-                        ground_dim=data["objects"].shape[1] if args.ground_weight > 0 else 0)
-    cfg = ExpertConfig(variant=args.variant, vlm=vlm_cfg, action_dim=chunks.shape[-1], mem_self_frac=args.mem_self_frac,
-                       ground_weight=args.ground_weight, norm_quantile=args.norm_quantile)
-    torch.manual_seed(args.seed)
-    policy = CACPolicy(cfg).to(device)
-    policy.normalizer.fit(chunks[masks].to(device))          # stats of what the model predicts: relative chunks
-
-    # 3. OAT tokenizer: trained once, frozen, used only to make z_oat targets.
-    if rank == 0:
-        oat = train_oat(chunks, masks, policy.normalizer, args, key, device, log)
-    if world > 1:
-        dist.barrier()
-        if rank:
-            oat = train_oat(chunks, masks, policy.normalizer, args, key, device, log)
-    norm_chunks = policy.normalizer.normalize(chunks.to(device))
-    with torch.no_grad():
-        z_oat = torch.cat([oat.encode(norm_chunks[i:i + 4096]) for i in range(0, len(norm_chunks), 4096)])
-    del oat
-
-    images = torch.from_numpy(data["images"])                                     # (N, V, H, W, 3) u8
-    state = torch.from_numpy(data["state"][:, list(cfg.state_indices)])
-    text = policy.vlm.tokenizer(list(data["instructions"]))[torch.from_numpy(data["episode"])]
-    objects = torch.from_numpy(data["objects"])
-    objects = ((objects - objects.mean(0)) / objects.std(0).clamp(min=1e-3)).to(device)  # (N, 9) grounding targets
-    masks = masks.to(device)
-
-    # 4. Optimiser, EMA, resume.
-    config_json = json.dumps({"policy": asdict(cfg), "task": args.task, "run": run_key(args)})
-    ema = CACPolicy(config_from_json(config_json)).to(device)
-    ema.load_state_dict(policy.state_dict())
-    ema.requires_grad_(False)
-    decay, no_decay = [], []
-    for n, p in policy.named_parameters():
-        (no_decay if p.ndim < 2 or "pos" in n or "queries" in n or "slot" in n else decay).append(p)
-    opt = torch.optim.AdamW([{"params": decay, "weight_decay": 0.01}, {"params": no_decay, "weight_decay": 0.0}],
-                            lr=args.lr, betas=(0.9, 0.95), fused=True)  # optimiser step alone: 12.8 -> 2.3 ms
-    gen = torch.Generator().manual_seed(args.seed * 1000 + rank)
-    step = 0
-    if args.resume and os.path.exists(ckpt_path):
-        ck = load_checkpoint(ckpt_path, device, expect_run=run_key(args), expect_policy=cfg)[1]
-        policy.load_state_dict(ck["train_model"])
-        ema.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        gen.set_state(ck["rng"][rank] if rank < len(ck["rng"]) else ck["rng"][0])
-        torch.set_rng_state(ck["torch_rng"])
-        step = ck["step"]
-        log(f"resumed {ckpt_path} at step {step}")
+        remove_stale_temp_files(run_dir, args.data, log=log)
+        log(f"machine: {machine_line()}")
+        mins = forecast_minutes(args, device)
+        log(f"forecast: {sum(mins.values()):.0f} min (" + ", ".join(f"{k} {v:.1f}" for k, v in mins.items())
+            + "), from a few steps of each phase timed here")
+    # 1. Demonstrations, 2. the policy and its action normaliser, 3. the frozen OAT tokenizer.
+    data, key = on_rank0_first(rank, world, lambda: load_or_make_demos(args, log))
+    policy, chunks, masks = build_policy(args, data, device)
+    oat = on_rank0_first(rank, world, lambda: train_oat(chunks, masks, policy.normalizer, args, key, device, log))
+    tensors = training_tensors(data, policy, oat, chunks, masks, device)
+    del oat, data
+    # 4. Train the policy (resumable), 5. a short held-out evaluation of the EMA weights.
+    trainer = Trainer(policy, args, args.task, rank, world, os.path.join(run_dir, "ckpt.pt"))
+    if args.resume and os.path.exists(trainer.path):
+        trainer.resume(log)
     model = DDP(policy, find_unused_parameters=policy.mode == "none") if world > 1 else policy  # gate unused
-    if args.compile:
-        model = torch.compile(model)
+    model = torch.compile(model) if args.compile else model
     log_f = open(os.path.join(run_dir, "log.jsonl"), "a" if args.resume else "w") if rank == 0 else None
-    n_params = sum(p.numel() for p in policy.parameters())
-    log(f"policy: {args.variant}, {n_params / 1e6:.2f}M params, {len(images)} frames, batch {args.batch_size} "
-        f"on {world} x {device}, {args.steps} steps")
-
-    def save(step):
-        rngs = [torch.zeros_like(gen.get_state()) for _ in range(world)] if world > 1 else [gen.get_state()]
-        if world > 1:
-            dist.all_gather_object(rngs, gen.get_state())
-        if rank == 0:
-            save_atomic({"model": ema.state_dict(), "train_model": policy.state_dict(), "optimizer": opt.state_dict(),
-                         "step": step, "rng": rngs, "torch_rng": torch.get_rng_state(), "config": config_json,
-                         "format": "nanovla-1"}, ckpt_path)
-
-    # 5. Train.
-    t0, local_b, step0 = time.time(), args.batch_size // world, step
-    while step < args.steps:
-        for gp in opt.param_groups:
-            gp["lr"] = lr_at(step, args)
-        i = torch.randint(len(images), (local_b,), generator=gen)
-        batch = {"images": augment(images[i], gen, light=args.light_aug).to(device), "text": text[i].to(device),
-                 "state": state[i].to(device), "actions": norm_chunks[i.to(device)],
-                 "action_mask": masks[i.to(device)], "z_oat": z_oat[i.to(device)], "objects": objects[i.to(device)]}
-        info, loss = model(batch)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
-        opt.step()
-        step += 1
-        with torch.no_grad():
-            d = min(0.999, (1 + step) / (10 + step))
-            torch._foreach_lerp_(list(ema.parameters()), list(policy.parameters()), 1 - d)
-        if rank == 0 and (step % 50 == 0 or step == args.steps):
-            el = time.time() - t0
-            rec = {"step": step, "loss": loss.item(), "l_act": info["l_act"].item(),
-                   "l_align": None if info["l_align"] is None else info["l_align"].item(),
-                   "l_ground": None if info["l_ground"] is None else info["l_ground"].item(), "lr": lr_at(step - 1, args),
-                   "gate": info["gate"].tolist(), "step_ms": 1000 * el / max(1, step - step0)}
-            log_f.write(json.dumps(rec) + "\n")
-            log_f.flush()
-            if step % 250 == 0 or step == args.steps:
-                eta = el / max(1, step - step0) * (args.steps - step)
-                num = lambda v: "-" if v is None else f"{v:.4f}"
-                log(f"step {step}/{args.steps} loss {num(rec['loss'])} l_act {num(rec['l_act'])} l_align "
-                    f"{num(rec['l_align'])} l_ground {num(rec['l_ground'])} gate {[round(g, 4) for g in rec['gate']]} "
-                    f"eta {eta / 60:.1f} min")
-        if step % args.save_every == 0 or step == args.steps:
-            save(step)
-    log(f"trained {args.steps} steps in {(time.time() - t0) / 60:.1f} min; checkpoint {ckpt_path}")
-
-    # 6. A short held-out evaluation with the EMA weights.
+    log(f"policy: {args.variant}, {sum(p.numel() for p in policy.parameters()) / 1e6:.2f}M params, "
+        f"{len(tensors['images'])} frames, batch {args.batch_size} on {world} x {device}, {args.steps} steps")
+    train_loop(trainer, model, tensors, args, log_f, log)
     if rank == 0 and args.eval_episodes > 0:
-        res = evaluate(ema.eval(), args.task, episodes=args.eval_episodes)
+        res = evaluate(trainer.ema.eval(), args.task, episodes=args.eval_episodes)
         log(f"held-out eval ({args.eval_episodes} episodes, seeds from {res['seed0']}): success {res['success']:.0%}"
             f" task score {res['task_score']:.2f}; whole pipeline {(time.time() - t_start) / 60:.1f} min")
     if world > 1:

@@ -19,48 +19,38 @@ import torch.nn.functional as F
 @dataclass
 class VLMConfig:
     image_size: int = 64
-    patch: int = 16          # 16 tokens per 64px camera: 3x faster than patch 8, learns as much (DESIGN.md)
-    # Conv stem: stride-2 3x3 convs with these channels replace most of the 16x16 patchify
-    # (Xiao et al., arXiv 2106.14881). A block is a few pixels in the front view; with one
-    # linear 16x16 patch the first chunk headed for the mean block position even on
-    # training seeds. () gives the plain ViT patch embedding.
+    patch: int = 16          # 16 tokens per 64 px camera: 3x cheaper than patch 8 and learns as much
+    # Conv stem (Xiao et al., arXiv 2106.14881): stride-2 3x3 convs with these channels do most
+    # of the patchify. A block is a few pixels in the front view, and one linear 16x16 patch
+    # could not place it. () gives the plain ViT patch embedding.
     stem: tuple = (16, 32, 64)
-    # CoordConv (arXiv 1807.03247): two extra input channels holding the pixel's x and y in
-    # [-1, 1], so the features say *where* a block is, not only that it is there. Regressing
-    # coordinates is exactly what CNNs and ViTs learn slowly without it.
+    # CoordConv (arXiv 1807.03247): pixel x and y as two extra input channels, so the features
+    # say *where* a block is, which conv nets and ViTs otherwise learn slowly.
     coords: bool = True
-    # One extra token per camera: the whole stem feature map, flattened, through one Linear.
-    # Its weights are position-specific (like a CNN's dense head), which a probe showed learns
-    # "where is the block" far faster than attention over patch tokens.
+    # One extra token per camera: the whole stem map, flattened, through one Linear. Its
+    # position-specific weights learn "where is the block" faster than attention over patches.
     global_token: bool = True
     # FiLM (arXiv 1709.07871; RT-1, arXiv 2212.06817): the instruction scales and shifts every
     # stem channel, so the image features already say where *the named* block is.
-    # benchmarks/probe_vision.py (regress the named block's xy from the first frame, 1500
-    # scenes, 1200 steps): held-out error 8.9 cm without FiLM (the mean: 10.6 cm), 0.57 cm with.
     film: bool = True
     film_dim: int = 16       # per-word embedding; the FiLM text code is all word slots, flattened
     n_cams: int = 2
     width: int = 128
-    # 4 heads of 32. 2 of 64 trains ~5% faster a step here (CPU attention costs per head) but
-    # a stack run with them scored 89% [84%, 93%] on 200 validation episodes against 92%
-    # [87%, 95%] and the whole run took 19.8 instead of 20.1 min: not worth switching.
-    heads: int = 4
-    vit_layers: int = 1      # per-camera blocks before fusion; 2 learned localisation slower in a probe
+    heads: int = 4           # 4 heads of 32
+    vit_layers: int = 1      # per-camera blocks before fusion
     layers: int = 3          # transformer over [image | text | state | queries]; the expert matches it
     n_queries: int = 8       # K; 0 gives the pi0.5-style baseline with no latent path
-    # Grounding head: the prefix summary also predicts the poses of the objects the
-    # instruction names (training only, from the sim's true state; train.grounding_targets). It stands in for the
-    # pretrained VLM the paper starts from, which already knows where "the red block" is;
-    # from scratch, 6000 action-loss steps left 5 of 25 stacking rollouts grasping the base
-    # block instead of the named one. 0 switches it off.
-    ground_dim: int = 4
+    # Grounding head: the prefix summary also regresses the poses of the objects the
+    # instruction names (training only, from the sim's true state: train.grounding_targets,
+    # 9 values). It stands in for the pretrained VLM the paper starts from, which already
+    # knows where "the red block" is. 0 switches it off.
+    ground_dim: int = 9
     latent_dim: int = 4
     state_dim: int = 1
     max_text: int = 16
     vocab: tuple = ()        # instruction words; see sim_ur7e.instruction_vocabulary()
-    # GELU everywhere (VLM, stem, expert): "none" = exact erf, as in ViT. PyTorch's "tanh"
-    # approximation (GPT-2's, Gemma's; checkpoints before session 6) costs 4.7x as much on this
-    # CPU (1.9M activations, forward + backward 3.9 vs 1.4 ms): training step 208 -> 191 ms.
+    # GELU everywhere: "none" = exact erf, as in ViT. PyTorch's "tanh" approximation costs
+    # several times as much on CPU; checkpoints trained with it still load with it.
     gelu: str = "none"
 
 
@@ -125,30 +115,64 @@ def align_loss(z_hat, z_target, mask=None):
     return (per_token * mask).sum() / mask.sum().clamp(min=1)
 
 
+class ConvStem(nn.Module):
+    """Stride-2 3x3 convs over the image plus two coordinate channels, each conv FiLM-ed by
+    the instruction. The patchify that turns the map into tokens is the VLM's own module."""
+
+    def __init__(self, cfg: VLMConfig, n_words):
+        super().__init__()
+        self.cfg = cfg
+        convs, c_in = [], 3 + 2 * cfg.coords
+        for c in cfg.stem:
+            convs.append(nn.Conv2d(c_in, c, 3, 2, 1))
+            c_in = c
+        self.act, self.out_channels = nn.GELU(approximate=cfg.gelu), c_in
+        if cfg.film:
+            # Flattened word slots keep the word order ("stack A on B" != "stack B on A"); a mean
+            # of words cannot, and a one-layer text transformer generalised worse in a probe.
+            self.film_words = nn.Embedding(n_words, cfg.film_dim, padding_idx=0)
+            self.film_text = nn.Sequential(nn.Linear(cfg.film_dim * cfg.max_text, cfg.width), nn.GELU(approximate=cfg.gelu))
+            self.film = nn.ModuleList([nn.Linear(cfg.width, 2 * c) for c in cfg.stem])
+            for f in self.film:           # zero init: training starts from the plain stem
+                nn.init.zeros_(f.weight)
+                nn.init.zeros_(f.bias)
+        # Registered after FiLM: the parameter order (and so the optimiser's) of older checkpoints.
+        self.convs = nn.ModuleList(convs)
+
+    def forward(self, x, text):
+        """x (B*V, H, W, 3) in [-1, 1], text (B, L) -> feature map (B*V, c, H/2**n, W/2**n)."""
+        BV, H, W, _ = x.shape
+        if self.cfg.coords:
+            yy, xx = torch.meshgrid(torch.linspace(-1, 1, H, device=x.device), torch.linspace(-1, 1, W, device=x.device),
+                                    indexing="ij")
+            x = torch.cat([x, torch.stack([xx, yy], -1).expand(BV, -1, -1, -1)], -1)     # (B*V, H, W, 5)
+        # Channels-last memory (the images arrive as (H, W, 3)), viewed as NCHW: oneDNN's
+        # convolutions run about twice as fast on it.
+        x = x.permute(0, 3, 1, 2)
+        if not self.cfg.film:
+            for conv in self.convs:
+                x = self.act(conv(x))
+            return x
+        V = BV // text.shape[0]
+        code = self.film_text(self.film_words(text).flatten(1)).repeat_interleave(V, 0)    # (B*V, D)
+        for conv, film in zip(self.convs, self.film):
+            gamma, beta = film(code)[..., None, None].chunk(2, 1)                        # (B*V, c, 1, 1) each
+            x = self.act(conv(x) * (1 + gamma) + beta)                                   # conv, FiLM, GELU
+        return x
+
+
 class VLM(nn.Module):
     def __init__(self, cfg: VLMConfig):
         super().__init__()
         self.cfg = cfg
         D, P = cfg.width, (cfg.image_size // cfg.patch) ** 2
         self.tokenizer = WordTokenizer(cfg.vocab, cfg.max_text)
-        convs, c_in = [], 3 + 2 * cfg.coords
-        for c in cfg.stem:
-            convs += [nn.Conv2d(c_in, c, 3, 2, 1), nn.GELU(approximate=cfg.gelu)]
-            c_in = c
-        if cfg.film:
-            # Flattened word slots keep the word order ("stack A on B" != "stack B on A"); a mean
-            # of words cannot; a one-layer text transformer generalised worse in a throwaway
-            # version of the probe (stack, held-out: 3.5 cm vs 0.6 cm).
-            self.film_words = nn.Embedding(len(self.tokenizer.itos), cfg.film_dim, padding_idx=0)
-            self.film_text = nn.Sequential(nn.Linear(cfg.film_dim * cfg.max_text, D), nn.GELU(approximate=cfg.gelu))
-            self.film = nn.ModuleList([nn.Linear(D, 2 * c) for c in cfg.stem])
-            for f in self.film:           # zero init: training starts from the plain stem
-                nn.init.zeros_(f.weight)
-                nn.init.zeros_(f.bias)
+        self.stem = ConvStem(cfg, len(self.tokenizer.itos))
         rest = cfg.patch // 2 ** len(cfg.stem)                  # what the stem leaves to the patchify
         if rest < 1 or rest * 2 ** len(cfg.stem) != cfg.patch:
             raise ValueError(f"patch {cfg.patch} must be 2**len(stem) ({2 ** len(cfg.stem)}) times a whole number")
-        self.patch = nn.Sequential(*convs, nn.Conv2d(c_in, D, rest, rest))
+        c_in = self.stem.out_channels
+        self.patchify = nn.Conv2d(c_in, D, rest, rest)          # stem map -> one token per patch
         side = cfg.image_size // 2 ** len(cfg.stem)
         self.global_in = nn.Linear(c_in * side * side, D) if cfg.global_token else None
         self.patch_pos = nn.Parameter(torch.randn(P, D) * 0.02)
@@ -163,29 +187,12 @@ class VLM(nn.Module):
         self.z_head = nn.Sequential(nn.LayerNorm(D), nn.Linear(D, cfg.latent_dim))       # W_z LN(h_q)
         self.ground = nn.Sequential(nn.LayerNorm(3 * D), nn.Linear(3 * D, cfg.ground_dim)) if cfg.ground_dim else None
 
-    def stem(self, x, text):
-        """x (B*V, 3(+2), H, W) -> stem feature map (B*V, c, H/2**n, W/2**n), FiLM-ed by text (B, L)."""
-        if not self.cfg.film:
-            return self.patch[:-1](x)
-        V = x.shape[0] // text.shape[0]
-        code = self.film_text(self.film_words(text).flatten(1)).repeat_interleave(V, 0)    # (B*V, D)
-        for i, film in enumerate(self.film):
-            gamma, beta = film(code)[..., None, None].chunk(2, 1)                        # (B*V, c, 1, 1) each
-            x = self.patch[2 * i + 1](self.patch[2 * i](x) * (1 + gamma) + beta)         # conv, FiLM, GELU
-        return x
-
     def embed_images(self, images, text):
         """images uint8 (B, V, H, W, 3), text long (B, L) -> tokens (B, V*(P+1), D)."""
         B, V, H, W = images.shape[:4]
         x = images.reshape(B * V, H, W, 3).float() / 127.5 - 1.0                        # (B*V, H, W, 3)
-        if self.cfg.coords:
-            yy, xx = torch.meshgrid(torch.linspace(-1, 1, H, device=x.device), torch.linspace(-1, 1, W, device=x.device),
-                                    indexing="ij")
-            x = torch.cat([x, torch.stack([xx, yy], -1).expand(B * V, -1, -1, -1)], -1)   # (B*V, H, W, 5)
-        # Channels-last memory (the images arrive as (H, W, 3)), viewed as NCHW: oneDNN's
-        # convolutions run ~2x faster on it here (stem forward + backward 39 -> 19 ms at batch 64).
-        feat = self.stem(x.permute(0, 3, 1, 2), text)                                   # (B*V, c, h, w)
-        x = self.patch[-1](feat).flatten(2).transpose(1, 2) + self.patch_pos            # (B*V, P, D)
+        feat = self.stem(x, text)                                                       # (B*V, c, h, w)
+        x = self.patchify(feat).flatten(2).transpose(1, 2) + self.patch_pos             # (B*V, P, D)
         for blk in self.vit:
             x, _ = blk(x)
         x = self.vit_ln(x)

@@ -4,7 +4,7 @@ import torch
 import torch.nn.functional as F
 
 from cac_gate import CACConfig, CACLayer, LatentProjector
-from expert import CACPolicy, ExpertConfig, euler_sample, sample_time
+from expert import VARIANTS, CACPolicy, PolicyConfig, euler_sample, sample_time
 from oat import OAT, Normalizer, OATConfig, fsq_ids, fsq_quantize
 from vlm import VLM, VLMConfig
 
@@ -28,7 +28,7 @@ def tiny_batch(B=4, with_z=True):
 
 def tiny_policy(variant="cac"):
     torch.manual_seed(0)
-    p = CACPolicy(ExpertConfig(variant=variant, vlm=tiny_vlm()))
+    p = CACPolicy(PolicyConfig(variant=variant, vlm=tiny_vlm()))
     p.normalizer.fit(torch.rand(50, 5) * 2 - 1)
     return p
 
@@ -39,7 +39,7 @@ def test_prefix_never_reads_the_queries():
     out, _ = vlm(b["images"], b["text"], b["state"])
     sum(k.sum() + v.sum() for k, v in out["prefix_kv"]).backward()
     assert vlm.queries.grad is None or vlm.queries.grad.abs().max() == 0
-    assert vlm.patch[0].weight.grad.abs().max() > 0                         # the check itself can fail
+    assert vlm.stem.convs[0].weight.grad.abs().max() > 0                        # the check itself can fail
 
 
 def test_film_conditions_the_stem_on_word_order():
@@ -50,9 +50,9 @@ def test_film_conditions_the_stem_on_word_order():
     same = vlm.embed_images(img, text)
     assert torch.equal(same[0], same[1])                                 # zero init: FiLM starts as identity
     same.sum().backward()
-    assert all(f.weight.grad.abs().max() > 0 for f in vlm.film)          # ...and still learns
+    assert all(f.weight.grad.abs().max() > 0 for f in vlm.stem.film)          # ...and still learns
     with torch.no_grad():
-        for f in vlm.film:
+        for f in vlm.stem.film:
             f.weight.normal_(0, 0.1)
     tok = vlm.embed_images(img, text)                                    # same words, other order
     assert (tok[0] - tok[1]).abs().max() > 1e-3
@@ -78,26 +78,43 @@ def test_self_memory_feeds_the_expert_z_hat_instead_of_z_oat():
     b = tiny_batch()
     for frac, reads_z_oat in ((0.0, True), (1.0, False)):
         torch.manual_seed(0)
-        p = CACPolicy(ExpertConfig(vlm=tiny_vlm(), mem_self_frac=frac, align_weight=0.0))
+        p = CACPolicy(PolicyConfig(vlm=tiny_vlm(), mem_self_frac=frac, align_weight=0.0))
         p.normalizer.fit(torch.rand(50, 5) * 2 - 1)
         z = b["z_oat"].clone().requires_grad_(True)
         p({**b, "z_oat": z})[1].backward()
         assert bool(z.grad.abs().max() > 0) == reads_z_oat
 
 
-@pytest.mark.parametrize("variant", ["no_latent", "baseline"])
-def test_mode_none_ignores_z(variant):
+@pytest.mark.parametrize("variant", ["cac", "no_gate", "no_latent", "baseline"])
+def test_mode_none_ignores_z_inside_the_cac_layers(variant):
+    """Hand the expert conditioning tokens c = phi_c(z) directly (policy.memory would give None
+    in mode 'none'): the CAC layers of 'none' must ignore them, the others must not."""
     p = tiny_policy(variant)
+    with torch.no_grad():
+        for layer in p.expert.layers:                          # open the gate and the update path
+            layer.cac.w_g.bias.fill_(0.0)
     b = tiny_batch()
     out, _ = p.vlm(b["images"], b["text"], b["state"])
     z = torch.rand(4, 8, 4, requires_grad=True)
-    v, _ = p.expert(b["actions"], torch.full((4,), 0.5), out, p.memory(z))
+    t = torch.full((4,), 0.5)
+    v, stats = p.expert(b["actions"], t, out, p.phi_c(z))
     v.sum().backward()
-    assert z.grad is None or z.grad.abs().max() == 0
+    ignored = z.grad is None or z.grad.abs().max() == 0
+    assert ignored == (VARIANTS[variant][0] == "none")
+    if ignored:
+        assert torch.equal(v, p.expert(b["actions"], t, out, None)[0]) and all(s["gate"].max() == 0 for s in stats)
     assert (p.vlm.cfg.n_queries == 0) == (variant == "baseline")
 
 
-def test_gate_starts_closed_and_ungated_is_x_plus_u():
+def test_policy_does_not_change_the_callers_config():
+    cfg = PolicyConfig(variant="baseline", vlm=tiny_vlm(), state_indices=(4, 5))
+    p = CACPolicy(cfg)
+    assert cfg.vlm.n_queries == 8 and cfg.vlm.state_dim == 1                      # untouched
+    assert p.cfg.vlm.n_queries == 0 and p.cfg.vlm.state_dim == 2                  # the resolved copy
+    assert CACPolicy(PolicyConfig(vlm=cfg.vlm)).cfg.vlm.n_queries == 8            # a later policy is not a baseline
+
+
+def test_gate_starts_closed_and_ungated_is_x_plus_independent_cross_attention():
     cfg = CACConfig(width=32, heads=2)
     layer, phi = CACLayer(cfg), LatentProjector(cfg)
     x, c = torch.randn(3, 10, 32), phi(torch.rand(3, 8, 4))
@@ -105,12 +122,59 @@ def test_gate_starts_closed_and_ungated_is_x_plus_u():
     assert torch.allclose(stats["gate"], torch.sigmoid(torch.tensor(-5.0)).expand(3), atol=1e-6)
     ung = CACLayer(CACConfig(width=32, heads=2, mode="ungated"))
     ung.load_state_dict(layer.state_dict())
+    # The reference: torch's own multi-head attention with the layer's weights copied in.
+    mha = torch.nn.MultiheadAttention(32, 2, batch_first=True)
+    with torch.no_grad():
+        mha.in_proj_weight.copy_(torch.cat([ung.q.weight, ung.kv.weight]))
+        mha.in_proj_bias.copy_(torch.cat([ung.q.bias, ung.kv.bias]))
+        mha.out_proj.weight.copy_(ung.out.weight)
+        mha.out_proj.bias.copy_(ung.out.bias)
+    xn = F.layer_norm(x, (32,), ung.norm.weight, ung.norm.bias)
     out, _ = ung(x, c)
-    assert torch.allclose(out, x + ung.cross_attn(ung.norm(x), ung.memory_kv(c)), atol=1e-6)
+    assert torch.allclose(out, x + mha(xn, c, c, need_weights=False)[0], atol=1e-5)
+    gated, _ = layer(x, c)
+    assert not torch.allclose(gated, out, atol=1e-3)                        # the gate does scale it down
     none, _ = CACLayer(CACConfig(width=32, heads=2, mode="none"))(x, c)
     assert torch.equal(none, x)
     with pytest.raises(ValueError, match="gated"):
         CACLayer(CACConfig(mode="loud"))
+
+
+def test_oat_registers_are_causal_and_read_every_action_step():
+    """Register i may read registers <= i and all action steps, never a later register: that
+    one-way mask is what orders the tokens coarse to fine (gradients show what each reads)."""
+    torch.manual_seed(0)
+    oat = OAT(OATConfig(width=32, heads=2))
+    actions = torch.randn(2, 10, 5, requires_grad=True)
+    z = oat.encode(actions)
+    for i in (0, 3, 7):
+        oat.registers.grad, actions.grad = None, None
+        z[:, i].sum().backward(retain_graph=True)
+        reads = oat.registers.grad.abs().sum(1) > 0                          # (K,)
+        assert reads.tolist() == [j <= i for j in range(8)], (i, reads)
+        assert (actions.grad.abs().sum((0, 2)) > 0).all()                   # every action step
+
+
+def test_vlm_queries_are_causal_among_themselves():
+    torch.manual_seed(0)
+    vlm = VLM(tiny_vlm())
+    b = tiny_batch()
+    z = vlm(b["images"], b["text"], b["state"])[0]["z_hat"]
+    for i in (0, 4, 7):
+        vlm.queries.grad = None
+        z[:, i].sum().backward(retain_graph=True)
+        assert (vlm.queries.grad.abs().sum(1) > 0).tolist() == [j <= i for j in range(8)], i
+
+
+def test_relative_actions_round_trip():
+    p = tiny_policy()
+    state = torch.rand(6, 11)
+    chunk = torch.rand(6, 10, 5)
+    origin = p.origin(state)
+    assert torch.equal(origin, state[:, :4])
+    rel = p.to_relative(chunk, origin)
+    assert torch.allclose(rel[..., :4], chunk[..., :4] - state[:, None, :4]) and torch.equal(rel[..., 4], chunk[..., 4])
+    assert torch.allclose(p.to_absolute(rel, origin), chunk, atol=1e-6)
 
 
 def test_public_shapes():
@@ -285,10 +349,10 @@ def test_tokenizer_handles_unseen_words():
 
 def test_grounding_loss_only_with_targets_and_weight():
     b = tiny_batch()
-    objects = torch.rand(4, 4)
+    objects = torch.rand(4, tiny_vlm().ground_dim)
     for weight, given, expect in ((1.0, True, True), (1.0, False, False), (0.0, True, False)):
         torch.manual_seed(0)
-        p = CACPolicy(ExpertConfig(vlm=tiny_vlm(), ground_weight=weight))
+        p = CACPolicy(PolicyConfig(vlm=tiny_vlm(), ground_weight=weight))
         p.normalizer.fit(torch.rand(50, 5) * 2 - 1)
         info, loss = p({**b, "objects": objects} if given else b)
         assert (info["l_ground"] is not None) == expect

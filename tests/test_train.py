@@ -11,6 +11,7 @@ import torch
 
 import eval as E
 import train as T
+from expert import CACPolicy, config_from_json
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = ["--task", "stack", "--demos", "2", "--oat-steps", "5", "--batch-size", "4", "--width", "32",
@@ -76,29 +77,77 @@ def test_checkpoint_errors_are_clear(data_dir, tmp_path):
         T.main(TINY + ["--steps", "3", "--width", "64", "--data", str(data_dir), "--out", str(out), "--resume"])
     ck.write_bytes(ck.read_bytes()[:1000])                       # a torn file
     with pytest.raises(ValueError, match="corrupt"):
-        E.load_checkpoint(str(ck))
+        CACPolicy.from_checkpoint(str(ck))
     bad = tmp_path / "evil.pt"
     torch.save({"format": "nanovla-1", "config": "{}", "model": {}, "x": object()}, bad)
     with pytest.raises(ValueError, match="corrupt"):                # weights_only refuses arbitrary objects
-        E.load_checkpoint(str(bad))
+        CACPolicy.from_checkpoint(str(bad))
 
 
-def test_checkpoints_from_before_film_and_grounding_still_load(data_dir, tmp_path):
+def old_layout(sd):
+    """A state dict as checkpoints before the stem/patchify split stored it (vlm.patch.* Sequential)."""
+    out = {}
+    for k, v in sd.items():
+        if k.startswith("vlm.stem.convs."):
+            i, rest = k[len("vlm.stem.convs."):].split(".", 1)
+            k = f"vlm.patch.{2 * int(i)}.{rest}"
+        elif k.startswith("vlm.patchify."):
+            k = "vlm.patch.6." + k[len("vlm.patchify."):]
+        elif k.startswith("vlm.stem."):
+            k = "vlm." + k[len("vlm.stem."):]
+        out[k] = v
+    return out
+
+
+def test_checkpoints_from_before_film_grounding_and_the_stem_split_still_load(data_dir, tmp_path):
     out = tmp_path / "run"
     T.main(TINY + ["--steps", "1", "--data", str(data_dir), "--out", str(out)])
     ck = torch.load(out / "stack_cac" / "ckpt.pt", weights_only=True)
+    new_policy = CACPolicy.from_checkpoint(str(out / "stack_cac" / "ckpt.pt"))[0]
+    torch.save({**ck, "model": old_layout(ck["model"])}, tmp_path / "layout.pt")
+    renamed = CACPolicy.from_checkpoint(str(tmp_path / "layout.pt"))[0]          # same weights under old names
+    assert all(torch.equal(a, b) for a, b in zip(new_policy.state_dict().values(), renamed.state_dict().values()))
     meta = json.loads(ck["config"])
     for key in ("film", "ground_dim", "gelu"):           # configs written before these switches existed
         del meta["policy"]["vlm"][key]
-    old = E.CACPolicy(E.config_from_json(json.dumps(meta)))
+    old = CACPolicy(config_from_json(json.dumps(meta)))
     assert not old.vlm.cfg.film and old.vlm.ground is None
     assert old.expert.layers[0].mlp[1].approximate == "tanh"    # the GELU those checkpoints were trained with
-    torch.save({**ck, "config": json.dumps(meta), "model": old.state_dict()}, tmp_path / "old.pt")
-    assert E.load_checkpoint(str(tmp_path / "old.pt"))[0].vlm.ground is None
-    # Resuming it with today's defaults (same flags, other model) must refuse, not switch the model.
+    torch.save({**ck, "config": json.dumps(meta), "model": old_layout(old.state_dict())}, tmp_path / "old.pt")
+    assert CACPolicy.from_checkpoint(str(tmp_path / "old.pt"))[0].vlm.ground is None
+    # Resuming it with today's defaults (same flags, other model) must refuse, not switch the model,
+    # and so must resuming the old module layout (its optimiser state is in the old order).
     os.replace(tmp_path / "old.pt", out / "stack_cac" / "ckpt.pt")
     with pytest.raises(ValueError, match="another model config"):
         T.main(TINY + ["--steps", "1", "--data", str(data_dir), "--out", str(out), "--resume"])
+    os.replace(tmp_path / "layout.pt", out / "stack_cac" / "ckpt.pt")
+    with pytest.raises(ValueError, match="cannot be resumed"):
+        T.main(TINY + ["--steps", "1", "--data", str(data_dir), "--out", str(out), "--resume"])
+
+
+def test_same_weights_whether_the_caches_existed_or_not(tmp_path):
+    """A fresh clone's first run builds the demo and tokenizer caches, later runs load them:
+    both must train the same policy. An interrupted save's temp files go on the next run."""
+    args = TINY + ["--steps", "3", "--data", str(tmp_path / "data")]
+    T.main(args + ["--out", str(tmp_path / "build")])
+    stale = tmp_path / "load" / "stack_cac" / "ckpt.pt.tmp123"
+    stale.parent.mkdir(parents=True)
+    stale.write_bytes(b"half a checkpoint")
+    T.main(args + ["--out", str(tmp_path / "load")])
+    a, b = _weights(tmp_path / "build" / "stack_cac" / "ckpt.pt"), _weights(tmp_path / "load" / "stack_cac" / "ckpt.pt")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert not stale.exists()
+
+
+def test_chunks_are_padded_with_the_last_action_and_masked():
+    acts = np.arange(7 * 2, dtype=np.float32).reshape(7, 2)
+    data = {"episode": np.array([0, 0, 0, 1, 1, 1, 1]), "actions": acts}
+    chunks, mask = T.make_chunks(data, 4)
+    assert chunks.shape == (7, 4, 2) and mask.shape == (7, 4)
+    assert torch.equal(chunks[0], torch.from_numpy(acts[[0, 1, 2, 2]]))        # episode 0 ends at frame 2
+    assert mask[0].tolist() == [True, True, True, False] and mask[2].tolist() == [True, False, False, False]
+    assert torch.equal(chunks[3], torch.from_numpy(acts[3:7])) and mask[3].all()
+    assert torch.equal(chunks[6], torch.from_numpy(acts[[6, 6, 6, 6]]))         # never reads the next episode
 
 
 def test_eval_cli_writes_table_and_videos(data_dir, tmp_path, capsys):
@@ -121,14 +170,14 @@ def test_eval_cli_writes_table_and_videos(data_dir, tmp_path, capsys):
 def test_sensitivity_catches_a_policy_that_ignores_its_cameras(data_dir, tmp_path):
     out = tmp_path / "s"
     T.main(TINY + ["--steps", "2", "--data", str(data_dir), "--out", str(out)])
-    policy, _ = E.load_checkpoint(str(out / "stack_cac" / "ckpt.pt"))
+    policy, _ = CACPolicy.from_checkpoint(str(out / "stack_cac" / "ckpt.pt"))
     with torch.no_grad():
         for prm in policy.parameters():          # a policy whose every input path is open
             prm.add_(torch.randn_like(prm) * 0.1)
     seeing = E.sensitivity(policy, "stack", n=4)
     assert min(seeing.values()) > 0
     with torch.no_grad():
-        policy.vlm.patch[0].weight[:, :3].zero_()  # cut the RGB input: every image gives the same tokens
+        policy.vlm.stem.convs[0].weight[:, :3].zero_()  # cut the RGB input: every image gives the same tokens
     blind = E.sensitivity(policy, "stack", n=4)
     assert blind["front"] < 1e-6 and blind["wrist"] < 1e-6 and blind["noise"] > 0 and blind["instruction"] > 0
 
