@@ -31,6 +31,7 @@ class Progress:
     every `every` seconds when stdout is a file (a log must not look hung, nor fill with bars)."""
 
     def __init__(self, what, total, every=15.0, enabled=True):
+        enabled = enabled and os.environ.get("RANK", "0") == "0"       # one line per DDP run, not per rank
         self.what, self.total, self.every, self.enabled = what, total, every, enabled
         self.tty = enabled and sys.stdout.isatty()
         self.t0 = self.last = time.time()
@@ -149,7 +150,7 @@ def sensitivity(policy, task, n=32, seed0=TEST_SEED0):
     """Does the policy look? Mean shift (cm) of the first chunk's xy path on n held-out first
     frames when one input is swapped with another episode's, next to the shift from a new
     flow-noise seed. A policy that ignores its cameras moves more with the noise than with
-    the images (DESIGN.md: a low loss can hide exactly this)."""
+    the images (a low loss can hide exactly this: docs/EXPERIMENTS.md, the prototype)."""
     env = sim_ur7e.UR7eEnv(task)
     obs = [env.reset(seed=seed0 + i)[0] for i in range(n)]
     env.close()

@@ -111,12 +111,10 @@ class ActionExpert(nn.Module):
         self.act_in = nn.Linear(cfg.action_dim, D)
         self.act_pos = nn.Parameter(torch.randn(cfg.horizon, D) * 0.02)
         self.time_mlp = nn.Sequential(nn.Linear(D, D), nn.SiLU(), nn.Linear(D, D))
-        # The VLM's pooled prefix summary joins the time in the adaptive norm (DiT's adaLN adds
-        # its class embedding the same way, arXiv 2212.09748). Deviation from pi0.5, which
-        # conditions only through attention: trained from scratch, attention alone left the
-        # first chunk independent of the cameras (swapping images moved it 0.2 cm, a new
-        # noise seed 7.5 cm); in a probe a direct readout memorised 540 first frames in 400
-        # steps where attention pooling over the same tokens did not.
+        # The VLM's pooled prefix summary joins the time in the adaptive norm, as DiT's adaLN adds
+        # its class embedding (arXiv 2212.09748). A deviation from pi0.5, which conditions only
+        # through attention: trained from scratch, attention alone left the first chunk blind
+        # to the cameras.
         self.obs_in = nn.Sequential(nn.LayerNorm(3 * D), nn.Linear(3 * D, D))
         self.layers = nn.ModuleList([ExpertLayer(D, v.heads, cac, v.gelu) for _ in range(v.layers)])
         self.out = nn.Sequential(nn.LayerNorm(D), nn.Linear(D, cfg.action_dim))
@@ -155,7 +153,7 @@ class CACPolicy(nn.Module):
     def __init__(self, cfg: PolicyConfig):
         super().__init__()
         self.cfg = cfg = resolved(cfg)             # a copy: the caller's config is never changed
-        self.mode, self.latent = VARIANTS[cfg.variant]             # a copy: the caller's config is never changed
+        self.mode, self.latent = VARIANTS[cfg.variant]
         self.vlm = VLM(cfg.vlm)
         self.expert = ActionExpert(cfg)
         self.phi_c = LatentProjector(CACConfig(width=cfg.vlm.width, latent_dim=cfg.vlm.latent_dim,

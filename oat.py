@@ -101,9 +101,8 @@ class OAT(nn.Module):
         self.cfg = cfg
         D, K, H = cfg.width, cfg.n_tokens, cfg.horizon
         self.normalizer = Normalizer(cfg.action_dim)
-        # Per-dimension weights of the reconstruction loss (set_loss_weight). In min/max units
-        # the gripper's variance is ~30x that of x or yaw, and unweighted OAT on our demos never
-        # learnt x and yaw at all (held-out error = their variance), so z carried no position.
+        # Per-dimension weights of the reconstruction loss (set_loss_weight): unweighted, the
+        # gripper's large variance owned the loss and z never learnt where to go (x, yaw).
         self.register_buffer("loss_weight", torch.ones(cfg.action_dim))
         self.act_in = nn.Linear(cfg.action_dim, D)
         self.register_buffer("act_pos", sincos(H, D), persistent=False)
@@ -126,8 +125,7 @@ class OAT(nn.Module):
         self.register_buffer("dec_mask", torch.triu(torch.ones(H, H, dtype=torch.bool), 1), persistent=False)
         self.dec_head = nn.Sequential(nn.LayerNorm(D), nn.Linear(D, cfg.action_dim))
         # Decoder head zero-initialised as in the official OAT. The encoder head keeps the
-        # default init: zero-init starts every code at 0 and, measured on our stack demos,
-        # left held-out MSE at 0.26 after 400 steps against 0.058 with the default init.
+        # default init: zero init starts every code at 0, and the tokenizer learnt far slower.
         nn.init.zeros_(self.dec_head[1].weight)
         nn.init.zeros_(self.dec_head[1].bias)
 

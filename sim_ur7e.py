@@ -524,9 +524,8 @@ class ScriptedExpert:
             # DART (arXiv 1703.09327): execute a perturbed action, label the clean one. Besides
             # white noise, a drift resampled every second pushes the arm off its path while it is
             # still > 3 cm from the phase goal, so the demos show how to recover from misalignment.
-            # The drift turns the gripper too (0.25 rad std at noise 0.005), and keeps turning it
-            # through the descent and the close: policies sat at the block 10-35 deg off in yaw
-            # and never closed, a state no demo showed while the expert waited to be square.
+            # The drift turns the gripper too, through the descent and the close: policies that
+            # never saw a yawed-off approach sat beside the block and never closed.
             if env.steps % 10 == 0:
                 self.drift = self.rng.normal(0, 4 * self.noise, 4) * [1, 1, 1, 12.5]
             far = self.phase in ("approach", "move") and np.linalg.norm(self.goal - self.cmd[:3]) > 0.03

@@ -64,6 +64,8 @@ def parse_args(argv=None):
                    help="brightness augmentation: gain exp(U(-x, x)) per training image (0 = off)")
     p.add_argument("--compile", action="store_true", help="torch.compile the training step (compiles for a minute first)")
     p.add_argument("--save-every", type=int, default=500, help="checkpoint interval in steps")
+    p.add_argument("--keep-every", type=int, default=0,
+                   help="also keep the EMA weights every N steps as ckpt_stepN.pt (learning curves; 0 = off)")
     return p.parse_args(argv)
 
 
@@ -142,7 +144,7 @@ def load_or_make_demos(args, log):
             log(f"demos: cache {path} unreadable ({e!r}); rebuilding")
     seeds = list(sim_ur7e.training_seeds(args.seed, args.demos))
     t0, ctx = time.time(), torch.multiprocessing.get_context("spawn")
-    counter, bar = ctx.Value("i", 0), Progress("demos", args.demos, enabled=log is not None)
+    counter, bar = ctx.Value("i", 0), Progress("demos", args.demos)
     with ctx.Pool(2, initializer=_init_worker, initargs=(counter,)) as pool:       # one worker per core
         job = pool.map_async(_demo_worker, [(args.task, seeds[i::2]) for i in range(2)])
         while not job.ready():
@@ -213,7 +215,7 @@ def fit_oat(oat, x, m, args, log):
     sched = torch.optim.lr_scheduler.LambdaLR(  # 50-step warmup, cosine decay
         opt, lambda s: min(1.0, (s + 1) / 50) * 0.5 * (1 + math.cos(math.pi * s / args.oat_steps)))
     g = torch.Generator().manual_seed(args.seed)
-    bar, t0 = Progress("oat", args.oat_steps, enabled=log is not None), time.time()
+    bar, t0 = Progress("oat", args.oat_steps), time.time()
     for step in range(args.oat_steps):
         i = torch.randint(len(x), (128,), generator=g)
         _, loss = oat(x[i], m[i])
@@ -288,7 +290,7 @@ def lr_at(step, args):
 
 def run_key(args):
     """The settings a checkpoint must share with the run that resumes it."""
-    skip = {"resume", "save_every", "eval_episodes", "device", "out", "data", "compile"}
+    skip = {"resume", "save_every", "keep_every", "eval_episodes", "device", "out", "data", "compile"}
     return {k: v for k, v in sorted(vars(args).items()) if k not in skip}
 
 
@@ -335,6 +337,9 @@ class Trainer:
                          "optimizer": self.opt.state_dict(), "step": self.step, "rng": rngs,
                          "torch_rng": torch.get_rng_state(), "config": self.config_json, "format": CHECKPOINT_FORMAT},
                         self.path)
+            if self.args.keep_every and self.step % self.args.keep_every == 0:
+                save_atomic({"model": self.ema.state_dict(), "step": self.step, "config": self.config_json,
+                             "format": CHECKPOINT_FORMAT}, self.path.replace("ckpt.pt", f"ckpt_step{self.step}.pt"))
 
     def update_ema(self):
         with torch.no_grad():
@@ -346,7 +351,7 @@ def train_loop(trainer, model, tensors, args, log_f, log):
     """The optimisation steps; a log.jsonl record every 50 steps, a checkpoint every save_every."""
     policy, opt, step0 = trainer.policy, trainer.opt, trainer.step
     local_b, device = args.batch_size // trainer.world, policy.normalizer.low.device
-    bar, t0 = Progress("policy", args.steps, enabled=log_f is not None), time.time()
+    bar, t0, losses = Progress("policy", args.steps), time.time(), ""
     while trainer.step < args.steps:
         for gp in opt.param_groups:
             gp["lr"] = lr_at(trainer.step, args)
@@ -367,17 +372,18 @@ def train_loop(trainer, model, tensors, args, log_f, log):
             log_f.write(json.dumps(rec) + "\n")
             log_f.flush()
             fmt = lambda v: "-" if v is None else f"{v:.4f}"
-            bar.update(step, f"loss {fmt(rec['loss'])} l_act {fmt(rec['l_act'])} l_align {fmt(rec['l_align'])} "
-                             f"l_ground {fmt(rec['l_ground'])} gate {[round(g, 4) for g in rec['gate']]}")
-        if step % args.save_every == 0 or step == args.steps:
+            losses = (f"loss {fmt(rec['loss'])} l_act {fmt(rec['l_act'])} l_align {fmt(rec['l_align'])} "
+                      f"l_ground {fmt(rec['l_ground'])} gate {[round(g, 4) for g in rec['gate']]}")
+        bar.update(step, losses)
+        if step % args.save_every == 0 or step == args.steps or (args.keep_every and step % args.keep_every == 0):
             trainer.save()
     log(f"trained {args.steps} steps in {(time.time() - t0) / 60:.1f} min; checkpoint {trainer.path}")
 
 
 # ---------------------------------------------------------------------------- the pipeline
 def forecast_minutes(args, device):
-    """A rough forecast of the whole run: a few steps of each phase timed here, times their count."""
-    def timed(fn, n):
+    """A rough forecast of the run: one demo episode and a few steps of each model, timed here."""
+    def timed(fn, n=2):
         fn()
         t0 = time.perf_counter()
         for _ in range(n):
@@ -387,21 +393,19 @@ def forecast_minutes(args, device):
     env = sim_ur7e.UR7eEnv(args.task)
     episode = timed(lambda: sim_ur7e.run_episode(env, sim_ur7e.ScriptedExpert(env).act, 0), 1)
     env.close()
-    with torch.random.fork_rng(devices=[]):
+    B, dev = args.batch_size, {"device": device}
+    batch = {"images": torch.randint(0, 256, (B, 2, 64, 64, 3), dtype=torch.uint8, **dev), "state": torch.rand(B, 1, **dev),
+             "text": torch.ones(B, VLMConfig.max_text, dtype=torch.long, **dev), "actions": torch.rand(B, CHUNK, 5, **dev),
+             "action_mask": torch.ones(B, CHUNK, **dev), "z_oat": torch.rand(B, 8, 4, **dev)}
+    with torch.random.fork_rng(devices=[]):                  # the run's own RNG stream stays untouched
         oat = OAT(OATConfig()).to(device)
-        oat_step = timed(lambda: oat(torch.rand(128, CHUNK, 5, device=device))[1].backward(), 3)
+        oat_step = timed(lambda: oat(batch["actions"][:1].expand(128, -1, -1))[1].backward())
         vlm = VLMConfig(width=args.width, layers=args.layers, heads=args.heads, vocab=sim_ur7e.instruction_vocabulary())
         policy = CACPolicy(PolicyConfig(variant=args.variant, vlm=vlm)).to(device)
-        B = args.batch_size
-        batch = {"images": torch.randint(0, 256, (B, 2, 64, 64, 3), dtype=torch.uint8, device=device),
-                 "text": torch.ones(B, vlm.max_text, dtype=torch.long, device=device), "state": torch.rand(B, 1, device=device),
-                 "actions": torch.rand(B, CHUNK, 5, device=device), "action_mask": torch.ones(B, CHUNK, device=device),
-                 "z_oat": torch.rand(B, 8, 4, device=device)}
-        step = timed(lambda: policy(batch)[1].backward(), 2) * 1.1       # + the optimiser and the EMA
-    demos = 0 if os.path.exists(path) else args.demos * episode / 2      # two worker processes
-    tokenizer = 0 if glob.glob(os.path.join(args.data, f"oat_{key}_*_{args.oat_steps}_v{OAT_VERSION}.pt")) \
-        else args.oat_steps * oat_step
-    return {"demos": demos / 60, "oat": tokenizer / 60, "policy": args.steps * step / 60,
+        step = timed(lambda: policy(batch)[1].backward()) * 1.1       # + the optimiser and the EMA
+    cached = glob.glob(os.path.join(args.data, f"oat_{key}_*_{args.oat_steps}_v{OAT_VERSION}.pt"))
+    return {"demos": 0 if os.path.exists(path) else args.demos * episode / 2 / 60,      # two worker processes
+            "oat": 0 if cached else args.oat_steps * oat_step / 60, "policy": args.steps * step / 60,
             "eval": args.eval_episodes * 2 * episode / 60}
 
 

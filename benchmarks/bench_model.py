@@ -11,7 +11,7 @@ import torch  # noqa: E402
 from torch.utils.flop_counter import FlopCounterMode, sdpa_backward_flop_count, sdpa_flop_count  # noqa: E402
 
 import sim_ur7e  # noqa: E402
-from expert import CACPolicy, ExpertConfig  # noqa: E402
+from expert import CACPolicy, PolicyConfig  # noqa: E402
 from vlm import VLMConfig  # noqa: E402
 
 
@@ -44,7 +44,7 @@ def main():
     ap.add_argument("--compile-train", action="store_true", help="also time the torch.compile-d training step (slow to start)")
     args = ap.parse_args()
     torch.manual_seed(0)
-    policy = CACPolicy(ExpertConfig(variant=args.variant, vlm=VLMConfig(
+    policy = CACPolicy(PolicyConfig(variant=args.variant, vlm=VLMConfig(
         width=args.width, heads=args.heads, vocab=tuple(sim_ur7e.instruction_vocabulary()))))
     policy.normalizer.fit(torch.rand(100, 5))
     B = args.batch_size
