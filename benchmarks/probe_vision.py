@@ -64,7 +64,7 @@ def main():
     ap.add_argument("--test", type=int, default=300, help="held-out scenes (seeds from 10**6)")
     ap.add_argument("--steps", type=int, default=1200, help="AdamW steps at batch 64")
     args = ap.parse_args()
-    tr, te = scenes(args.task, range(args.train)), scenes(args.task, range(10**6, 10**6 + args.test))
+    tr, te = scenes(args.task, range(args.train)), scenes(args.task, range(sim_ur7e.TEST_SEED0, sim_ur7e.TEST_SEED0 + args.test))
     mu, sd = tr[2].mean(0), tr[2].std(0)
     mean_err = ((te[2] - mu).reshape(-1, 2, 2).norm(dim=-1).mean(0) * 100).tolist()
     print(f"{args.task}: {args.train} train / {args.test} held-out scenes; predicting the training mean: "
