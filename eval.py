@@ -42,9 +42,9 @@ class Progress:
         if not self.enabled or (not finished and now - self.last < (0.5 if self.tty else self.every)):
             return
         self.last, elapsed = now, now - self.t0
-        eta = elapsed / done * (self.total - done) if done else float("nan")
+        eta = f"{elapsed / done * (self.total - done) / 60:.1f} min" if done else "?"
         msg = f"{self.what}: {done}/{self.total} ({done / max(self.total, 1):.0%}) {elapsed / 60:.1f} min, " \
-              f"eta {eta / 60:.1f} min{' ' + extra if extra else ''}"
+              f"eta {eta}{' ' + extra if extra else ''}"
         print(("\r" + msg + "\x1b[K") if self.tty else msg, end="\n" if finished or not self.tty else "", flush=True)
 
 

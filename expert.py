@@ -45,6 +45,7 @@ class PolicyConfig:
     # than a pretrained VLM's, and an expert that only ever saw z_oat leant on it.
     mem_self_frac: float = 0.5
     n_action_steps: int = 2      # actions executed per chunk before replanning
+    summary_adaln: bool = True   # the VLM summary joins the flow time in adaLN (False: the paper's expert)
     state_indices: tuple = (4,)  # which sim state entries the policy sees: the gripper opening only
     # Chunks are predicted relative to the TCP pose at the chunk's first frame (x, y, z, yaw =
     # state 0-3) and turned back into absolute targets at execution, as a robot controller
@@ -115,7 +116,7 @@ class ActionExpert(nn.Module):
         # its class embedding (arXiv 2212.09748). A deviation from pi0.5, which conditions only
         # through attention: trained from scratch, attention alone left the first chunk blind
         # to the cameras.
-        self.obs_in = nn.Sequential(nn.LayerNorm(3 * D), nn.Linear(3 * D, D))
+        self.obs_in = nn.Sequential(nn.LayerNorm(3 * D), nn.Linear(3 * D, D)) if cfg.summary_adaln else None
         self.layers = nn.ModuleList([ExpertLayer(D, v.heads, cac, v.gelu) for _ in range(v.layers)])
         self.out = nn.Sequential(nn.LayerNorm(D), nn.Linear(D, cfg.action_dim))
         self.width = D
@@ -123,7 +124,8 @@ class ActionExpert(nn.Module):
     def modulation(self, t, obs):
         """t (B,), obs (B, 3D) VLM summary -> per layer the adaLN (s1, b1, s2, b2), each (B, 1, D).
         It does not depend on x_t, so the sampler computes it for all Euler steps in one batch."""
-        temb = self.time_mlp(time_embedding(t, self.width)) + self.obs_in(obs)
+        temb = self.time_mlp(time_embedding(t, self.width))
+        temb = temb if self.obs_in is None else temb + self.obs_in(obs)
         return [layer.ada(temb)[:, None].chunk(4, -1) for layer in self.layers]
 
     def memory_kv(self, c):

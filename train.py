@@ -60,6 +60,9 @@ def parse_args(argv=None):
                    help="weight of the VLM's grounding loss on the named objects' poses (0 = off, the paper's loss only)")
     p.add_argument("--norm-quantile", type=float, default=PolicyConfig.norm_quantile,
                    help="action normaliser range: the q / 1-q quantiles (openpi's q01/q99), or min/max with 0")
+    p.add_argument("--no-film", action="store_true", help="the instruction does not FiLM the conv stem (the paper's VLM)")
+    p.add_argument("--no-summary-adaln", action="store_true",
+                   help="the expert reads the VLM only through attention, not also its summary in adaLN (the paper's)")
     p.add_argument("--light-aug", type=float, default=0.0,
                    help="brightness augmentation: gain exp(U(-x, x)) per training image (0 = off)")
     p.add_argument("--compile", action="store_true", help="torch.compile the training step (compiles for a minute first)")
@@ -231,12 +234,12 @@ def fit_oat(oat, x, m, args, log):
 # ---------------------------------------------------------------------------- 3. policy
 def build_policy(args, data, device):
     """The policy, its config and its action normaliser, fitted on relative chunks."""
-    vlm_cfg = VLMConfig(width=args.width, layers=args.layers, heads=args.heads,
+    vlm_cfg = VLMConfig(width=args.width, layers=args.layers, heads=args.heads, film=not args.no_film,
                         vocab=tuple(sim_ur7e.instruction_vocabulary()),
                         ground_dim=data["objects"].shape[1] if args.ground_weight > 0 else 0)
     cfg = PolicyConfig(variant=args.variant, vlm=vlm_cfg, action_dim=data["actions"].shape[-1],
                        mem_self_frac=args.mem_self_frac, ground_weight=args.ground_weight,
-                       norm_quantile=args.norm_quantile, horizon=CHUNK)
+                       norm_quantile=args.norm_quantile, horizon=CHUNK, summary_adaln=not args.no_summary_adaln)
     torch.manual_seed(args.seed)
     policy = CACPolicy(cfg).to(device)
     chunks, masks = make_chunks(data, CHUNK)

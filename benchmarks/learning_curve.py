@@ -13,14 +13,23 @@ import argparse
 import glob
 import json
 import os
+import subprocess
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
 import torch  # noqa: E402
 
 import sim_ur7e  # noqa: E402
 from eval import evaluate  # noqa: E402
 from expert import CACPolicy  # noqa: E402
+
+
+def commit():
+    try:
+        return subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, text=True).strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
 
 
 def checkpoints(run):
@@ -37,9 +46,10 @@ def plot(records, path):
         rs = sorted((r for r in records if r["run"] == run), key=lambda r: r["step"])
         steps, sr = [r["step"] for r in rs], [100 * r["success"] for r in rs]
         err = [[100 * (r["success"] - r["ci95"][0]) for r in rs], [100 * (r["ci95"][1] - r["success"]) for r in rs]]
-        ax.errorbar(steps, sr, yerr=err, marker="o", capsize=3, label=f"{os.path.basename(run)} (--steps {rs[0]['steps']})")
+        label = f"{rs[0]['task']}, --steps {rs[0]['steps']} --batch-size {rs[0]['batch_size']}"
+        ax.errorbar(steps, sr, yerr=err, marker="o", capsize=3, label=label)
     ax.set_xlabel("policy training step")
-    ax.set_ylabel("validation success (%)")
+    ax.set_ylabel(f"validation success (%), {records[0]['episodes']} episodes")
     ax.set_ylim(0, 102)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
@@ -50,7 +60,7 @@ def plot(records, path):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--runs", nargs="+", required=True, help="run folders (out/<task>_<variant>)")
+    ap.add_argument("--runs", nargs="*", default=[], help="run folders (out/<task>_<variant>); none: only re-plot --json")
     ap.add_argument("--episodes", type=int, default=100, help="validation episodes per checkpoint")
     ap.add_argument("--seed", type=int, default=sim_ur7e.VAL_SEED0, help="first validation seed")
     ap.add_argument("--json", default=os.path.join("results", "learning_curve.json"), help="records (kept, extended)")
@@ -68,7 +78,8 @@ def main():
                 continue
             torch.manual_seed(0)
             res = evaluate(policy, ck["meta"]["task"], args.episodes, args.seed)
-            records.append({"run": run, "step": ck["step"], "steps": meta["steps"], "task": ck["meta"]["task"],
+            records.append({"run": run, "step": ck["step"], "steps": meta["steps"], "batch_size": meta["batch_size"],
+                            "task": ck["meta"]["task"], "commit": commit(),
                             "episodes": res["episodes"], "seed0": args.seed, "success": res["success"],
                             "ci95": res["ci95"], "outcomes": res["outcomes"]})
             print(f"{path}: step {ck['step']} of {meta['steps']}: {res['success']:.0%} "

@@ -1,4 +1,5 @@
 """End to end: tiny demos -> OAT -> policy -> checkpoint -> resume -> eval; bad input; DDP."""
+import dataclasses
 import json
 import math
 import os
@@ -247,3 +248,18 @@ def test_light_augmentation_scales_each_image_within_its_range():
     assert torch.equal(out.amax((2, 3, 4)), out.amin((2, 3, 4)))         # uniform within an image
     assert per_image.min() >= 100 * math.exp(-0.5) - 1 and per_image.max() <= 100 * math.exp(0.5) + 1
     assert per_image.std() > 10                                          # and the gains differ
+
+
+def test_paper_pure_flags_switch_off_film_and_the_summary_path(data_dir, tmp_path):
+    out = tmp_path / "pure"
+    T.main(TINY + ["--steps", "1", "--no-film", "--no-summary-adaln", "--data", str(data_dir), "--out", str(out)])
+    policy, _ = CACPolicy.from_checkpoint(str(out / "stack_cac" / "ckpt.pt"))
+    assert not policy.vlm.cfg.film and not hasattr(policy.vlm.stem, "film")
+    assert not policy.cfg.summary_adaln and policy.expert.obs_in is None
+    with_summary = CACPolicy(dataclasses.replace(policy.cfg, summary_adaln=True))
+    t, summary = torch.full((2,), 0.5), torch.randn(2, 3 * 32)
+    for p, reads in ((policy, False), (with_summary, True)):
+        with torch.no_grad():
+            p.expert.layers[0].ada.weight.normal_()            # zero-initialised: open it
+        a, b = p.expert.modulation(t, summary)[0][0], p.expert.modulation(t, 0 * summary)[0][0]
+        assert torch.equal(a, b) != reads
