@@ -397,10 +397,11 @@ def forecast_minutes(args, device):
     episode = timed(lambda: sim_ur7e.run_episode(env, sim_ur7e.ScriptedExpert(env).act, 0), 1)
     env.close()
     B, dev = args.batch_size, {"device": device}
-    batch = {"images": torch.randint(0, 256, (B, 2, 64, 64, 3), dtype=torch.uint8, **dev), "state": torch.rand(B, 1, **dev),
-             "text": torch.ones(B, VLMConfig.max_text, dtype=torch.long, **dev), "actions": torch.rand(B, CHUNK, 5, **dev),
-             "action_mask": torch.ones(B, CHUNK, **dev), "z_oat": torch.rand(B, 8, 4, **dev)}
     with torch.random.fork_rng(devices=[]):                  # the run's own RNG stream stays untouched
+        batch = {"images": torch.randint(0, 256, (B, 2, 64, 64, 3), dtype=torch.uint8, **dev),
+                 "state": torch.rand(B, 1, **dev), "text": torch.ones(B, VLMConfig.max_text, dtype=torch.long, **dev),
+                 "actions": torch.rand(B, CHUNK, 5, **dev), "action_mask": torch.ones(B, CHUNK, **dev),
+                 "z_oat": torch.rand(B, 8, 4, **dev)}
         oat = OAT(OATConfig()).to(device)
         oat_step = timed(lambda: oat(batch["actions"][:1].expand(128, -1, -1))[1].backward())
         vlm = VLMConfig(width=args.width, layers=args.layers, heads=args.heads, vocab=sim_ur7e.instruction_vocabulary())
