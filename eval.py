@@ -207,13 +207,18 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
+def refuse_training_seeds(ck, seed0, episodes, path):
+    """Evaluation seeds seed0 .. seed0 + episodes - 1 must miss the checkpoint's training seeds."""
+    train_seeds = sim_ur7e.training_seeds(ck["meta"]["run"]["seed"], ck["meta"]["run"]["demos"])
+    if range(max(seed0, train_seeds.start), min(seed0 + episodes, train_seeds.stop)):
+        raise SystemExit(f"seeds {seed0}..{seed0 + episodes - 1} overlap {path}'s training seeds "
+                         f"{train_seeds.start}..{train_seeds.stop - 1}; use >= {TEST_SEED0} (test) or a disjoint range")
+
+
 def load_for_eval(path, args):
     """The checkpoint's EMA policy, checked against the requested seeds and overrides."""
     policy, ck = CACPolicy.from_checkpoint(path)
-    train_seeds = sim_ur7e.training_seeds(ck["meta"]["run"]["seed"], ck["meta"]["run"]["demos"])
-    if range(max(args.seed, train_seeds.start), min(args.seed + args.episodes, train_seeds.stop)):
-        raise SystemExit(f"seeds {args.seed}..{args.seed + args.episodes - 1} overlap {path}'s training seeds "
-                         f"{train_seeds.start}..{train_seeds.stop - 1}; use >= {TEST_SEED0} (test) or a disjoint range")
+    refuse_training_seeds(ck, args.seed, args.episodes, path)
     if args.n_action_steps is not None:
         if not 1 <= args.n_action_steps <= policy.cfg.horizon:
             raise SystemExit(f"--n-action-steps {args.n_action_steps}: choose 1..{policy.cfg.horizon} (the chunk)")

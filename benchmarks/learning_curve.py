@@ -21,7 +21,7 @@ sys.path.insert(0, ROOT)
 import torch  # noqa: E402
 
 import sim_ur7e  # noqa: E402
-from eval import evaluate  # noqa: E402
+from eval import evaluate, refuse_training_seeds  # noqa: E402
 from expert import CACPolicy  # noqa: E402
 
 
@@ -71,9 +71,7 @@ def main():
         for path in checkpoints(run):
             policy, ck = CACPolicy.from_checkpoint(path)
             meta = ck["meta"]["run"]
-            seeds = sim_ur7e.training_seeds(meta["seed"], meta["demos"])
-            if range(max(args.seed, seeds.start), min(args.seed + args.episodes, seeds.stop)):
-                raise SystemExit(f"validation seeds overlap {path}'s training seeds; choose another --seed")
+            refuse_training_seeds(ck, args.seed, args.episodes, path)
             if any(r["run"] == run and r["step"] == ck["step"] and r["episodes"] == args.episodes for r in records):
                 continue
             torch.manual_seed(0)
