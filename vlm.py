@@ -218,7 +218,13 @@ class VLM(nn.Module):
         Returns ({z_hat (B, K, C) | None, prefix_kv [(k, v) per layer, each (B, h, N, d)],
         prefix_valid (B, N), summary (B, 3D), ground (B, ground_dim) | None}, align loss | None)."""
         B = images.shape[0]
-        x = torch.cat([self.embed_images(images, text), self.word_emb(text) + self.text_pos[:text.shape[1]],
+        img = self.embed_images(images, text)                     # FiLM reads all max_text word slots
+        # Pad slots are masked as keys and read by nothing, so the columns that no instruction in
+        # the batch uses are dropped before the transformer: the same outputs, and with ~9 words in
+        # 16 slots each block runs on 52 tokens instead of 59 (a quarter less time: attention and
+        # the MLP's working set shrink together).
+        text = text[:, :max(1, int((text != 0).sum(1).max()))]                         # (B, L')
+        x = torch.cat([img, self.word_emb(text) + self.text_pos[:text.shape[1]],
                        self.state_in(state)[:, None], self.queries.expand(B, -1, -1)], 1)  # (B, N+K, D)
         mask, valid = self.attention_mask(text != 0)
         N, prefix_kv = valid.shape[1], []

@@ -42,6 +42,22 @@ def test_prefix_never_reads_the_queries():
     assert vlm.stem.convs[0].weight.grad.abs().max() > 0                        # the check itself can fail
 
 
+def test_unused_pad_columns_are_dropped_without_changing_the_outputs():
+    # An instruction's outputs must not depend on how long the others in its batch are: alone,
+    # its pad columns are dropped; beside an 8-word one, none are.
+    torch.manual_seed(0)
+    vlm = VLM(tiny_vlm()).eval()
+    img, state = tiny_batch(2)["images"], torch.rand(2, 1)
+    alone = vlm.tokenizer(["stack the red block", "stack the blue block"])
+    beside = vlm.tokenizer(["stack the red block", "stack the red block on the blue block"])
+    with torch.no_grad():
+        a, _ = vlm(img, alone, state)
+        b, _ = vlm(img, beside, state)
+    assert a["prefix_valid"].shape[1] + 4 == b["prefix_valid"].shape[1]
+    for key in ("z_hat", "summary", "ground"):
+        assert torch.allclose(a[key][0], b[key][0], atol=1e-5), key
+
+
 def test_film_conditions_the_stem_on_word_order():
     torch.manual_seed(0)
     vlm = VLM(tiny_vlm())
