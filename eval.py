@@ -2,6 +2,7 @@
 
     python eval.py                              # every checkpoint under out/
     python eval.py --checkpoint out/stack_cac/ckpt.pt --episodes 100 --perturb camera=0.5
+    python eval.py --suite plus                 # the robustness table: 11 conditions x --episodes
 
 Prints task, variant, episodes, success with a 95% Wilson interval, mean episode length
 and ms per action chunk; writes the table as JSON and Markdown and GIFs of both cameras
@@ -181,8 +182,8 @@ def parse_perturb(items):
     out = {}
     for item in items or []:
         name, _, sev = item.partition("=")
-        if name not in sim_ur7e.PERTURBATIONS:
-            raise SystemExit(f"unknown perturbation {name!r}; choose from {sim_ur7e.PERTURBATIONS}")
+        if name not in sim_ur7e.PERTURBATIONS + sim_ur7e.EVAL_ONLY:
+            raise SystemExit(f"unknown perturbation {name!r}; choose from {sim_ur7e.PERTURBATIONS + sim_ur7e.EVAL_ONLY}")
         try:
             out[name] = float(sev)
         except ValueError:
@@ -198,7 +199,11 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=TEST_SEED0,
                    help=f"first evaluation seed ({TEST_SEED0} and up: the held-out test seeds; validation seeds start "
                         f"at {sim_ur7e.VAL_SEED0}; seeds that meet the checkpoint's training seeds are refused)")
-    p.add_argument("--perturb", nargs="*", metavar="DIM=SEVERITY", help=f"any of {sim_ur7e.PERTURBATIONS}")
+    p.add_argument("--perturb", nargs="*", metavar="DIM=SEVERITY",
+                   help=f"any of {sim_ur7e.PERTURBATIONS + sim_ur7e.EVAL_ONLY}, drawn from the test ranges")
+    p.add_argument("--suite", choices=("plus",), default=None,
+                   help="plus: clean + the seven perturbation dimensions at the test ranges + unseen words + combined "
+                        "+ grounding, --episodes each; writes eval_suite_plus.json/.md")
     p.add_argument("--video", action="store_true", help="save GIFs of one success and one failure")
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the sampler (tens of seconds per batch size; ms/chunk is then compiled)")
@@ -228,6 +233,48 @@ def load_for_eval(path, args):
     return policy, ck
 
 
+# The plus suite (LIBERO-Plus, arXiv 2510.13626): the clean scene, each of the seven dimensions
+# at the test ranges, words no training instruction has, several dimensions at once, and the
+# same scene with the instruction naming another block. Every condition runs the same episode
+# seeds, and a perturbed scene is that seed's clean scene plus the perturbation: paired.
+SUITE = {"Clean": {}, "Camera": {"camera": 1.0}, "Robot": {"robot_init": 1.0}, "Language": {"language": 1.0},
+         "Light": {"lighting": 1.0}, "Background": {"background": 1.0}, "Noise": {"noise": 1.0},
+         "Layout": {"layout": 1.0}, "Unseen words": {"paraphrase": 1.0},
+         "Combined": {"camera": 1.0, "lighting": 1.0, "noise": 1.0, "layout": 1.0}, "Grounding": {"grounding": 1.0}}
+DIMENSIONS = ("Camera", "Robot", "Language", "Light", "Background", "Noise", "Layout")     # the paper's Avg.
+
+
+def run_suite(policy, ck, path, args):
+    """One checkpoint on every SUITE condition; a record with per-episode outcomes for each."""
+    task, conditions = ck["meta"]["task"], {}
+    for name, perturb in SUITE.items():
+        print(f"suite: {name} {perturb or ''}", flush=True)
+        res = evaluate(policy, task, args.episodes, args.seed, perturb or None)
+        conditions[name] = {"perturb": perturb, **{k: res[k] for k in ("episodes", "success", "ci95", "task_score",
+                                                                       "mean_length", "outcomes")}}
+    setting = ck["meta"]["run"].get("setting", "clean")
+    return {"task": task, "variant": policy.cfg.variant, "setting": "plus-trained" if setting == "plus" else "zero-shot",
+            "checkpoint": path, "step": ck["step"], "seed0": args.seed, "conditions": conditions}
+
+
+def print_suite(records):
+    """The paper's robustness table (success with 95% Wilson intervals); returns it as Markdown."""
+    cols = ["Clean", *DIMENSIONS, "Avg.", "Unseen words", "Combined", "Grounding"]
+    lines = ["| task | variant | setting | " + " | ".join(cols) + " |", "|---" * (3 + len(cols)) + "|"]
+    for r in records:
+        c = r["conditions"]
+        cell = lambda name: f"{c[name]['success']:.0%} [{c[name]['ci95'][0]:.0%}, {c[name]['ci95'][1]:.0%}]"
+        avg = np.mean([c[d]["success"] for d in DIMENSIONS])
+        # LIBERO-Plus: combinations hurt more than the product of the single dimensions' rates.
+        product = np.prod([c[d]["success"] for d in ("Camera", "Light", "Noise", "Layout")])
+        cells = [cell(n) for n in ("Clean", *DIMENSIONS)] + [f"{avg:.1%}", cell("Unseen words"),
+                                                              f"{cell('Combined')} (product {product:.0%})", cell("Grounding")]
+        lines.append(f"| {r['task']} | {r['variant']} | {r['setting']} | " + " | ".join(cells) + " |")
+    table = "\n".join(lines)
+    print(table)
+    return table
+
+
 def print_report(rows):
     """The results table, the input-sensitivity line and the gate profile; returns the table."""
     metric = {"stack": "Stacking SR", "pick_place": "Full SR"}
@@ -254,11 +301,22 @@ def print_report(rows):
 def main(argv=None):
     args = parse_args(argv)
     perturb = parse_perturb(args.perturb)
+    if args.suite and perturb:
+        raise SystemExit("--suite runs its own perturbations; drop --perturb")
     paths = args.checkpoint or sorted(glob.glob(os.path.join(args.out, "*", "ckpt.pt")))
     if not paths:
         raise SystemExit(f"no checkpoints found under {args.out}/*/ckpt.pt; run python train.py first")
     print(f"machine: {machine_line()}", flush=True)
     torch.manual_seed(0)
+    if args.suite:
+        records = [run_suite(*load_for_eval(path, args), path, args) for path in paths]
+        table = print_suite(records)
+        os.makedirs(args.out, exist_ok=True)
+        with open(os.path.join(args.out, f"eval_suite_{args.suite}.json"), "w") as f:
+            json.dump(records, f, indent=1)
+        with open(os.path.join(args.out, f"eval_suite_{args.suite}.md"), "w") as f:
+            f.write(table + "\n")
+        return
     rows = []
     for path in paths:
         policy, ck = load_for_eval(path, args)

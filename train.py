@@ -63,6 +63,9 @@ def parse_args(argv=None):
     p.add_argument("--no-film", action="store_true", help="the instruction does not FiLM the conv stem (the paper's VLM)")
     p.add_argument("--no-summary-adaln", action="store_true",
                    help="the expert reads the VLM only through attention, not also its summary in adaLN (the paper's)")
+    p.add_argument("--setting", default="clean", choices=("clean", "plus"),
+                   help="plus: demos in perturbed scenes drawn from the training ranges (sim_ur7e.PLUS_RANGES) and "
+                        "openpi-style image augmentation (LIBERO-Plus's supervised fine-tuning setting)")
     p.add_argument("--light-aug", type=float, default=0.0,
                    help="brightness augmentation: gain exp(U(-x, x)) per training image (0 = off)")
     p.add_argument("--compile", action="store_true", help="torch.compile the training step (compiles for a minute first)")
@@ -73,11 +76,12 @@ def parse_args(argv=None):
 
 
 # ---------------------------------------------------------------------------- 1. demonstrations
-def generate_demos(task, seeds, image_size=64, noise=0.005, counter=None):
-    """Run the scripted expert on each seed; keep successes. Returns a dict of arrays."""
-    env = sim_ur7e.UR7eEnv(task, image_size=image_size)
+def generate_demos(task, seeds, setting="clean", image_size=64, noise=0.005, counter=None):
+    """Run the scripted expert on each seed; keep successes. Returns a dict of arrays. The plus
+    setting perturbs a random subset of dimensions per scene, from the training ranges."""
+    env = sim_ur7e.UR7eEnv(task, image_size=image_size, perturb="plus" if setting == "plus" else None)
     cols = {k: [] for k in ("images", "state", "actions", "episode", "phase", "objects")}
-    instructions = []
+    instructions, perturbed = [], []
     for seed in seeds:
         expert = sim_ur7e.ScriptedExpert(env, noise=noise, seed=seed)
         obs, info = env.reset(seed=seed)
@@ -98,9 +102,10 @@ def generate_demos(task, seeds, image_size=64, noise=0.005, counter=None):
             for k, v in zip(cols, (img, st, a, len(instructions), ("approach", "grasp", "move", "drop").index(ph), where)):
                 cols[k].append(v)
         instructions.append(env.instruction)
+        perturbed.append(",".join(env.perturbed))
     env.close()
     out = {k: np.stack(v) for k, v in cols.items()}
-    out["instructions"] = np.array(instructions)
+    out["instructions"], out["perturbed"] = np.array(instructions), np.array(perturbed)
     return out
 
 
@@ -129,8 +134,9 @@ def demo_cache(args):
     is part of it: an edited expert or scene must never reuse old demos."""
     with open(sim_ur7e.__file__, "rb") as f:
         sim_src = hashlib.sha1(f.read()).hexdigest()
-    key = hashlib.sha1(json.dumps([DATA_VERSION, args.task, args.demos, args.seed, sim_src]).encode()).hexdigest()[:10]
-    return os.path.join(args.data, f"demos_{args.task}_{args.demos}_{key}.npz"), key
+    key = hashlib.sha1(json.dumps([DATA_VERSION, args.task, args.demos, args.seed, sim_src]
+                                  + ([args.setting] if args.setting != "clean" else [])).encode()).hexdigest()[:10]
+    return os.path.join(args.data, f"demos_{args.task}_{args.setting}_{args.demos}_{key}.npz"), key
 
 
 def load_or_make_demos(args, log):
@@ -149,7 +155,7 @@ def load_or_make_demos(args, log):
     t0, ctx = time.time(), torch.multiprocessing.get_context("spawn")
     counter, bar = ctx.Value("i", 0), Progress("demos", args.demos)
     with ctx.Pool(2, initializer=_init_worker, initargs=(counter,)) as pool:       # one worker per core
-        job = pool.map_async(_demo_worker, [(args.task, seeds[i::2]) for i in range(2)])
+        job = pool.map_async(_demo_worker, [(args.task, seeds[i::2], args.setting) for i in range(2)])
         while not job.ready():
             job.wait(1.0)
             bar.update(min(counter.value, args.demos - 1))
@@ -214,7 +220,7 @@ def train_oat(chunks, masks, normalizer, args, key, device, log):
 def fit_oat(oat, x, m, args, log):
     """AdamW on the nested-dropout reconstruction loss; warmup, cosine decay, clipped gradients
     (without clipping one of two inits lost the coarse-to-fine ordering)."""
-    opt = torch.optim.AdamW(oat.parameters(), 1e-3, weight_decay=0.0)
+    opt = torch.optim.AdamW(oat.parameters(), 1e-3, weight_decay=0.0, fused=True)   # fused: ~15% of a step here
     sched = torch.optim.lr_scheduler.LambdaLR(  # 50-step warmup, cosine decay
         opt, lambda s: min(1.0, (s + 1) / 50) * 0.5 * (1 + math.cos(math.pi * s / args.oat_steps)))
     g = torch.Generator().manual_seed(args.seed)
@@ -261,10 +267,11 @@ def training_tensors(data, policy, oat, chunks, masks, device):
             "objects": ((objects - objects.mean(0)) / objects.std(0).clamp(min=1e-3)).to(device)}
 
 
-def augment(images, g, pad=4, light=0.0):
+def augment(images, g, pad=4, light=0.0, plus=False):
     """Random shift per image (pad by edge replication, crop back): DrQ's cheap augmentation.
     light > 0 also scales each image's brightness by exp(U(-light, light)), so that a policy
-    does not learn one lighting only. images u8 (B, V, H, W, 3) -> same shape."""
+    does not learn one lighting only; plus adds openpi's pi0.5 recipe (plus_augment).
+    images u8 (B, V, H, W, 3) -> same shape."""
     B, V, H, W, _ = images.shape
     x = images.reshape(B * V, H, W, 3).permute(0, 3, 1, 2).float()                      # (B*V, 3, H, W)
     padded = torch.nn.functional.pad(x, (pad,) * 4, mode="replicate")
@@ -273,14 +280,38 @@ def augment(images, g, pad=4, light=0.0):
     if light > 0:
         gain = torch.exp((torch.rand(B * V, 1, 1, 1, generator=g) * 2 - 1) * light)     # (B*V, 1, 1, 1)
         out = (out * gain).clamp(0, 255).round()
+    if plus:
+        out = plus_augment(out.reshape(B, V, 3, H, W), g).reshape(B * V, 3, H, W)
     return out.permute(0, 2, 3, 1).reshape(B, V, H, W, 3).to(torch.uint8)
 
 
+def plus_augment(x, g, crop=0.95, degrees=5.0):
+    """openpi's pi0.5 training augmentation: the front camera (index 0) gets a random crop of 95%
+    of each side, resized back, and a rotation of up to +-5 deg; every camera gets colour jitter
+    (brightness 0.3, contrast 0.4, saturation 0.5). x float (B, V, 3, H, W) in [0, 255]."""
+    B, V = x.shape[:2]
+    u = lambda *shape: torch.rand(*shape, generator=g)
+    ang = (u(B) * 2 - 1) * math.radians(degrees)
+    shift = (u(B, 2) * 2 - 1) * (1 - crop)                       # the crop window anywhere inside the image
+    cos, sin = torch.cos(ang) * crop, torch.sin(ang) * crop
+    theta = torch.stack([torch.stack([cos, -sin, shift[:, 0]], 1), torch.stack([sin, cos, shift[:, 1]], 1)], 1)
+    grid = torch.nn.functional.affine_grid(theta, (B, 3, *x.shape[3:]), align_corners=False)   # (B, H, W, 2)
+    front = torch.nn.functional.grid_sample(x[:, 0], grid, padding_mode="border", align_corners=False)
+    x = torch.cat([front[:, None], x[:, 1:]], 1)
+    jitter = lambda width: 1 + (u(B, V, 1, 1, 1) * 2 - 1) * width
+    x = x * jitter(0.3)                                                                       # brightness
+    mean = x.mean((2, 3, 4), keepdim=True)
+    x = mean + (x - mean) * jitter(0.4)                                                      # contrast
+    grey = (x * torch.tensor([0.299, 0.587, 0.114]).view(1, 1, 3, 1, 1)).sum(2, keepdim=True)
+    x = grey + (x - grey) * jitter(0.5)                                                      # saturation
+    return x.clamp(0, 255).round()
+
+
 def get_batch(tensors, i, g, args, device):
-    """Frames i (local batch) -> a training batch; images get the shift (and light) augmentation."""
+    """Frames i (local batch) -> a training batch; images get the shift (and light, plus) augmentation."""
     j = i.to(device)
-    return {"images": augment(tensors["images"][i], g, light=args.light_aug).to(device),
-            "text": tensors["text"][i].to(device), "state": tensors["state"][i].to(device),
+    images = augment(tensors["images"][i], g, light=args.light_aug, plus=args.setting == "plus")
+    return {"images": images.to(device), "text": tensors["text"][i].to(device), "state": tensors["state"][i].to(device),
             **{k: tensors[k][j] for k in ("actions", "action_mask", "z_oat", "objects")}}
 
 

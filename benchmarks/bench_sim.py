@@ -1,5 +1,7 @@
 """Sim benchmark: scripted-expert success over many seeds, env steps/s with and without
-cameras, and scripted-demo episodes per minute. Run: python benchmarks/bench_sim.py"""
+cameras, and scripted-demo episodes per minute. Run: python benchmarks/bench_sim.py
+--perturb: instead, the expert's success under each perturbation at severity 1 (test ranges)
+and in the plus training scenes, on test seeds."""
 import argparse
 import os
 import sys
@@ -15,7 +17,10 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seeds", type=int, default=200, help="episodes per task for the expert success rate")
     ap.add_argument("--noise", type=float, default=0.005, help="expert action noise (as used for demos)")
+    ap.add_argument("--perturb", action="store_true", help="expert success per perturbation dimension (no cameras)")
     args = ap.parse_args()
+    if args.perturb:
+        return expert_under_perturbations(args)
     for task in S.TASKS:
         for render in (True, False):
             env = S.UR7eEnv(task, render=render)
@@ -37,6 +42,19 @@ def main():
         q = rng.uniform(-np.pi, np.pi, 6)
         worst = max(worst, np.abs(env.flange_in_base(q)[0] - S.dh_forward(q)[:3, 3]).max())
     print(f"FK vs UR DH table, 1000 random configurations: max position error {worst * 1000:.2e} mm")
+
+
+def expert_under_perturbations(args):
+    """The scripted expert reads the true state, so only robot_init, layout and grounding can
+    change what it does; the rest are checked too, as a guard."""
+    for task in S.TASKS:
+        for dim in S.PERTURBATIONS + S.EVAL_ONLY + ("plus",):
+            env = S.UR7eEnv(task, perturb="plus" if dim == "plus" else {dim: 1.0}, render=False)
+            seeds = range(S.TEST_SEED0, S.TEST_SEED0 + args.seeds)
+            wins = sum(S.run_episode(env, S.ScriptedExpert(env, noise=args.noise, seed=s).act, s)["success"]
+                       for s in seeds)
+            print(f"{task:10s} {dim:11s} expert success {wins}/{len(seeds)} = {wins / len(seeds):.1%}", flush=True)
+            env.close()
 
 
 if __name__ == "__main__":

@@ -123,29 +123,82 @@ def test_stack_metric_edge_cases(stack_env):
 
 
 def test_every_perturbation_changes_what_it_claims():
+    # Each condition is the clean scene of the same seed plus the perturbation: only what the
+    # dimension names may change.
     ref = S.UR7eEnv("pick_place")
     o0, _ = ref.reset(seed=11)
-    for dim in S.PERTURBATIONS:
+    blocks0 = {c: ref.block_pose(c)[0] for c in ref.active}
+    for dim in S.PERTURBATIONS + S.EVAL_ONLY:
         env = S.UR7eEnv("pick_place", perturb={dim: 1.0})
         o, _ = env.reset(seed=11)
-        front_changed = not np.array_equal(o["images"][0], o0["images"][0])
-        if dim == "camera":
-            assert front_changed and np.array_equal(o["images"][1], o0["images"][1])
+        front, wrist = (not np.array_equal(o["images"][k], o0["images"][k]) for k in (0, 1))
+        same_state = np.array_equal(o["state"], o0["state"])
+        same_blocks = all(np.array_equal(env.block_pose(c)[0], p) for c, p in blocks0.items())
+        if dim in ("camera", "noise"):             # the front camera only, LIBERO-Plus's rule
+            assert front and not wrist and same_state and same_blocks
         elif dim == "robot_init":
-            assert np.abs(o["state"][5:] - ref.home_q).max() > np.abs(o0["state"][5:] - ref.home_q).max()
+            assert np.abs(o["state"][5:] - o0["state"][5:]).max() > 0.05 and same_blocks
         elif dim == "language":
-            assert o["instruction"] not in [t.format(a=ref.target, b=None) for t in S.TEMPLATES["pick_place"]]
-            assert ref.target in o["instruction"]
+            assert o["instruction"] in [w.format(a=env.target, b=None, c=c) for w in S.plus_wordings("pick_place", "test")
+                                        for c in S.COLOURS]
+        elif dim == "paraphrase":
+            assert set(o["instruction"].split()) - set(S.instruction_vocabulary())
         elif dim in ("lighting", "background"):
-            assert abs(o["images"].astype(float).mean() - o0["images"].astype(float).mean()) > 2
-        elif dim == "noise":
-            assert front_changed and np.array_equal(o["state"], o0["state"])
+            assert abs(o["images"].astype(float).mean() - o0["images"].astype(float).mean()) > 2 and same_state
         elif dim == "layout":
-            assert len(env.active) == 4
+            assert not np.array_equal(env.block_pose(env.target)[0], blocks0[env.target])
+        elif dim == "grounding":
+            assert env.target != ref.target and env.target in o["instruction"] and same_blocks and same_state
+        if dim not in ("language", "paraphrase", "grounding"):
+            assert o["instruction"] == o0["instruction"]
         obs, *_ = env.step(np.array([0.45, 0.0, 0.25, 0.0, 0.0]))
         assert np.isfinite(obs["state"]).all()
         env.close()
     ref.close()
+
+
+def test_plus_train_and_test_ranges_never_meet():
+    rng = np.random.default_rng(0)
+    train = np.array([S.plus_draw(rng, "train") for _ in range(2000)])
+    test = np.array([S.plus_draw(rng, "test") for _ in range(2000)])
+    gap = np.abs(train[:, None] - test[None]).min()
+    assert gap >= 2 * S.SLICE_MARGIN / S.SLICES - 1e-9                    # a margin apart, never touching
+    assert train.max() > 0.75 and test.max() > 0.9 and test.min() < 0.3     # both cover the whole range
+    assert not set(S.TABLE_TEXTURES["train"]) & set(S.TABLE_TEXTURES["test"])
+    assert not set(S.LAYOUT_DISTRACTORS["train"]) & set(S.LAYOUT_DISTRACTORS["test"])
+    vocab = set(S.instruction_vocabulary())
+    for task in S.TASKS:
+        tr, te = S.plus_wordings(task, "train"), S.plus_wordings(task, "test")
+        assert te and not set(tr) & set(te) and set(S.TEMPLATES[task]) <= set(tr)
+        for w in tr + te:                        # test wordings: new combinations of known words
+            words = w.format(a="red", b="blue", c="green").split()
+            assert set(words) <= vocab and len(words) <= 16
+        assert not set(S.PARAPHRASES[task]) & set(tr + te)
+
+
+def test_plus_scenes_draw_a_subset_from_the_training_ranges():
+    env = S.UR7eEnv("stack", perturb="plus", render=False)
+    assert env.cfg.split == "train"
+    drawn = []
+    for seed in range(40):
+        env.reset(seed=seed)
+        drawn.append(frozenset(env.perturbed))
+    assert len(set(drawn)) > 10
+    assert set().union(*drawn) == set(S.PERTURBATIONS)
+    env.reset(seed=3)
+    again = dict(env.perturbed)
+    env.reset(seed=3)
+    assert env.perturbed == again
+
+
+@pytest.mark.parametrize("dim", ["robot_init", "layout", "grounding"])
+def test_scripted_expert_succeeds_under_the_perturbations_that_move_things(dim):
+    # Camera, light, background, noise and language change only what the policy sees; the
+    # expert reads the true state (the 100-episode figures per dimension: benchmarks/bench_sim.py).
+    for task in S.TASKS:
+        env = S.UR7eEnv(task, perturb={dim: 1.0}, render=False)
+        wins = sum(_rollout(env, seed, noise=0.005)[1]["success"] for seed in range(2000, 2008))
+        assert wins >= 7, (task, dim)
 
 
 def test_bad_input_is_a_clear_error(stack_env):
@@ -155,6 +208,8 @@ def test_bad_input_is_a_clear_error(stack_env):
         S.UR7eEnv("stack", perturb={"earthquake": 0.5})
     with pytest.raises(ValueError, match=r"\[0, 1\]"):
         S.UR7eEnv("stack", perturb={"noise": 2.0})
+    with pytest.raises(ValueError, match="split"):
+        S.UR7eEnv("stack", perturb={"noise": 1.0}, split="validation")
     stack_env.reset(seed=0)
     with pytest.raises(ValueError, match="shape"):
         stack_env.step(np.zeros(4))

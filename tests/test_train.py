@@ -263,3 +263,35 @@ def test_paper_pure_flags_switch_off_film_and_the_summary_path(data_dir, tmp_pat
             p.expert.layers[0].ada.weight.normal_()            # zero-initialised: open it
         a, b = p.expert.modulation(t, summary)[0][0], p.expert.modulation(t, 0 * summary)[0][0]
         assert torch.equal(a, b) != reads
+
+
+def test_plus_augmentation_crops_and_turns_the_front_camera_and_jitters_colour():
+    g = torch.Generator().manual_seed(0)
+    ramp = torch.arange(64.0).view(1, 64).expand(64, 64) * 3                   # a horizontal grey ramp
+    x = ramp.expand(6, 2, 3, 64, 64).clone()
+    a = T.plus_augment(x, g)
+    assert a.shape == x.shape and a.min() >= 0 and a.max() <= 255
+    grey = lambda y: y.mean(2)                                                   # (B, V, H, W)
+    # Colour jitter moves every camera; only the front camera's geometry changes: its rows are
+    # no longer identical copies of the ramp (rotation), the wrist camera's still are.
+    assert (grey(a)[:, 1].std(1).amax() < 1e-3) and (grey(a)[:, 0].std(1).amax() > 1.0)
+    assert (a[:, 1].mean((1, 2, 3)) - x[:, 1].mean((1, 2, 3))).abs().max() > 1.0
+    same = T.plus_augment(x, torch.Generator().manual_seed(5))
+    again = T.plus_augment(x, torch.Generator().manual_seed(5))
+    assert torch.equal(same, again)                                              # seeded: reproducible
+
+
+def test_plus_setting_trains_on_perturbed_scenes_and_the_suite_reports_every_condition(tmp_path, capsys):
+    out, data = tmp_path / "p", tmp_path / "data"
+    T.main(TINY + ["--demos", "4", "--steps", "2", "--setting", "plus", "--data", str(data), "--out", str(out)])
+    demos = np.load(next(data.glob("demos_stack_plus_*.npz")))
+    assert any(p for p in demos["perturbed"])                                   # some scenes were perturbed
+    E.main(["--out", str(out), "--episodes", "1", "--suite", "plus"])
+    rec = json.load(open(out / "eval_suite_plus.json"))[0]
+    assert rec["setting"] == "plus-trained" and set(rec["conditions"]) == set(E.SUITE)
+    assert all(len(c["outcomes"]) == 1 for c in rec["conditions"].values())
+    table = (out / "eval_suite_plus.md").read_text()
+    assert all(col in table for col in ("Camera", "Robot", "Language", "Light", "Background", "Noise", "Layout",
+                                        "Avg.", "Unseen words", "Combined", "Grounding"))
+    with pytest.raises(SystemExit, match="drop --perturb"):
+        E.main(["--out", str(out), "--suite", "plus", "--perturb", "noise=1"])
