@@ -250,8 +250,8 @@ def run_suite(policy, ck, path, args):
     for name, perturb in SUITE.items():
         print(f"suite: {name} {perturb or ''}", flush=True)
         res = evaluate(policy, task, args.episodes, args.seed, perturb or None)
-        conditions[name] = {"perturb": perturb, **{k: res[k] for k in ("episodes", "success", "ci95", "task_score",
-                                                                       "mean_length", "outcomes")}}
+        keep = ("episodes", "success", "ci95", "task_score", "mean_length", "outcomes") + ("gate_profile",) * (not perturb)
+        conditions[name] = {"perturb": perturb, **{k: res[k] for k in keep}}
     setting = ck["meta"]["run"].get("setting", "clean")
     return {"task": task, "variant": policy.cfg.variant, "setting": "plus-trained" if setting == "plus" else "zero-shot",
             "checkpoint": path, "step": ck["step"], "seed0": args.seed, "conditions": conditions}

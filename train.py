@@ -33,7 +33,7 @@ from vlm import VLMConfig
 
 DATA_VERSION = 8          # bump when the demo format changes
 OAT_VERSION = 5           # bump when the tokenizer's training changes (5: its own seeded RNG stream)
-CHUNK = 10                # H_e = H_l: the chunk the expert predicts and OAT encodes
+CHUNK = 10                # H_e: the chunk the expert predicts; OAT encodes H_l = H_e unless --latent-horizon
 
 
 def parse_args(argv=None):
@@ -63,6 +63,8 @@ def parse_args(argv=None):
     p.add_argument("--no-film", action="store_true", help="the instruction does not FiLM the conv stem (the paper's VLM)")
     p.add_argument("--no-summary-adaln", action="store_true",
                    help="the expert reads the VLM only through attention, not also its summary in adaLN (the paper's)")
+    p.add_argument("--latent-horizon", type=int, default=CHUNK,
+                   help="H_l: OAT encodes a[t:t+H_l] (the expert still predicts H_e = 10 actions; CAC-VLA Table 4)")
     p.add_argument("--setting", default="clean", choices=("clean", "plus"),
                    help="plus: demos in perturbed scenes drawn from the training ranges (sim_ur7e.PLUS_RANGES) and "
                         "openpi-style image augmentation (LIBERO-Plus's supervised fine-tuning setting)")
@@ -72,7 +74,10 @@ def parse_args(argv=None):
     p.add_argument("--save-every", type=int, default=500, help="checkpoint interval in steps")
     p.add_argument("--keep-every", type=int, default=0,
                    help="also keep the EMA weights every N steps as ckpt_stepN.pt (learning curves; 0 = off)")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if args.latent_horizon < 1:
+        p.error(f"--latent-horizon must be >= 1, got {args.latent_horizon}")
+    return args
 
 
 # ---------------------------------------------------------------------------- 1. demonstrations
@@ -190,7 +195,8 @@ def train_oat(chunks, masks, normalizer, args, key, device, log):
     cache go on to train the same policy."""
     cfg = OATConfig(action_dim=chunks.shape[-1], horizon=chunks.shape[1])
     stats = hashlib.sha1(torch.cat([normalizer.low, normalizer.high]).cpu().numpy().tobytes()).hexdigest()[:6]
-    path = os.path.join(args.data, f"oat_{key}_{stats}_{args.oat_steps}_v{OAT_VERSION}.pt")  # per data and normaliser
+    h = "" if cfg.horizon == CHUNK else f"_h{cfg.horizon}"
+    path = os.path.join(args.data, f"oat_{key}_{stats}_{args.oat_steps}{h}_v{OAT_VERSION}.pt")  # per data and normaliser
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
         torch.manual_seed(args.seed)
         oat = OAT(cfg).to(device)
@@ -248,17 +254,24 @@ def build_policy(args, data, device):
                        norm_quantile=args.norm_quantile, horizon=CHUNK, summary_adaln=not args.no_summary_adaln)
     torch.manual_seed(args.seed)
     policy = CACPolicy(cfg).to(device)
-    chunks, masks = make_chunks(data, CHUNK)
-    chunks = policy.to_relative(chunks, policy.origin(torch.from_numpy(data["state"])))   # relative to the pose at t
+    chunks, masks = relative_chunks(data, policy, CHUNK)
     policy.normalizer.fit(chunks[masks].to(device))          # stats of what the model predicts: relative chunks
     return policy, chunks, masks
 
 
-def training_tensors(data, policy, oat, chunks, masks, device):
-    """Everything a training batch is cut from, indexed by frame."""
+def relative_chunks(data, policy, horizon):
+    """Chunks a[t:t+horizon] relative to the pose at t, and their masks."""
+    chunks, masks = make_chunks(data, horizon)
+    return policy.to_relative(chunks, policy.origin(torch.from_numpy(data["state"]))), masks
+
+
+def training_tensors(data, policy, oat, chunks, masks, z_chunks, device):
+    """Everything a training batch is cut from, indexed by frame. z_chunks: what OAT encodes
+    (the H_l-step chunks; the expert's own when H_l = H_e)."""
     norm_chunks = policy.normalizer.normalize(chunks.to(device))
+    norm_z = policy.normalizer.normalize(z_chunks.to(device))
     with torch.no_grad():
-        z_oat = torch.cat([oat.encode(norm_chunks[i:i + 4096]) for i in range(0, len(norm_chunks), 4096)])
+        z_oat = torch.cat([oat.encode(norm_z[i:i + 4096]) for i in range(0, len(norm_z), 4096)])
     objects = torch.from_numpy(data["objects"])
     return {"images": torch.from_numpy(data["images"]),                                  # (N, V, H, W, 3) u8
             "text": policy.vlm.tokenizer(list(data["instructions"]))[torch.from_numpy(data["episode"])],
@@ -496,8 +509,10 @@ def main(argv=None):
     # 1. Demonstrations, 2. the policy and its action normaliser, 3. the frozen OAT tokenizer.
     data, key = on_rank0_first(rank, world, lambda: load_or_make_demos(args, log))
     policy, chunks, masks = build_policy(args, data, device)
-    oat = on_rank0_first(rank, world, lambda: train_oat(chunks, masks, policy.normalizer, args, key, device, log))
-    tensors = training_tensors(data, policy, oat, chunks, masks, device)
+    z_chunks, z_masks = ((chunks, masks) if args.latent_horizon == CHUNK
+                         else relative_chunks(data, policy, args.latent_horizon))
+    oat = on_rank0_first(rank, world, lambda: train_oat(z_chunks, z_masks, policy.normalizer, args, key, device, log))
+    tensors = training_tensors(data, policy, oat, chunks, masks, z_chunks, device)
     del oat, data
     # 4. Train the policy (resumable), 5. a short held-out evaluation of the EMA weights.
     trainer = Trainer(policy, args, args.task, rank, world, os.path.join(run_dir, "ckpt.pt"))

@@ -1,0 +1,207 @@
+"""The paper's ablation in the Plus setting, resumable, with paired statistics.
+
+    python benchmarks/ablation.py                    # run what is missing, then analyse
+    python benchmarks/ablation.py --analyse-only     # the tables from results/ablation.json
+    python benchmarks/ablation.py --only stack/cac   # a subset (matches the run name's start)
+
+Every run trains `python train.py --setting plus ...` into runs/<name>/ and evaluates it with
+`python eval.py --suite plus` on the held-out test seeds; the zero-shot rows train on clean
+scenes. Each finished run adds one record per (run, condition) to results/ablation.json (the
+per-episode outcomes and the commit included), and a run with records is skipped next time,
+so the matrix can go on over days. One run at a time: two 2-thread torch processes on 2 cores
+slow each other down.
+
+The analysis pairs everything it can: a training seed gives the same demos and tokenizer to
+every variant, and every condition runs the same episode seeds. The difference cac - other is
+bootstrapped over training seeds and episodes, both resampled jointly for the two variants.
+"""
+import argparse
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+from eval import DIMENSIONS, SUITE  # noqa: E402
+
+
+def matrix(seeds=3, extra_seeds=5):
+    """(name, train.py flags) for every run the issue asks for."""
+    runs = []
+    for variant in ("cac", "no_gate", "no_latent", "baseline"):
+        for s in range(extra_seeds if variant in ("cac", "baseline") else seeds):
+            runs.append((f"stack/{variant}/plus/s{s}", ["--task", "stack", "--variant", variant, "--seed", str(s),
+                                                         "--setting", "plus"], s < seeds))
+    for variant in ("cac", "baseline"):
+        for s in range(seeds):
+            runs.append((f"pick_place/{variant}/plus/s{s}", ["--task", "pick_place", "--variant", variant,
+                                                              "--seed", str(s), "--setting", "plus"], True))
+            runs.append((f"stack/{variant}/pure/s{s}", ["--task", "stack", "--variant", variant, "--seed", str(s),
+                                                        "--setting", "plus", "--no-summary-adaln"], s < 2))
+            runs.append((f"stack/{variant}/zero-shot/s{s}", ["--task", "stack", "--variant", variant,
+                                                             "--seed", str(s)], s < 2))
+    for h in (20, 30):
+        for s in range(2):
+            runs.append((f"stack/cac/hl{h}/s{s}", ["--task", "stack", "--variant", "cac", "--seed", str(s),
+                                                   "--setting", "plus", "--latent-horizon", str(h)], True))
+    return runs
+
+
+def commit():
+    r = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True)
+    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT, capture_output=True,
+                           text=True).stdout.strip()
+    return r.stdout.strip() + ("-dirty" if dirty else "")
+
+
+def run_one(name, flags, args, results):
+    """Train and evaluate one run; append its records to `results` (saved atomically)."""
+    out = os.path.join(args.runs, name.replace("/", "_"))
+    train = [sys.executable, "train.py", *flags, "--out", out, "--data", args.data, "--eval-episodes", "0",
+             *args.train_args.split()]
+    if os.path.exists(out):
+        train.append("--resume")                 # an interrupted run continues from its checkpoint
+    subprocess.run(train, cwd=ROOT, check=True)
+    ckpt = next(os.path.join(out, d, "ckpt.pt") for d in sorted(os.listdir(out)) if os.path.isdir(os.path.join(out, d)))
+    subprocess.run([sys.executable, "eval.py", "--suite", "plus", "--checkpoint", ckpt, "--episodes",
+                    str(args.episodes), "--seed", str(args.seed0), "--out", out], cwd=ROOT, check=True)
+    rec = json.load(open(os.path.join(out, "eval_suite_plus.json")))[0]
+    task, variant, kind, seed = name.split("/")
+    for cond, c in rec["conditions"].items():
+        results.append({"run": name, "task": task, "variant": variant, "kind": kind, "seed": int(seed[1:]),
+                        "condition": cond, "episodes": c["episodes"], "successes": round(c["success"] * c["episodes"]),
+                        "outcomes": c["outcomes"], "commit": args.commit, "checkpoint": ckpt})
+    tmp = args.results + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(results, f)
+    os.replace(tmp, args.results)
+
+
+def table(records, condition):
+    """{(task, variant, kind): {seed: outcomes as a 0/1 array ordered by episode seed}}."""
+    out = {}
+    for r in records:
+        if r["condition"] == condition:
+            ok = [o["success"] for o in sorted(r["outcomes"], key=lambda o: o["seed"])]
+            out.setdefault((r["task"], r["variant"], r["kind"]), {})[r["seed"]] = np.array(ok, float)
+    return out
+
+
+def paired_difference(a, b, boots=4000, rng=None):
+    """a, b: {training seed: 0/1 outcomes over the same episode seeds}. The mean of a - b over
+    their shared seeds and episodes, and a 95% bootstrap interval that resamples training
+    seeds and episodes, jointly for both (the pairing)."""
+    rng = rng or np.random.default_rng(0)
+    seeds = sorted(set(a) & set(b))
+    if not seeds:
+        return None
+    d = np.stack([a[s] - b[s] for s in seeds])                                # (seeds, episodes)
+    reps = [d[rng.integers(len(seeds), size=len(seeds))][:, rng.integers(d.shape[1], size=d.shape[1])].mean()
+            for _ in range(boots)]
+    lo, hi = np.percentile(reps, [2.5, 97.5])
+    return float(d.mean()), float(lo), float(hi), len(seeds)
+
+
+def analyse(records):
+    """Per (task, variant, kind): mean and spread over training seeds per condition; then cac
+    against every other row of the same task, paired. Returns the Markdown."""
+    conds = list(SUITE)                                       # Clean, the seven dimensions, the extra rows
+    per = {c: table(records, c) for c in conds}
+    rows = sorted({k for t in per.values() for k in t})
+    lines = ["| task | variant | setting | seeds | " + " | ".join(conds[:8]) + " | Avg. | " + " | ".join(conds[8:]) + " |",
+             "|---" * (len(conds) + 5) + "|"]
+    for key in rows:
+        seed_means = {c: [v.mean() for v in per[c].get(key, {}).values()] for c in conds}
+        cell = lambda c: (f"{np.mean(seed_means[c]):.0%} +-{np.std(seed_means[c]):.0%}" if seed_means[c] else "-")
+        avg = [np.mean([per[d][key][s].mean() for d in DIMENSIONS]) for s in per["Camera"].get(key, {})
+               if all(s in per[d].get(key, {}) for d in DIMENSIONS)]
+        avg_cell = f"{np.mean(avg):.1%} +-{np.std(avg):.1%}" if avg else "-"
+        lines.append(f"| {key[0]} | {key[1]} | {key[2]} | {len(seed_means['Clean'])} | "
+                     + " | ".join(cell(c) for c in conds[:8]) + f" | {avg_cell} | "
+                     + " | ".join(cell(c) for c in conds[8:]) + " |")
+    def seeds_of(key, c):            # "Avg.": the seven dimensions' episodes side by side, per seed
+        if c != "Avg.":
+            return per[c].get(key, {})
+        return {s: np.concatenate([per[d][key][s] for d in DIMENSIONS]) for s in per["Camera"].get(key, {})
+                if all(s in per[d].get(key, {}) for d in DIMENSIONS)}
+    lines += ["", "| task | cac vs | setting | condition | seeds | difference (95% CI) | verdict |",
+              "|---|---|---|---|---|---|---|"]
+    for key in rows:
+        task, variant, kind = key
+        ref = (task, "cac", kind if kind in ("pure", "zero-shot") else "plus")   # H_l rows: against H_l = 10
+        if key == ref or ref not in rows:
+            continue
+        for c in ("Avg.", "Clean"):
+            res = paired_difference(seeds_of(ref, c), seeds_of(key, c))
+            if res is None:
+                continue
+            mean, lo, hi, n = res
+            verdict = "cac better" if lo > 0 else "cac worse" if hi < 0 else "inside the noise"
+            lines.append(f"| {task} | {variant} | {kind} | {c} | {n} | {mean:+.1%} [{lo:+.1%}, {hi:+.1%}] | {verdict} |")
+    return "\n".join(lines)
+
+
+def plot(records, path):
+    """Per-dimension success per (variant, setting), one panel per task: the mean over training
+    seeds, with the lowest and highest seed as the error bar."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    conds = list(SUITE)
+    per = {c: table(records, c) for c in conds}
+    tasks = sorted({r["task"] for r in records})
+    fig, axes = plt.subplots(len(tasks), 1, figsize=(11, 3.2 * len(tasks)), squeeze=False)
+    for ax, task in zip(axes[:, 0], tasks):
+        rows = sorted({k for t in per.values() for k in t if k[0] == task})
+        width = 0.8 / len(rows)
+        for i, key in enumerate(rows):
+            rates = [[v.mean() for v in per[c].get(key, {}).values()] or [np.nan] for c in conds]
+            mean = np.array([np.mean(r) for r in rates])
+            err = np.array([[m - min(r), max(r) - m] for m, r in zip(mean, rates)]).T
+            ax.bar(np.arange(len(conds)) + i * width, mean, width, yerr=err, capsize=2,
+                   label=f"{key[1]} ({key[2]}, {len(per['Clean'].get(key, {}))} seeds)")
+        ax.set_xticks(np.arange(len(conds)) + 0.4 - width / 2, conds, fontsize=8)
+        ax.set_ylim(0, 1.05)
+        ax.set_ylabel(f"{task} success")
+        ax.legend(fontsize=7, ncol=3)
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    fig.savefig(path, dpi=120)
+    print(f"wrote {path}")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--results", default=os.path.join(ROOT, "results", "ablation.json"), help="records (JSON)")
+    ap.add_argument("--runs", default=os.path.join(ROOT, "runs"), help="run folders (checkpoints, suite JSON)")
+    ap.add_argument("--data", default=os.path.join(ROOT, "data"), help="demo and tokenizer caches")
+    ap.add_argument("--episodes", type=int, default=100, help="held-out episodes per condition")
+    ap.add_argument("--seed0", type=int, default=10**6, help="first episode seed (test seeds)")
+    ap.add_argument("--only", default="", help="run only the runs whose name starts with this")
+    ap.add_argument("--extra", action="store_true", help="also seeds 4-5 of stack cac/baseline (when intervals straddle 0)")
+    ap.add_argument("--train-args", default="", help="extra train.py flags for every run (e.g. a tiny config in tests)")
+    ap.add_argument("--analyse-only", action="store_true", help="skip training; print the analysis")
+    args = ap.parse_args(argv)
+    args.commit = commit()
+    results = json.load(open(args.results)) if os.path.exists(args.results) else []
+    done = {r["run"] for r in results}
+    if not args.analyse_only:
+        for name, flags, required in matrix():
+            if name in done or not name.startswith(args.only) or not (required or args.extra):
+                continue
+            print(f"ablation: {name} ({len(done)} runs done)", flush=True)
+            run_one(name, flags, args, results)
+            done.add(name)
+    report = analyse(results)
+    print(report)
+    with open(os.path.splitext(args.results)[0] + ".md", "w") as f:
+        f.write(report + "\n")
+    if results:
+        plot(results, os.path.splitext(args.results)[0] + "_dimensions.png")
+
+
+if __name__ == "__main__":
+    main()

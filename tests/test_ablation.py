@@ -1,0 +1,59 @@
+"""The ablation script (paired statistics on known data, one tiny run end to end) and the gate figure."""
+import json
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks"))
+import ablation as A  # noqa: E402
+import gate_figure  # noqa: E402
+
+TINY_TRAIN = ("--demos 2 --oat-steps 5 --batch-size 4 --width 32 --layers 1 --steps 2 --save-every 2")
+
+
+def _records(variant, p, seeds=3, n=40, rng=None):
+    rng = rng or np.random.default_rng(0)
+    out = []
+    for s in range(seeds):
+        for cond in A.SUITE:
+            ok = rng.random(n) < p
+            out.append({"run": f"stack/{variant}/plus/s{s}", "task": "stack", "variant": variant, "kind": "plus",
+                        "seed": s, "condition": cond, "episodes": n, "successes": int(ok.sum()),
+                        "outcomes": [{"seed": 10**6 + i, "success": bool(o)} for i, o in enumerate(ok)]})
+    return out
+
+
+def test_paired_difference_finds_a_real_gap_and_not_a_fake_one():
+    assert A.paired_difference({0: np.ones(20), 1: np.ones(20)}, {0: np.zeros(20), 1: np.zeros(20)})[:3] == (1, 1, 1)
+    rng = np.random.default_rng(1)
+    same = {s: (rng.random(100) < 0.7).astype(float) for s in range(3)}
+    other = {s: (rng.random(100) < 0.7).astype(float) for s in range(3)}
+    mean, lo, hi, n = A.paired_difference(same, other)
+    assert lo < 0 < hi and n == 3                              # same rate: the interval straddles zero
+    report = A.analyse(_records("cac", 0.95) + _records("baseline", 0.5))
+    assert "| stack | baseline | plus | Avg. | 3 |" in report and "cac better" in report
+
+
+def test_one_tiny_run_records_every_condition_and_is_skipped_next_time(tmp_path):
+    res = tmp_path / "ablation.json"
+    argv = ["--results", str(res), "--runs", str(tmp_path / "runs"), "--data", str(tmp_path / "data"),
+            "--episodes", "1", "--only", "stack/cac/plus/s0", "--train-args", TINY_TRAIN]
+    A.main(argv)
+    recs = json.load(open(res))
+    assert {r["condition"] for r in recs} == set(A.SUITE) and all(r["run"] == "stack/cac/plus/s0" for r in recs)
+    assert all(len(r["outcomes"]) == 1 and r["commit"] for r in recs)
+    mtime = os.path.getmtime(res)
+    A.main(argv)                                               # finished runs are skipped
+    assert os.path.getmtime(res) == mtime and len(json.load(open(res))) == len(recs)
+    assert (tmp_path / "ablation.md").exists() and (tmp_path / "ablation_dimensions.png").stat().st_size > 1000
+
+
+def test_gate_figure_draws_every_layer_from_an_eval_profile(tmp_path):
+    prof = {ph: {"gate": np.full((10, 3), 0.1).tolist(), "strength": np.random.rand(10, 3).tolist(), "chunks": 5}
+            for ph in ("approach", "grasp", "move", "drop")}
+    path = tmp_path / "eval_clean.json"
+    json.dump([{"task": "stack", "variant": "cac", "gate_profile": prof},
+               {"task": "stack", "variant": "baseline", "gate_profile": {}}], open(path, "w"))
+    gate_figure.main([str(path), "--png", str(tmp_path / "g.png")])
+    assert (tmp_path / "g.png").stat().st_size > 1000
