@@ -295,3 +295,15 @@ def test_plus_setting_trains_on_perturbed_scenes_and_the_suite_reports_every_con
                                         "Avg.", "Unseen words", "Combined", "Grounding"))
     with pytest.raises(SystemExit, match="drop --perturb"):
         E.main(["--out", str(out), "--suite", "plus", "--perturb", "noise=1"])
+
+
+def test_coarse_to_fine_figure_finds_the_runs_tokenizer(data_dir, tmp_path):
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import coarse_to_fine
+    out = tmp_path / "c"
+    T.main(TINY + ["--steps", "1", "--data", str(data_dir), "--out", str(out)])
+    ckpt = str(out / "stack_cac" / "ckpt.pt")
+    coarse_to_fine.main(["--checkpoint", ckpt, "--data", str(data_dir), "--png", str(tmp_path / "c.png")])
+    assert (tmp_path / "c.png").stat().st_size > 1000
+    with pytest.raises(SystemExit, match="no tokenizer"):
+        coarse_to_fine.main(["--checkpoint", ckpt, "--data", str(tmp_path), "--png", str(tmp_path / "d.png")])
