@@ -18,6 +18,9 @@ def main():
     ap.add_argument("--seeds", type=int, default=200, help="episodes per task for the expert success rate")
     ap.add_argument("--noise", type=float, default=0.005, help="expert action noise (as used for demos)")
     ap.add_argument("--perturb", action="store_true", help="expert success per perturbation dimension (no cameras)")
+    ap.add_argument("--dims", nargs="*", default=list(S.PERTURBATIONS + S.EVAL_ONLY) + ["plus"],
+                    help="with --perturb: which conditions ('plus' = the plus training scenes)")
+    ap.add_argument("--tasks", nargs="*", default=list(S.TASKS), choices=S.TASKS, help="with --perturb: which tasks")
     args = ap.parse_args()
     if args.perturb:
         return expert_under_perturbations(args)
@@ -47,8 +50,8 @@ def main():
 def expert_under_perturbations(args):
     """The scripted expert reads the true state, so only robot_init, layout and grounding can
     change what it does; the rest are checked too, as a guard."""
-    for task in S.TASKS:
-        for dim in S.PERTURBATIONS + S.EVAL_ONLY + ("plus",):
+    for task in args.tasks:
+        for dim in args.dims:
             env = S.UR7eEnv(task, perturb="plus" if dim == "plus" else {dim: 1.0}, render=False)
             seeds = range(S.TEST_SEED0, S.TEST_SEED0 + args.seeds)
             wins = sum(S.run_episode(env, S.ScriptedExpert(env, noise=args.noise, seed=s).act, s)["success"]
