@@ -42,7 +42,7 @@ def matrix(seeds=3, extra_seeds=5):
             runs.append((f"stack/{variant}/pure/s{s}", ["--task", "stack", "--variant", variant, "--seed", str(s),
                                                         "--setting", "plus", "--no-summary-adaln"], s < 2))
             runs.append((f"stack/{variant}/zero-shot/s{s}", ["--task", "stack", "--variant", variant,
-                                                             "--seed", str(s)], s < 2))
+                                                             "--seed", str(s), "--setting", "clean"], s < 2))
     for h in (20, 30):
         for s in range(2):
             runs.append((f"stack/cac/hl{h}/s{s}", ["--task", "stack", "--variant", "cac", "--seed", str(s),
@@ -73,7 +73,8 @@ def run_one(name, flags, args, results):
     for cond, c in rec["conditions"].items():
         results.append({"run": name, "task": task, "variant": variant, "kind": kind, "seed": int(seed[1:]),
                         "condition": cond, "episodes": c["episodes"], "successes": round(c["success"] * c["episodes"]),
-                        "outcomes": c["outcomes"], "commit": args.commit, "checkpoint": ckpt})
+                        "outcomes": c["outcomes"], "commit": args.commit, "checkpoint": ckpt,
+                        "train_args": args.train_args})
     tmp = args.results + ".tmp"
     with open(tmp, "w") as f:
         json.dump(results, f)
