@@ -250,9 +250,9 @@ def plus_draw(rng, split, s=1.0, signed=False):
     return s * u * (rng.choice([-1.0, 1.0]) if signed else 1.0)
 
 
-def plus_training_draw(rng):
-    """The dimensions one plus training scene perturbs (each with probability PLUS_P), severity 1."""
-    return {dim: 1.0 for dim in PERTURBATIONS if rng.random() < PLUS_P}
+def plus_training_draw(rng, p=PLUS_P):
+    """The dimensions one plus training scene perturbs (each with probability p), severity 1."""
+    return {dim: 1.0 for dim in PERTURBATIONS if rng.random() < p}
 
 
 def random_unit(rng, n=3):
@@ -280,18 +280,23 @@ class SimConfig:
     stable_steps: int = 5              # success must hold for 0.5 s after release
     perturb: dict = field(default_factory=dict)   # or "plus"
     split: str = "test"                # which perturbation ranges: "train" or "test"
+    plus_p: float = PLUS_P             # perturb="plus": the chance each dimension is on in a scene
 
 
 class UR7eEnv:
     """The tabletop world. `reset(seed)` -> (obs, info); `step(action)` -> gym-style 5-tuple."""
 
-    def __init__(self, task="stack", image_size=64, perturb=None, render=True, max_steps=100, split="test"):
+    def __init__(self, task="stack", image_size=64, perturb=None, render=True, max_steps=100, split="test",
+                 plus_p=PLUS_P):
         """perturb: {dimension: severity in [0, 1]} drawn from `split`'s ranges ("test" or
-        "train"), or "plus": every reset perturbs a random subset of dimensions, train ranges."""
+        "train"), or "plus": every reset perturbs a random subset of dimensions (each with
+        probability plus_p), train ranges."""
         if task not in TASKS:
             raise ValueError(f"unknown task {task!r}; choose one of {TASKS}")
         if split not in ("train", "test"):
             raise ValueError(f"split must be 'train' or 'test', got {split!r}")
+        if not 0.0 <= plus_p <= 1.0:
+            raise ValueError(f"plus_p must be a probability in [0, 1], got {plus_p!r}")
         perturb = "plus" if perturb == "plus" else dict(perturb or {})
         for k, v in ({} if perturb == "plus" else perturb).items():
             if k not in PERTURBATIONS + EVAL_ONLY:
@@ -299,7 +304,7 @@ class UR7eEnv:
             if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
                 raise ValueError(f"perturbation severity for {k!r} must be a number in [0, 1], got {v!r}")
         self.cfg = SimConfig(task=task, image_size=image_size, perturb=perturb, max_steps=max_steps,
-                             split="train" if perturb == "plus" else split)
+                             split="train" if perturb == "plus" else split, plus_p=plus_p)
         self.task, self.render_images = task, render
         self.model = mujoco.MjModel.from_xml_string(build_xml(image_size))
         self.data = mujoco.MjData(self.model)
@@ -374,7 +379,7 @@ class UR7eEnv:
         rng = np.random.default_rng(seed)
         prng = np.random.default_rng([seed, 1])     # the perturbations' own stream: the clean scene stays
         m, d = self.model, self.data
-        p = plus_training_draw(prng) if self.cfg.perturb == "plus" else self.cfg.perturb
+        p = plus_training_draw(prng, self.cfg.plus_p) if self.cfg.perturb == "plus" else self.cfg.perturb
         self.perturbed = dict(p)                    # this episode's dimensions and severities
         for k, v in self._defaults.items():
             getattr(m, k)[:] = v

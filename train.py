@@ -70,6 +70,8 @@ def parse_args(argv=None):
                         "openpi-style image augmentation (LIBERO-Plus's supervised fine-tuning setting)")
     p.add_argument("--light-aug", type=float, default=0.0,
                    help="brightness augmentation: gain exp(U(-x, x)) per training image (0 = off)")
+    p.add_argument("--plus-p", type=float, default=sim_ur7e.PLUS_P,
+                   help="plus setting: the chance each perturbation dimension is on in a demo scene")
     p.add_argument("--openpi-aug", default="auto", choices=("auto", "on", "off"),
                    help="openpi's pi0.5 crop/rotate/colour augmentation (auto: on in the plus setting only)")
     p.add_argument("--compile", action="store_true", help="torch.compile the training step (compiles for a minute first)")
@@ -83,10 +85,10 @@ def parse_args(argv=None):
 
 
 # ---------------------------------------------------------------------------- 1. demonstrations
-def generate_demos(task, seeds, setting="clean", image_size=64, noise=0.005, counter=None):
+def generate_demos(task, seeds, setting="clean", plus_p=sim_ur7e.PLUS_P, image_size=64, noise=0.005, counter=None):
     """Run the scripted expert on each seed; keep successes. Returns a dict of arrays. The plus
     setting perturbs a random subset of dimensions per scene, from the training ranges."""
-    env = sim_ur7e.UR7eEnv(task, image_size=image_size, perturb="plus" if setting == "plus" else None)
+    env = sim_ur7e.UR7eEnv(task, image_size=image_size, perturb="plus" if setting == "plus" else None, plus_p=plus_p)
     cols = {k: [] for k in ("images", "state", "actions", "episode", "phase", "objects")}
     instructions, perturbed = [], []
     for seed in seeds:
@@ -142,7 +144,7 @@ def demo_cache(args):
     with open(sim_ur7e.__file__, "rb") as f:
         sim_src = hashlib.sha1(f.read()).hexdigest()
     key = hashlib.sha1(json.dumps([DATA_VERSION, args.task, args.demos, args.seed, sim_src]
-                                  + ([args.setting] if args.setting != "clean" else [])).encode()).hexdigest()[:10]
+                                  + ([args.setting, args.plus_p] if args.setting != "clean" else [])).encode()).hexdigest()[:10]
     return os.path.join(args.data, f"demos_{args.task}_{args.setting}_{args.demos}_{key}.npz"), key
 
 
@@ -162,7 +164,7 @@ def load_or_make_demos(args, log):
     t0, ctx = time.time(), torch.multiprocessing.get_context("spawn")
     counter, bar = ctx.Value("i", 0), Progress("demos", args.demos)
     with ctx.Pool(2, initializer=_init_worker, initargs=(counter,)) as pool:       # one worker per core
-        job = pool.map_async(_demo_worker, [(args.task, seeds[i::2], args.setting) for i in range(2)])
+        job = pool.map_async(_demo_worker, [(args.task, seeds[i::2], args.setting, args.plus_p) for i in range(2)])
         while not job.ready():
             job.wait(1.0)
             bar.update(min(counter.value, args.demos - 1))

@@ -191,6 +191,20 @@ def test_plus_scenes_draw_a_subset_from_the_training_ranges():
     assert env.perturbed == again
 
 
+def test_plus_p_sets_how_many_dimensions_a_training_scene_perturbs():
+    sizes = {}
+    for p in (0.0, 0.1, 0.6, 1.0):
+        env = S.UR7eEnv("stack", perturb="plus", render=False, plus_p=p)
+        sizes[p] = []
+        for seed in range(30):
+            env.reset(seed=seed)
+            sizes[p].append(len(env.perturbed))
+    assert set(sizes[0.0]) == {0} and set(sizes[1.0]) == {len(S.PERTURBATIONS)}
+    assert sum(sizes[0.1]) < sum(sizes[0.6])
+    with pytest.raises(ValueError, match="plus_p"):
+        S.UR7eEnv("stack", perturb="plus", render=False, plus_p=1.5)
+
+
 @pytest.mark.parametrize("dim", ["robot_init", "layout", "grounding"])
 def test_scripted_expert_succeeds_under_the_perturbations_that_move_things(dim):
     # Camera, light, background, noise and language change only what the policy sees; the
