@@ -231,7 +231,9 @@ GRAMMAR = {
                     "the {a} block goes in the basket")),
 }
 CLAUSES = ("{x}", "please {x}", "{x} now", "ignore the {c} block and {x}", "{x} not the {c} block")
-PLUS_P = 0.3               # the plus training set turns each dimension on with this probability
+# The plus training set turns each dimension on with this probability. 0.3 left 8% of the
+# scenes clean and cost most of the clean success; 0.1 (48% clean) at 6000 steps kept it (docs/EXPERIMENTS.md).
+PLUS_P = 0.1
 
 
 def plus_wordings(task, split):

@@ -66,14 +66,14 @@ def parse_args(argv=None):
     p.add_argument("--latent-horizon", type=int, default=CHUNK,
                    help="H_l: OAT encodes a[t:t+H_l] (the expert still predicts H_e = 10 actions; CAC-VLA Table 4)")
     p.add_argument("--setting", default="clean", choices=("clean", "plus"),
-                   help="plus: demos in perturbed scenes drawn from the training ranges (sim_ur7e.PLUS_RANGES) and "
-                        "openpi-style image augmentation (LIBERO-Plus's supervised fine-tuning setting)")
+                   help="plus: demos in perturbed scenes drawn from the training ranges (sim_ur7e.PLUS_RANGES), "
+                        "LIBERO-Plus's supervised fine-tuning setting")
     p.add_argument("--light-aug", type=float, default=0.0,
                    help="brightness augmentation: gain exp(U(-x, x)) per training image (0 = off)")
     p.add_argument("--plus-p", type=float, default=sim_ur7e.PLUS_P,
                    help="plus setting: the chance each perturbation dimension is on in a demo scene")
-    p.add_argument("--openpi-aug", default="auto", choices=("auto", "on", "off"),
-                   help="openpi's pi0.5 crop/rotate/colour augmentation (auto: on in the plus setting only)")
+    p.add_argument("--openpi-aug", default="off", choices=("on", "off"),
+                   help="openpi's pi0.5 crop/rotate/colour augmentation on top of the shift (off: it cost clean success)")
     p.add_argument("--compile", action="store_true", help="torch.compile the training step (compiles for a minute first)")
     p.add_argument("--save-every", type=int, default=500, help="checkpoint interval in steps")
     p.add_argument("--keep-every", type=int, default=0,
@@ -327,8 +327,7 @@ def plus_augment(x, g, crop=0.95, degrees=5.0):
 def get_batch(tensors, i, g, args, device):
     """Frames i (local batch) -> a training batch; images get the shift (and light, plus) augmentation."""
     j = i.to(device)
-    openpi = args.openpi_aug == "on" or (args.openpi_aug == "auto" and args.setting == "plus")
-    images = augment(tensors["images"][i], g, light=args.light_aug, plus=openpi)
+    images = augment(tensors["images"][i], g, light=args.light_aug, plus=args.openpi_aug == "on")
     return {"images": images.to(device), "text": tensors["text"][i].to(device), "state": tensors["state"][i].to(device),
             **{k: tensors[k][j] for k in ("actions", "action_mask", "z_oat", "objects")}}
 

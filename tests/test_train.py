@@ -281,7 +281,7 @@ def test_plus_augmentation_crops_and_turns_the_front_camera_and_jitters_colour()
     assert torch.equal(same, again)                                              # seeded: reproducible
 
 
-def test_openpi_augmentation_follows_the_setting_unless_the_flag_says_otherwise():
+def test_openpi_augmentation_is_on_only_when_asked_for():
     img = (torch.arange(64.0).view(1, 64).expand(64, 64) * 3).to(torch.uint8)      # a horizontal ramp
     tensors = {"images": img[None, None, :, :, None].expand(4, 2, 64, 64, 3).clone(), "text": torch.zeros(4, 3),
                "state": torch.zeros(4, 1), **{k: torch.zeros(4, 1) for k in ("actions", "action_mask", "z_oat", "objects")}}
@@ -290,8 +290,8 @@ def test_openpi_augmentation_follows_the_setting_unless_the_flag_says_otherwise(
         args = T.parse_args(list(flags))
         x = T.get_batch(tensors, torch.arange(4), torch.Generator().manual_seed(0), args, torch.device("cpu"))
         return x["images"][:, 0].float().mean(-1).std(1).amax().item() > 1.0
-    assert rotated("--setting", "plus") and not rotated("--setting", "clean")
-    assert not rotated("--setting", "plus", "--openpi-aug", "off") and rotated("--openpi-aug", "on")
+    assert not rotated("--setting", "plus") and not rotated("--setting", "clean")
+    assert rotated("--setting", "plus", "--openpi-aug", "on") and rotated("--openpi-aug", "on")
 
 
 def test_plus_setting_trains_on_perturbed_scenes_and_the_suite_reports_every_condition(tmp_path, capsys):
