@@ -284,10 +284,10 @@ def training_tensors(data, policy, oat, chunks, masks, z_chunks, device):
             "objects": ((objects - objects.mean(0)) / objects.std(0).clamp(min=1e-3)).to(device)}
 
 
-def augment(images, g, pad=4, light=0.0, plus=False):
+def augment(images, g, pad=4, light=0.0, openpi=False):
     """Random shift per image (pad by edge replication, crop back): DrQ's cheap augmentation.
     light > 0 also scales each image's brightness by exp(U(-light, light)), so that a policy
-    does not learn one lighting only; plus adds openpi's pi0.5 recipe (plus_augment).
+    does not learn one lighting only; openpi=True adds openpi's pi0.5 recipe (openpi_augment).
     images u8 (B, V, H, W, 3) -> same shape."""
     B, V, H, W, _ = images.shape
     x = images.reshape(B * V, H, W, 3).permute(0, 3, 1, 2).float()                      # (B*V, 3, H, W)
@@ -297,12 +297,12 @@ def augment(images, g, pad=4, light=0.0, plus=False):
     if light > 0:
         gain = torch.exp((torch.rand(B * V, 1, 1, 1, generator=g) * 2 - 1) * light)     # (B*V, 1, 1, 1)
         out = (out * gain).clamp(0, 255).round()
-    if plus:
-        out = plus_augment(out.reshape(B, V, 3, H, W), g).reshape(B * V, 3, H, W)
+    if openpi:
+        out = openpi_augment(out.reshape(B, V, 3, H, W), g).reshape(B * V, 3, H, W)
     return out.permute(0, 2, 3, 1).reshape(B, V, H, W, 3).to(torch.uint8)
 
 
-def plus_augment(x, g, crop=0.95, degrees=5.0):
+def openpi_augment(x, g, crop=0.95, degrees=5.0):
     """openpi's pi0.5 training augmentation: the front camera (index 0) gets a random crop of 95%
     of each side, resized back, and a rotation of up to +-5 deg; every camera gets colour jitter
     (brightness 0.3, contrast 0.4, saturation 0.5). x float (B, V, 3, H, W) in [0, 255]."""
@@ -327,7 +327,7 @@ def plus_augment(x, g, crop=0.95, degrees=5.0):
 def get_batch(tensors, i, g, args, device):
     """Frames i (local batch) -> a training batch; images get the shift (and light, plus) augmentation."""
     j = i.to(device)
-    images = augment(tensors["images"][i], g, light=args.light_aug, plus=args.openpi_aug == "on")
+    images = augment(tensors["images"][i], g, light=args.light_aug, openpi=args.openpi_aug == "on")
     return {"images": images.to(device), "text": tensors["text"][i].to(device), "state": tensors["state"][i].to(device),
             **{k: tensors[k][j] for k in ("actions", "action_mask", "z_oat", "objects")}}
 

@@ -265,19 +265,19 @@ def test_paper_pure_flags_switch_off_film_and_the_summary_path(data_dir, tmp_pat
         assert torch.equal(a, b) != reads
 
 
-def test_plus_augmentation_crops_and_turns_the_front_camera_and_jitters_colour():
+def test_openpi_augmentation_crops_and_turns_the_front_camera_and_jitters_colour():
     g = torch.Generator().manual_seed(0)
     ramp = torch.arange(64.0).view(1, 64).expand(64, 64) * 3                   # a horizontal grey ramp
     x = ramp.expand(6, 2, 3, 64, 64).clone()
-    a = T.plus_augment(x, g)
+    a = T.openpi_augment(x, g)
     assert a.shape == x.shape and a.min() >= 0 and a.max() <= 255
     grey = lambda y: y.mean(2)                                                   # (B, V, H, W)
     # Colour jitter moves every camera; only the front camera's geometry changes: its rows are
     # no longer identical copies of the ramp (rotation), the wrist camera's still are.
     assert (grey(a)[:, 1].std(1).amax() < 1e-3) and (grey(a)[:, 0].std(1).amax() > 1.0)
     assert (a[:, 1].mean((1, 2, 3)) - x[:, 1].mean((1, 2, 3))).abs().max() > 1.0
-    same = T.plus_augment(x, torch.Generator().manual_seed(5))
-    again = T.plus_augment(x, torch.Generator().manual_seed(5))
+    same = T.openpi_augment(x, torch.Generator().manual_seed(5))
+    again = T.openpi_augment(x, torch.Generator().manual_seed(5))
     assert torch.equal(same, again)                                              # seeded: reproducible
 
 
