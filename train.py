@@ -43,7 +43,8 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=0, help="seed for demos, init and sampling")
     p.add_argument("--steps", type=int, default=6000, help="policy optimisation steps")
     p.add_argument("--batch-size", type=int, default=64, help="global batch size (split across DDP ranks)")
-    p.add_argument("--lr", type=float, default=5e-4, help="peak AdamW learning rate (warmup + cosine)")
+    p.add_argument("--lr", type=float, default=2.5e-3,
+                   help="peak AdamW learning rate (warmup + cosine); the plus recipe was chosen at 2.5e-3")
     p.add_argument("--demos", type=int, default=1000, help="scripted demonstrations to generate")
     p.add_argument("--oat-steps", type=int, default=1500, help="OAT tokenizer training steps")
     p.add_argument("--eval-episodes", type=int, default=20, help="held-out episodes at the end (0 = skip)")
@@ -65,9 +66,9 @@ def parse_args(argv=None):
                    help="the expert reads the VLM only through attention, not also its summary in adaLN (the paper's)")
     p.add_argument("--latent-horizon", type=int, default=CHUNK,
                    help="H_l: OAT encodes a[t:t+H_l] (the expert still predicts H_e = 10 actions; CAC-VLA Table 4)")
-    p.add_argument("--setting", default="clean", choices=("clean", "plus"),
+    p.add_argument("--setting", default="plus", choices=("clean", "plus"),
                    help="plus: demos in perturbed scenes drawn from the training ranges (sim_ur7e.PLUS_RANGES), "
-                        "LIBERO-Plus's supervised fine-tuning setting")
+                        "LIBERO-Plus's supervised fine-tuning setting; clean: unperturbed scenes (zero-shot rows)")
     p.add_argument("--light-aug", type=float, default=0.0,
                    help="brightness augmentation: gain exp(U(-x, x)) per training image (0 = off)")
     p.add_argument("--plus-p", type=float, default=sim_ur7e.PLUS_P,

@@ -47,7 +47,10 @@ def matrix(seeds=3, extra_seeds=5):
         for s in range(2):
             runs.append((f"stack/cac/hl{h}/s{s}", ["--task", "stack", "--variant", "cac", "--seed", str(s),
                                                    "--setting", "plus", "--latent-horizon", str(h)], True))
-    return runs
+    # Seed by seed, so that a matrix stopped half way still pairs every variant it reached:
+    # the four stack variants first (the paper's main table), then the other rows.
+    core = lambda name: name.startswith("stack/") and "/plus/" in name
+    return sorted(runs, key=lambda r: (not core(r[0]), int(r[0].rsplit("/s", 1)[1])))
 
 
 def commit():
@@ -112,7 +115,9 @@ def analyse(records):
     conds = list(SUITE)                                       # Clean, the seven dimensions, the extra rows
     per = {c: table(records, c) for c in conds}
     rows = sorted({k for t in per.values() for k in t})
-    lines = ["| task | variant | setting | seeds | " + " | ".join(conds[:8]) + " | Avg. | " + " | ".join(conds[8:]) + " |",
+    commits = sorted({r.get("commit", "?") for r in records})       # the matrix should come from one commit
+    lines = [f"records: {len(records)}, from commit(s) {', '.join(commits)}", "",
+             "| task | variant | setting | seeds | " + " | ".join(conds[:8]) + " | Avg. | " + " | ".join(conds[8:]) + " |",
              "|---" * (len(conds) + 5) + "|"]
     for key in rows:
         seed_means = {c: [v.mean() for v in per[c].get(key, {}).values()] for c in conds}

@@ -35,6 +35,15 @@ def test_paired_difference_finds_a_real_gap_and_not_a_fake_one():
     assert "| stack | baseline | plus | Avg. | 3 |" in report and "cac better" in report
 
 
+def test_the_matrix_pairs_every_stack_variant_seed_by_seed():
+    names = [name for name, _, required in A.matrix() if required]
+    stack = [n for n in names if n.startswith("stack/") and "/plus/" in n]
+    assert len(names) == len(set(names)) and len(stack) == 12 and names[:12] == stack
+    for s in range(3):                         # all four variants at seed s before any at seed s + 1
+        assert {n.split("/")[1] for n in stack[4 * s:4 * s + 4]} == {"cac", "no_gate", "no_latent", "baseline"}
+        assert all(n.endswith(f"/s{s}") for n in stack[4 * s:4 * s + 4])
+
+
 def test_one_tiny_run_records_every_condition_and_is_skipped_next_time(tmp_path):
     res = tmp_path / "ablation.json"
     argv = ["--results", str(res), "--runs", str(tmp_path / "runs"), "--data", str(tmp_path / "data"),
