@@ -326,7 +326,7 @@ def openpi_augment(x, g, crop=0.95, degrees=5.0):
 
 
 def get_batch(tensors, i, g, args, device):
-    """Frames i (local batch) -> a training batch; images get the shift (and light, plus) augmentation."""
+    """Frames i (local batch) -> a training batch; images get the shift (and light, openpi) augmentation."""
     j = i.to(device)
     images = augment(tensors["images"][i], g, light=args.light_aug, openpi=args.openpi_aug == "on")
     return {"images": images.to(device), "text": tensors["text"][i].to(device), "state": tensors["state"][i].to(device),
