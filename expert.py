@@ -341,7 +341,7 @@ def config_from_json(text):
     config means its feature did not exist yet: it loads as it was trained."""
     d = json.loads(text)["policy"]
     d = {"norm_quantile": 0.0, **d}
-    d["vlm"] = {"film": False, "ground_dim": 0, "gelu": "tanh", **d["vlm"]}
+    d["vlm"] = {"film": False, "ground_dim": 0, "gelu": "tanh", "image_norm": "fixed", **d["vlm"]}
     d["vlm"] = VLMConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["vlm"].items()})
     return PolicyConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 

@@ -69,6 +69,8 @@ def parse_args(argv=None):
     p.add_argument("--setting", default="plus", choices=("clean", "plus"),
                    help="plus: demos in perturbed scenes drawn from the training ranges (sim_ur7e.PLUS_RANGES), "
                         "LIBERO-Plus's supervised fine-tuning setting; clean: unperturbed scenes (zero-shot rows)")
+    p.add_argument("--image-norm", default=VLMConfig.image_norm, choices=("fixed", "channel"),
+                   help="VLM input scaling: fixed [-1, 1], or per-image, per-channel mean and spread (lighting)")
     p.add_argument("--light-aug", type=float, default=0.0,
                    help="brightness augmentation: gain exp(U(-x, x)) per training image (0 = off)")
     p.add_argument("--plus-p", type=float, default=sim_ur7e.PLUS_P,
@@ -252,7 +254,7 @@ def fit_oat(oat, x, m, args, log):
 def build_policy(args, data, device):
     """The policy, its config and its action normaliser, fitted on relative chunks."""
     vlm_cfg = VLMConfig(width=args.width, layers=args.layers, heads=args.heads, film=not args.no_film,
-                        vocab=tuple(sim_ur7e.instruction_vocabulary()),
+                        image_norm=args.image_norm, vocab=tuple(sim_ur7e.instruction_vocabulary()),
                         ground_dim=data["objects"].shape[1] if args.ground_weight > 0 else 0)
     cfg = PolicyConfig(variant=args.variant, vlm=vlm_cfg, action_dim=data["actions"].shape[-1],
                        mem_self_frac=args.mem_self_frac, ground_weight=args.ground_weight,

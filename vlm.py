@@ -52,6 +52,10 @@ class VLMConfig:
     # GELU everywhere: "none" = exact erf, as in ViT. PyTorch's "tanh" approximation costs
     # several times as much on CPU; checkpoints trained with it still load with it.
     gelu: str = "none"
+    # Input scaling. "fixed": grey levels to [-1, 1]. "channel": each image's channels to zero
+    # mean and unit spread over its own pixels (instance normalisation of the input), so a
+    # brighter, dimmer or tinted light -- a gain per colour channel -- reaches the stem unchanged.
+    image_norm: str = "fixed"
 
 
 class WordTokenizer:
@@ -166,6 +170,8 @@ class VLM(nn.Module):
         super().__init__()
         self.cfg = cfg
         D, P = cfg.width, (cfg.image_size // cfg.patch) ** 2
+        if cfg.image_norm not in ("fixed", "channel"):
+            raise ValueError(f"image_norm must be 'fixed' or 'channel', got {cfg.image_norm!r}")
         self.tokenizer = WordTokenizer(cfg.vocab, cfg.max_text)
         self.stem = ConvStem(cfg, len(self.tokenizer.itos))
         rest = cfg.patch // 2 ** len(cfg.stem)                  # what the stem leaves to the patchify
@@ -190,7 +196,11 @@ class VLM(nn.Module):
     def embed_images(self, images, text):
         """images uint8 (B, V, H, W, 3), text long (B, L) -> tokens (B, V*(P+1), D)."""
         B, V, H, W = images.shape[:4]
-        x = images.reshape(B * V, H, W, 3).float() / 127.5 - 1.0                        # (B*V, H, W, 3)
+        x = images.reshape(B * V, H, W, 3).float()                                      # (B*V, H, W, 3)
+        if self.cfg.image_norm == "channel":      # + 4 grey levels: a flat image is not blown up into noise
+            x = (x - x.mean((1, 2), keepdim=True)) / (x.std((1, 2), keepdim=True) + 4.0)
+        else:
+            x = x / 127.5 - 1.0
         feat = self.stem(x, text)                                                       # (B*V, c, h, w)
         x = self.patchify(feat).flatten(2).transpose(1, 2) + self.patch_pos             # (B*V, P, D)
         for blk in self.vit:

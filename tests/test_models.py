@@ -74,6 +74,24 @@ def test_film_conditions_the_stem_on_word_order():
     assert (tok[0] - tok[1]).abs().max() > 1e-3
 
 
+def test_channel_image_norm_ignores_a_per_channel_light_gain():
+    # A brighter, dimmer or tinted light scales each colour channel (below saturation): the
+    # "channel" input scaling must hand the stem the same image; "fixed" must not.
+    g = torch.Generator().manual_seed(0)
+    img = torch.randint(20, 100, (1, 2, 64, 64, 3), generator=g).float()
+    lit = (img * torch.tensor([1.8, 0.7, 1.3])).round().to(torch.uint8)
+    img = img.to(torch.uint8)
+    text = VLM(tiny_vlm()).tokenizer(["stack the red block"])
+    for norm, same in (("channel", True), ("fixed", False)):
+        torch.manual_seed(0)
+        vlm = VLM(tiny_vlm(image_norm=norm))
+        with torch.no_grad():
+            a, b = vlm.embed_images(img, text), vlm.embed_images(lit, text)
+        assert ((a - b).abs().max() < 0.04) == same, norm        # 0.014 (uint8 rounding) vs 0.13 here
+    with pytest.raises(ValueError, match="image_norm"):
+        VLM(tiny_vlm(image_norm="per_pixel"))
+
+
 def test_queries_reach_the_expert_only_through_z_hat():
     p = tiny_policy()
     b = tiny_batch()
