@@ -3,6 +3,7 @@
     python benchmarks/ablation.py                    # run what is missing, then analyse
     python benchmarks/ablation.py --analyse-only     # the tables from results/ablation.json
     python benchmarks/ablation.py --only stack/cac   # a subset (matches the run name's start)
+    python benchmarks/ablation.py --compare A/eval_suite_plus.json B/eval_suite_plus.json   # B - A
 
 Every run trains `python train.py --setting plus ...` into runs/<name>/ and evaluates it with
 `python eval.py --suite plus` on the held-out test seeds; the zero-shot rows train on clean
@@ -25,7 +26,7 @@ import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-from eval import DIMENSIONS, SUITE  # noqa: E402
+from eval import DIMENSIONS, SUITE, machine_line  # noqa: E402
 
 
 def matrix(seeds=3, extra_seeds=5):
@@ -73,11 +74,12 @@ def run_one(name, flags, args, results):
                     str(args.episodes), "--seed", str(args.seed0), "--out", out], cwd=ROOT, check=True)
     rec = json.load(open(os.path.join(out, "eval_suite_plus.json")))[0]
     task, variant, kind, seed = name.split("/")
+    machine = machine_line(0.3)                    # sessions run on different machines: say which
     for cond, c in rec["conditions"].items():
         results.append({"run": name, "task": task, "variant": variant, "kind": kind, "seed": int(seed[1:]),
                         "condition": cond, "episodes": c["episodes"], "successes": round(c["success"] * c["episodes"]),
                         "outcomes": c["outcomes"], "commit": args.commit, "checkpoint": ckpt,
-                        "train_args": args.train_args})
+                        "train_args": args.train_args, "machine": machine})
     tmp = args.results + ".tmp"
     with open(tmp, "w") as f:
         json.dump(results, f)
@@ -107,6 +109,26 @@ def paired_difference(a, b, boots=4000, rng=None):
             for _ in range(boots)]
     lo, hi = np.percentile(reps, [2.5, 97.5])
     return float(d.mean()), float(lo), float(hi), len(seeds)
+
+
+def compare(path_a, path_b):
+    """Two eval.py --suite plus files (one checkpoint each): B - A per condition, paired over
+    the episode seeds both ran, with a bootstrap interval over episodes. Returns the Markdown."""
+    def outcomes(path):
+        conds = json.load(open(path))[0]["conditions"]
+        return {c: {o["seed"]: float(o["success"]) for o in v["outcomes"]} for c, v in conds.items()}
+    a, b = outcomes(path_a), outcomes(path_b)
+    lines = [f"A = {path_a}", f"B = {path_b}", "", "| condition | A | B | B - A (95% CI) |", "|---|---|---|---|"]
+    pairs = {}
+    for c in [c for c in a if c in b]:
+        seeds = sorted(set(a[c]) & set(b[c]))
+        pairs[c] = (np.array([a[c][s] for s in seeds]), np.array([b[c][s] for s in seeds]))
+    if all(d in pairs for d in DIMENSIONS):           # the paper's Avg.: the seven dimensions' episodes pooled
+        pairs["Avg."] = tuple(np.concatenate([pairs[d][i] for d in DIMENSIONS]) for i in (0, 1))
+    for c, (x, y) in pairs.items():
+        mean, lo, hi, _ = paired_difference({0: y}, {0: x})
+        lines.append(f"| {c} | {x.mean():.0%} | {y.mean():.0%} | {mean:+.1%} [{lo:+.1%}, {hi:+.1%}] |")
+    return "\n".join(lines)
 
 
 def analyse(records):
@@ -190,7 +212,12 @@ def main(argv=None):
     ap.add_argument("--extra", action="store_true", help="also seeds 4-5 of stack cac/baseline (when intervals straddle 0)")
     ap.add_argument("--train-args", default="", help="extra train.py flags for every run (e.g. a tiny config in tests)")
     ap.add_argument("--analyse-only", action="store_true", help="skip training; print the analysis")
+    ap.add_argument("--compare", nargs=2, metavar=("A", "B"),
+                    help="two eval_suite_plus.json files: print B - A per condition, paired; nothing else runs")
     args = ap.parse_args(argv)
+    if args.compare:
+        print(compare(*args.compare))
+        return
     args.commit = commit()
     results = json.load(open(args.results)) if os.path.exists(args.results) else []
     done = {r["run"] for r in results}

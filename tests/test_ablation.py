@@ -35,6 +35,20 @@ def test_paired_difference_finds_a_real_gap_and_not_a_fake_one():
     assert "| stack | baseline | plus | Avg. | 3 |" in report and "cac better" in report
 
 
+def test_compare_pairs_two_suite_files_episode_by_episode(tmp_path):
+    def suite(path, light_ok):
+        conds = {c: {"outcomes": [{"seed": 10**6 + i, "success": c != "Light" or light_ok(i)} for i in range(50)]}
+                 for c in A.SUITE}
+        json.dump([{"conditions": conds}], open(path, "w"))
+    suite(tmp_path / "a.json", lambda i: i < 10)                # light 20% -> 80%, the rest equal
+    suite(tmp_path / "b.json", lambda i: i < 40)
+    rows = {ln.split(" | ")[0][2:]: ln for ln in A.compare(tmp_path / "a.json", tmp_path / "b.json").splitlines()
+            if ln.startswith("| ") and "%" in ln}
+    light = rows["Light"].split(" | ")[3]                        # "+60.0% [lo, hi] |"
+    assert light.startswith("+60.0% [+") and float(light.split("[")[1].split("%")[0]) > 30
+    assert rows["Clean"].endswith("| +0.0% [+0.0%, +0.0%] |")
+    assert rows["Avg."].split(" | ")[3].startswith(f"+{60 / 7:.1f}%")
+
 def test_the_matrix_pairs_every_stack_variant_seed_by_seed():
     names = [name for name, _, required in A.matrix() if required]
     stack = [n for n in names if n.startswith("stack/") and "/plus/" in n]
@@ -51,7 +65,7 @@ def test_one_tiny_run_records_every_condition_and_is_skipped_next_time(tmp_path)
     A.main(argv)
     recs = json.load(open(res))
     assert {r["condition"] for r in recs} == set(A.SUITE) and all(r["run"] == "stack/cac/plus/s0" for r in recs)
-    assert all(len(r["outcomes"]) == 1 and r["commit"] for r in recs)
+    assert all(len(r["outcomes"]) == 1 and r["commit"] and "GFLOP/s" in r["machine"] for r in recs)
     mtime = os.path.getmtime(res)
     A.main(argv)                                               # finished runs are skipped
     assert os.path.getmtime(res) == mtime and len(json.load(open(res))) == len(recs)
