@@ -70,7 +70,8 @@ def parse_args(argv=None):
                    help="plus: demos in perturbed scenes drawn from the training ranges (sim_ur7e.PLUS_RANGES), "
                         "LIBERO-Plus's supervised fine-tuning setting; clean: unperturbed scenes (zero-shot rows)")
     p.add_argument("--image-norm", default=VLMConfig.image_norm, choices=("fixed", "channel"),
-                   help="VLM input scaling: fixed [-1, 1], or per-image, per-channel mean and spread (lighting)")
+                   help="VLM input scaling: channel = per-image, per-channel mean and spread (invariant to a light gain), "
+                        "or fixed [-1, 1] (before 2026-12-17)")
     p.add_argument("--light-aug", type=float, default=0.0,
                    help="brightness augmentation: gain exp(U(-x, x)) per training image (0 = off)")
     p.add_argument("--plus-p", type=float, default=sim_ur7e.PLUS_P,

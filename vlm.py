@@ -52,10 +52,11 @@ class VLMConfig:
     # GELU everywhere: "none" = exact erf, as in ViT. PyTorch's "tanh" approximation costs
     # several times as much on CPU; checkpoints trained with it still load with it.
     gelu: str = "none"
-    # Input scaling. "fixed": grey levels to [-1, 1]. "channel": each image's channels to zero
-    # mean and unit spread over its own pixels (instance normalisation of the input), so a
-    # brighter, dimmer or tinted light -- a gain per colour channel -- reaches the stem unchanged.
-    image_norm: str = "fixed"
+    # Input scaling. "channel": each image's channels to zero mean and unit spread over its own
+    # pixels (instance normalisation of the input), so a brighter, dimmer or tinted light -- a
+    # gain per colour channel -- reaches the stem unchanged: plus-trained stack success under
+    # the light test range 26% -> 55% (docs/EXPERIMENTS.md). "fixed": grey levels to [-1, 1].
+    image_norm: str = "channel"
 
 
 class WordTokenizer:
