@@ -73,7 +73,8 @@ def parse_args(argv=None):
                    help="VLM input scaling: channel = per-image, per-channel mean and spread (invariant to a light gain), "
                         "or fixed [-1, 1] (before 2026-12-17)")
     p.add_argument("--light-aug", type=float, default=0.0,
-                   help="brightness augmentation: gain exp(U(-x, x)) per training image (0 = off)")
+                   help="brightness augmentation: gain exp(U(-x, x)) per training image (0 = off; the default "
+                        "--image-norm channel divides a gain out, except where it clips)")
     p.add_argument("--plus-p", type=float, default=sim_ur7e.PLUS_P,
                    help="plus setting: the chance each perturbation dimension is on in a demo scene")
     p.add_argument("--openpi-aug", default="off", choices=("on", "off"),

@@ -49,6 +49,7 @@ def test_compare_pairs_two_suite_files_episode_by_episode(tmp_path):
     assert rows["Clean"].endswith("| +0.0% [+0.0%, +0.0%] |")
     assert rows["Avg."].split(" | ")[3].startswith(f"+{60 / 7:.1f}%")
 
+
 def test_the_matrix_pairs_every_stack_variant_seed_by_seed():
     names = [name for name, _, required in A.matrix() if required]
     stack = [n for n in names if n.startswith("stack/") and "/plus/" in n]
