@@ -36,6 +36,11 @@ class PolicyConfig:
     horizon: int = 10            # H_e
     action_dim: int = 5
     flow_steps: int = 10
+    # Flow-matching draws (t, eps) per training frame. The expert is about a fifth of a step's
+    # time, so each extra draw costs a fraction of a step while averaging out the noise of
+    # the flow loss that the VLM's gradient sees (MAR, arXiv 2406.11838, trains its diffusion
+    # head with 4 draws per token for the same reason).
+    flow_samples: int = 1
     align_weight: float = 0.1    # lambda_align (CAC-VLA Eq. 12)
     ground_weight: float = 1.0   # weight of the VLM's grounding loss (vlm.VLMConfig.ground_dim), when targets are given
     mem_noise_std: float = 0.05  # training memory z_oat + noise on a fraction of samples (the authors' code)
@@ -191,6 +196,12 @@ class CACPolicy(nn.Module):
         z_oat = batch.get("z_oat") if self.latent else None
         out, _ = self.vlm(batch["images"], batch["text"], batch["state"])
         c = self.memory(self.training_memory(z_oat, out["z_hat"]))
+        n = self.cfg.flow_samples              # the VLM's outputs tiled: n flow draws per frame
+        if n > 1:
+            tile = lambda x: None if x is None else x.repeat(n, *([1] * (x.dim() - 1)))      # (n*B, ...)
+            out = {**out, "prefix_kv": [(tile(k), tile(v)) for k, v in out["prefix_kv"]],
+                   "prefix_valid": tile(out["prefix_valid"]), "summary": tile(out["summary"])}
+            a, mask, c = tile(a), tile(mask), tile(c)
         # Flow matching: the expert regresses the velocity u = eps - a at x_t = t*eps + (1-t)*a.
         t = sample_time(a.shape[0], a.device)
         eps = torch.randn_like(a)
@@ -340,7 +351,7 @@ def config_from_json(text):
     """A checkpoint's stored config -> PolicyConfig. A switch missing from an older checkpoint's
     config means its feature did not exist yet: it loads as it was trained."""
     d = json.loads(text)["policy"]
-    d = {"norm_quantile": 0.0, **d}
+    d = {"norm_quantile": 0.0, "flow_samples": 1, **d}
     d["vlm"] = {"film": False, "ground_dim": 0, "gelu": "tanh", "image_norm": "fixed", **d["vlm"]}
     d["vlm"] = VLMConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["vlm"].items()})
     return PolicyConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})

@@ -43,6 +43,8 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=0, help="seed for demos, init and sampling")
     p.add_argument("--steps", type=int, default=6000, help="policy optimisation steps")
     p.add_argument("--batch-size", type=int, default=64, help="global batch size (split across DDP ranks)")
+    p.add_argument("--flow-samples", type=int, default=PolicyConfig.flow_samples,
+                   help="flow-matching (t, noise) draws per training frame: the expert runs on the VLM's outputs n times")
     p.add_argument("--lr", type=float, default=2.5e-3,
                    help="peak AdamW learning rate (warmup + cosine); the plus recipe was chosen at 2.5e-3")
     p.add_argument("--demos", type=int, default=1000, help="scripted demonstrations to generate")
@@ -260,7 +262,8 @@ def build_policy(args, data, device):
                         ground_dim=data["objects"].shape[1] if args.ground_weight > 0 else 0)
     cfg = PolicyConfig(variant=args.variant, vlm=vlm_cfg, action_dim=data["actions"].shape[-1],
                        mem_self_frac=args.mem_self_frac, ground_weight=args.ground_weight,
-                       norm_quantile=args.norm_quantile, horizon=CHUNK, summary_adaln=not args.no_summary_adaln)
+                       norm_quantile=args.norm_quantile, horizon=CHUNK, summary_adaln=not args.no_summary_adaln,
+                       flow_samples=args.flow_samples)
     torch.manual_seed(args.seed)
     policy = CACPolicy(cfg).to(device)
     chunks, masks = relative_chunks(data, policy, CHUNK)
@@ -504,6 +507,8 @@ def main(argv=None):
     run_dir = os.path.join(args.out, f"{args.task}_{args.variant}")
     os.makedirs(run_dir, exist_ok=True)
     log = (lambda msg: print(msg, flush=True)) if rank == 0 else (lambda msg: None)
+    if args.flow_samples < 1:
+        raise SystemExit(f"--flow-samples must be at least 1, got {args.flow_samples}")
     if args.batch_size % world:
         raise SystemExit(f"--batch-size {args.batch_size} must divide by the {world} DDP processes")
     if sim_ur7e.training_seeds(args.seed, args.demos).stop > sim_ur7e.TEST_SEED0:

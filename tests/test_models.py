@@ -119,6 +119,24 @@ def test_self_memory_feeds_the_expert_z_hat_instead_of_z_oat():
         assert bool(z.grad.abs().max() > 0) == reads_z_oat
 
 
+def test_flow_samples_tile_one_vlm_pass_over_several_noise_draws():
+    torch.manual_seed(0)
+    p = CACPolicy(PolicyConfig(vlm=tiny_vlm(), flow_samples=3))
+    p.normalizer.fit(torch.rand(50, 5) * 2 - 1)
+    seen, vlm_calls = {}, []
+    expert_forward, vlm_forward = p.expert.forward, p.vlm.forward
+    p.expert.forward = lambda x_t, t, prefix, c, cache=None: (seen.update(x_t=x_t, t=t, prefix=prefix, c=c),
+                                                              expert_forward(x_t, t, prefix, c, cache))[1]
+    p.vlm.forward = lambda *a, **kw: (vlm_calls.append(1), vlm_forward(*a, **kw))[1]
+    info, loss = p(tiny_batch(B=4))
+    loss.backward()
+    assert len(vlm_calls) == 1 and seen["x_t"].shape == (12, 10, 5) and seen["c"].shape[0] == 12
+    k = seen["prefix"]["prefix_kv"][0][0]
+    assert torch.equal(k[:4], k[4:8]) and torch.equal(k[:4], k[8:])       # the same frames, tiled
+    assert len(set(seen["t"].tolist())) == 12                             # each tile its own flow time
+    assert torch.isfinite(info["l_act"]) and p.vlm.blocks[0].attn.qkv.weight.grad.abs().max() > 0
+
+
 @pytest.mark.parametrize("variant", ["cac", "no_gate", "no_latent", "baseline"])
 def test_mode_none_ignores_z_inside_the_cac_layers(variant):
     """Hand the expert conditioning tokens c = phi_c(z) directly (policy.memory would give None
