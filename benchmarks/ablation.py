@@ -168,6 +168,8 @@ def analyse(records):
                 continue
             mean, lo, hi, n = res
             verdict = "cac better" if lo > 0 else "cac worse" if hi < 0 else "inside the noise"
+            if n < 2 and verdict != "inside the noise":   # the interval knows no run-to-run spread yet
+                verdict += " (one training seed: episode noise only)"
             lines.append(f"| {task} | {variant} | {kind} | {c} | {n} | {mean:+.1%} [{lo:+.1%}, {hi:+.1%}] | {verdict} |")
     return "\n".join(lines)
 
