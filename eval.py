@@ -298,6 +298,13 @@ def print_report(rows):
     return table
 
 
+def save_beside(path, name, obj):
+    """Each checkpoint's own result, next to it: out/eval_*.json holds the latest command's
+    checkpoints only, and evaluating another checkpoint or seed range must not lose this one."""
+    with open(os.path.join(os.path.dirname(path) or ".", name), "w") as f:
+        json.dump(obj, f, indent=1)
+
+
 def main(argv=None):
     args = parse_args(argv)
     perturb = parse_perturb(args.perturb)
@@ -310,6 +317,8 @@ def main(argv=None):
     torch.manual_seed(0)
     if args.suite:
         records = [run_suite(*load_for_eval(path, args), path, args) for path in paths]
+        for path, rec in zip(paths, records):
+            save_beside(path, f"eval_suite_{args.suite}_seed{args.seed}.json", rec)
         table = print_suite(records)
         os.makedirs(args.out, exist_ok=True)
         with open(os.path.join(args.out, f"eval_suite_{args.suite}.json"), "w") as f:
@@ -333,6 +342,8 @@ def main(argv=None):
     table = print_report(rows)
     os.makedirs(args.out, exist_ok=True)
     tag = "_".join(f"{k}{v}" for k, v in perturb.items()) or "clean"
+    for row in rows:
+        save_beside(row["checkpoint"], f"eval_{tag}_seed{args.seed}.json", row)
     with open(os.path.join(args.out, f"eval_{tag}.json"), "w") as f:
         json.dump(rows, f, indent=1)
     with open(os.path.join(args.out, f"eval_{tag}.md"), "w") as f:

@@ -158,6 +158,8 @@ def test_eval_cli_writes_table_and_videos(data_dir, tmp_path, capsys):
     rows = json.load(open(out / "eval_noise0.5.json"))
     assert rows[0]["episodes"] == 1 and 0 <= rows[0]["ci95"][0] <= rows[0]["ci95"][1] <= 1
     assert rows[0]["n_action_steps"] == 4
+    beside = json.load(open(out / "stack_cac" / f"eval_noise0.5_seed{E.TEST_SEED0}.json"))   # kept per checkpoint
+    assert beside["checkpoint"] == rows[0]["checkpoint"] and beside["outcomes"] == rows[0]["outcomes"]
     assert "Stacking SR" in (out / "eval_noise0.5.md").read_text()
     assert list((out / "stack_cac").glob("rollout_*.gif"))
     with pytest.raises(SystemExit):
@@ -301,6 +303,7 @@ def test_plus_setting_trains_on_perturbed_scenes_and_the_suite_reports_every_con
     assert any(p for p in demos["perturbed"])                                   # some scenes were perturbed
     E.main(["--out", str(out), "--episodes", "1", "--suite", "plus"])
     rec = json.load(open(out / "eval_suite_plus.json"))[0]
+    assert json.load(open(out / "stack_cac" / f"eval_suite_plus_seed{E.TEST_SEED0}.json")) == rec
     assert rec["setting"] == "plus-trained" and set(rec["conditions"]) == set(E.SUITE)
     assert all(len(c["outcomes"]) == 1 for c in rec["conditions"].values())
     table = (out / "eval_suite_plus.md").read_text()
