@@ -47,11 +47,10 @@ def split_ms(policy, batch, draws=(1, 2, 4)):
         tile = lambda x: x.repeat(n, *([1] * (x.dim() - 1)))
         pre = {"prefix_kv": [(tile(k).requires_grad_(), tile(v).requires_grad_()) for k, v in out["prefix_kv"]],
                "prefix_valid": tile(out["prefix_valid"]), "summary": tile(out["summary"])}
-        a, c = tile(batch["actions"]), policy.memory(tile(batch["z_oat"]))
-        t = torch.rand(len(a))
+        a, z, t = tile(batch["actions"]), tile(batch["z_oat"]), torch.rand(n * len(batch["actions"]))
 
         def expert_step():
-            v, _ = policy.expert(a, t, pre, c)
+            v, _ = policy.expert(a, t, pre, policy.memory(z))
             v.square().mean().backward()
         res[f"expert x{n}"] = 1000 * timed(expert_step, 10)
     return res
