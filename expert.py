@@ -92,13 +92,13 @@ class ExpertLayer(nn.Module):
     Time enters by adaptive norm (pi0.5-style, zero-initialised so the layer starts as plain
     pre-LN): it reaches every layer at no extra tokens, unlike pi0's concat-MLP."""
 
-    def __init__(self, D, heads, cac: CACConfig, gelu="none"):
+    def __init__(self, D, heads, cac: CACConfig, gelu="none", mlp_ratio=4):
         super().__init__()
         self.ln1, self.ln2 = nn.LayerNorm(D, elementwise_affine=False), nn.LayerNorm(D, elementwise_affine=False)
         self.ada = nn.Linear(D, 4 * D)
         nn.init.zeros_(self.ada.weight)
         nn.init.zeros_(self.ada.bias)
-        self.attn, self.cac, self.mlp = Attention(D, heads), CACLayer(cac), MLP(D, gelu)
+        self.attn, self.cac, self.mlp = Attention(D, heads), CACLayer(cac), MLP(D, gelu, mlp_ratio)
 
     def forward(self, x, mod, prefix_kv, mask, mem_kv):
         """mod: this layer's (s1, b1, s2, b2), each (B, 1, D); mem_kv: the CAC K/V of c or None."""
@@ -122,7 +122,7 @@ class ActionExpert(nn.Module):
         # through attention: trained from scratch, attention alone left the first chunk blind
         # to the cameras.
         self.obs_in = nn.Sequential(nn.LayerNorm(3 * D), nn.Linear(3 * D, D)) if cfg.summary_adaln else None
-        self.layers = nn.ModuleList([ExpertLayer(D, v.heads, cac, v.gelu) for _ in range(v.layers)])
+        self.layers = nn.ModuleList([ExpertLayer(D, v.heads, cac, v.gelu, v.mlp_ratio) for _ in range(v.layers)])
         self.out = nn.Sequential(nn.LayerNorm(D), nn.Linear(D, cfg.action_dim))
         self.width = D
 

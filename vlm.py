@@ -39,6 +39,7 @@ class VLMConfig:
     heads: int = 4           # 4 heads of 32
     vit_layers: int = 1      # per-camera blocks before fusion
     layers: int = 3          # transformer over [image | text | state | queries]; the expert matches it
+    mlp_ratio: int = 4       # every transformer MLP (VLM and expert) is D -> mlp_ratio * D -> D, as in ViT
     n_queries: int = 8       # K; 0 gives the pi0.5-style baseline with no latent path
     # Grounding head: the prefix summary also regresses the poses of the objects the
     # instruction names (training only, from the sim's true state: train.grounding_targets,
@@ -95,16 +96,17 @@ class Attention(nn.Module):
 
 
 class MLP(nn.Sequential):
-    def __init__(self, dim, gelu="none"):
-        super().__init__(nn.Linear(dim, 4 * dim), nn.GELU(approximate=gelu), nn.Linear(4 * dim, dim))
+    def __init__(self, dim, gelu="none", ratio=4):
+        super().__init__(nn.Linear(dim, ratio * dim), nn.GELU(approximate=gelu), nn.Linear(ratio * dim, dim))
 
 
 class Block(nn.Module):
     """Pre-LN transformer block."""
 
-    def __init__(self, dim, heads, gelu="none"):
+    def __init__(self, dim, heads, gelu="none", mlp_ratio=4):
         super().__init__()
-        self.ln1, self.attn, self.ln2, self.mlp = nn.LayerNorm(dim), Attention(dim, heads), nn.LayerNorm(dim), MLP(dim, gelu)
+        self.ln1, self.attn, self.ln2 = nn.LayerNorm(dim), Attention(dim, heads), nn.LayerNorm(dim)
+        self.mlp = MLP(dim, gelu, mlp_ratio)
 
     def forward(self, x, mask=None):
         a, kv = self.attn(self.ln1(x), mask)
@@ -184,13 +186,13 @@ class VLM(nn.Module):
         self.global_in = nn.Linear(c_in * side * side, D) if cfg.global_token else None
         self.patch_pos = nn.Parameter(torch.randn(P, D) * 0.02)
         self.cam_emb = nn.Parameter(torch.randn(cfg.n_cams, 1, D) * 0.02)
-        self.vit = nn.ModuleList([Block(D, cfg.heads, cfg.gelu) for _ in range(cfg.vit_layers)])
+        self.vit = nn.ModuleList([Block(D, cfg.heads, cfg.gelu, cfg.mlp_ratio) for _ in range(cfg.vit_layers)])
         self.vit_ln = nn.LayerNorm(D)
         self.word_emb = nn.Embedding(len(self.tokenizer.itos), D)
         self.text_pos = nn.Parameter(torch.randn(cfg.max_text, D) * 0.02)
         self.state_in = nn.Linear(cfg.state_dim, D)
         self.queries = nn.Parameter(torch.randn(cfg.n_queries, D) * 0.02)
-        self.blocks = nn.ModuleList([Block(D, cfg.heads, cfg.gelu) for _ in range(cfg.layers)])
+        self.blocks = nn.ModuleList([Block(D, cfg.heads, cfg.gelu, cfg.mlp_ratio) for _ in range(cfg.layers)])
         self.z_head = nn.Sequential(nn.LayerNorm(D), nn.Linear(D, cfg.latent_dim))       # W_z LN(h_q)
         self.ground = nn.Sequential(nn.LayerNorm(3 * D), nn.Linear(3 * D, cfg.ground_dim)) if cfg.ground_dim else None
 

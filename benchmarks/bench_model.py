@@ -56,6 +56,50 @@ def split_ms(policy, batch, draws=(1, 2, 4)):
     return res
 
 
+# Cheaper VLM shapes (VLMConfig fields), timed against the default in one process, in turns:
+# this host's speed drifts by tens of percent within minutes, so only same-round ratios count.
+LEVERS = ({}, {"mlp_ratio": 2}, {"vit_layers": 0}, {"mlp_ratio": 2, "vit_layers": 0}, {"layers": 2}, {"width": 96})
+
+
+def make_batch(policy, B):
+    return {"images": torch.randint(0, 256, (B, 2, 64, 64, 3), dtype=torch.uint8),
+            "text": policy.vlm.tokenizer(["stack the red block on the blue block"] * B), "state": torch.rand(B, 1),
+            "origin": torch.zeros(B, 4), "actions": torch.rand(B, 10, 5) * 2 - 1, "action_mask": torch.ones(B, 10),
+            "z_oat": torch.rand(B, 8, 4)}
+
+
+def train_step_fn(policy, batch):
+    opt = torch.optim.AdamW(policy.parameters(), 1e-4, fused=True)  # as train.py
+
+    def step():
+        _, loss = policy(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return step
+
+
+def levers(args, rounds=4):
+    """Training-step ms of each LEVERS shape and its ratio to the default, round by round."""
+    steps = []
+    for kw in LEVERS:
+        torch.manual_seed(0)
+        vlm = VLMConfig(vocab=tuple(sim_ur7e.instruction_vocabulary()), **kw)
+        policy = CACPolicy(PolicyConfig(variant=args.variant, vlm=vlm))
+        policy.normalizer.fit(torch.rand(100, 5))
+        n_params = sum(p.numel() for p in policy.parameters())
+        steps.append((kw, n_params, train_step_fn(policy, make_batch(policy, args.batch_size))))
+    ms = [[] for _ in LEVERS]
+    for r in range(rounds):
+        for i, (_, _, step) in enumerate(steps):
+            ms[i].append(1000 * timed(step, 5))
+    print(f"training step, batch {args.batch_size}, {rounds} rounds of 5 steps in turn ({torch.get_num_threads()} threads):")
+    for (kw, n, _), m in zip(steps, ms):
+        ratio = sorted(a / b for a, b in zip(m, ms[0]))
+        print(f"  {str(kw or 'default'):36s} {n / 1e6:.2f}M params  {min(m):5.0f}-{max(m):5.0f} ms  "
+              f"x{ratio[len(ratio) // 2]:.2f} of the default (rounds {ratio[0]:.2f}-{ratio[-1]:.2f})")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--batch-size", type=int, default=64, help="training batch (train.py's default)")
@@ -64,15 +108,17 @@ def main():
     ap.add_argument("--heads", type=int, default=VLMConfig.heads, help="attention heads")
     ap.add_argument("--compile", action="store_true", help="also time the chunk with the torch.compile-d sampler (slow to start)")
     ap.add_argument("--compile-train", action="store_true", help="also time the torch.compile-d training step (slow to start)")
+    ap.add_argument("--levers", action="store_true", help="only time the training step of cheaper "
+                    "VLM shapes (MLP ratio, ViT block, depth, width), in turns with the default")
     args = ap.parse_args()
+    if args.levers:
+        return levers(args)
     torch.manual_seed(0)
     policy = CACPolicy(PolicyConfig(variant=args.variant, vlm=VLMConfig(
         width=args.width, heads=args.heads, vocab=tuple(sim_ur7e.instruction_vocabulary()))))
     policy.normalizer.fit(torch.rand(100, 5))
     B = args.batch_size
-    batch = {"images": torch.randint(0, 256, (B, 2, 64, 64, 3), dtype=torch.uint8),
-             "text": policy.vlm.tokenizer(["stack the red block on the blue block"] * B), "state": torch.rand(B, 1), "origin": torch.zeros(B, 4),
-             "actions": torch.rand(B, 10, 5) * 2 - 1, "action_mask": torch.ones(B, 10), "z_oat": torch.rand(B, 8, 4)}
+    batch = make_batch(policy, B)
     print(f"policy {args.variant}: {sum(p.numel() for p in policy.parameters()) / 1e6:.2f}M params, "
           f"{torch.get_num_threads()} threads")
     policy.eval()
@@ -97,21 +143,9 @@ def main():
         del policy.sample                                       # back to the eager sampler
     torch.set_num_threads(threads)
     policy.train()
-    opt = torch.optim.AdamW(policy.parameters(), 1e-4, fused=True)  # as train.py
-
-    def step():
-        _, loss = policy(batch)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    step = train_step_fn(policy, batch)
     if args.compile_train:
-        compiled = torch.compile(policy)
-
-        def step_compiled():
-            _, loss = compiled(batch)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
+        step_compiled = train_step_fn(torch.compile(policy), batch)
         t0 = time.perf_counter()
         step_compiled()
         start = time.perf_counter() - t0

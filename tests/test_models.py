@@ -1,12 +1,14 @@
 """Model components: masks (by gradients), gate, FSQ, nested dropout, flow matching, learning."""
+import json
+
 import pytest
 import torch
 import torch.nn.functional as F
 
 from cac_gate import CACConfig, CACLayer, LatentProjector
-from expert import VARIANTS, CACPolicy, PolicyConfig, euler_sample, sample_time
+from expert import VARIANTS, CACPolicy, PolicyConfig, config_from_json, euler_sample, sample_time
 from oat import OAT, Normalizer, OATConfig, fsq_ids, fsq_quantize
-from vlm import VLM, VLMConfig
+from vlm import MLP, VLM, VLMConfig
 
 VOCAB = ("stack", "the", "red", "blue", "block", "on")
 
@@ -156,6 +158,16 @@ def test_mode_none_ignores_z_inside_the_cac_layers(variant):
     if ignored:
         assert torch.equal(v, p.expert(b["actions"], t, out, None)[0]) and all(s["gate"].max() == 0 for s in stats)
     assert (p.vlm.cfg.n_queries == 0) == (variant == "baseline")
+
+
+def test_mlp_ratio_sets_every_transformer_mlp_and_old_configs_load_at_4():
+    p = CACPolicy(PolicyConfig(vlm=tiny_vlm(mlp_ratio=2)))
+    hidden = {m[0].out_features for m in p.modules() if isinstance(m, MLP)}
+    assert hidden == {2 * 32}                                                     # VLM, ViT and expert blocks
+    _, loss = p(tiny_batch())
+    assert torch.isfinite(loss)
+    old = {"policy": {"vlm": {"width": 32}}}                                      # a config from before the field
+    assert config_from_json(json.dumps(old)).vlm.mlp_ratio == 4
 
 
 def test_policy_does_not_change_the_callers_config():
