@@ -13,6 +13,7 @@ import torch
 import eval as E
 import train as T
 from expert import CACPolicy, config_from_json
+from vlm import augment_images, openpi_augment
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = ["--task", "stack", "--demos", "2", "--oat-steps", "5", "--batch-size", "4", "--width", "32",
@@ -229,7 +230,7 @@ def test_ddp_gradient_is_the_global_batch_gradient(tmp_path):
 
 def test_shift_augmentation_is_an_edge_padded_crop_per_image():
     images = torch.randint(0, 256, (8, 2, 10, 12, 3), dtype=torch.uint8)
-    out = T.augment(images, torch.Generator().manual_seed(1), pad=3)
+    out = augment_images(images, torch.Generator().manual_seed(1), pad=3)
     shifts = set()
     for b in range(8):
         for v in range(2):
@@ -244,8 +245,8 @@ def test_shift_augmentation_is_an_edge_padded_crop_per_image():
 def test_light_augmentation_scales_each_image_within_its_range():
     images = torch.full((16, 2, 12, 12, 3), 100, dtype=torch.uint8)
     g = torch.Generator().manual_seed(0)
-    assert torch.equal(T.augment(images, g, pad=2), images)              # shifts of a flat image change nothing
-    out = T.augment(images, g, pad=2, light=0.5).float()
+    assert torch.equal(augment_images(images, g, pad=2), images)              # shifts of a flat image change nothing
+    out = augment_images(images, g, pad=2, light=0.5).float()
     per_image = out.mean((2, 3, 4))                                      # (16, 2): one gain per image
     assert torch.equal(out.amax((2, 3, 4)), out.amin((2, 3, 4)))         # uniform within an image
     assert per_image.min() >= 100 * math.exp(-0.5) - 1 and per_image.max() <= 100 * math.exp(0.5) + 1
@@ -271,15 +272,15 @@ def test_openpi_augmentation_crops_and_turns_the_front_camera_and_jitters_colour
     g = torch.Generator().manual_seed(0)
     ramp = torch.arange(64.0).view(1, 64).expand(64, 64) * 3                   # a horizontal grey ramp
     x = ramp.expand(6, 2, 3, 64, 64).clone()
-    a = T.openpi_augment(x, g)
+    a = openpi_augment(x, g)
     assert a.shape == x.shape and a.min() >= 0 and a.max() <= 255
     grey = lambda y: y.mean(2)                                                   # (B, V, H, W)
     # Colour jitter moves every camera; only the front camera's geometry changes: its rows are
     # no longer identical copies of the ramp (rotation), the wrist camera's still are.
     assert (grey(a)[:, 1].std(1).amax() < 1e-3) and (grey(a)[:, 0].std(1).amax() > 1.0)
     assert (a[:, 1].mean((1, 2, 3)) - x[:, 1].mean((1, 2, 3))).abs().max() > 1.0
-    same = T.openpi_augment(x, torch.Generator().manual_seed(5))
-    again = T.openpi_augment(x, torch.Generator().manual_seed(5))
+    same = openpi_augment(x, torch.Generator().manual_seed(5))
+    again = openpi_augment(x, torch.Generator().manual_seed(5))
     assert torch.equal(same, again)                                              # seeded: reproducible
 
 
