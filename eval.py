@@ -204,6 +204,9 @@ def parse_args(argv=None):
     p.add_argument("--suite", choices=("plus",), default=None,
                    help="plus: clean + the seven perturbation dimensions at the test ranges + unseen words + combined "
                         "+ grounding, --episodes each; writes eval_suite_plus.json/.md")
+    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
+                   help="--suite: processes that evaluate conditions side by side, one thread each (1: this "
+                        "process, all its threads); the outcomes are the same either way")
     p.add_argument("--video", action="store_true", help="save GIFs of one success and one failure")
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the sampler (tens of seconds per batch size; ms/chunk is then compiled)")
@@ -244,14 +247,36 @@ SUITE = {"Clean": {}, "Camera": {"camera": 1.0}, "Robot": {"robot_init": 1.0}, "
 DIMENSIONS = ("Camera", "Robot", "Language", "Light", "Background", "Noise", "Layout")     # the paper's Avg.
 
 
+def suite_condition(policy, task, name, args, progress=True):
+    """One SUITE condition. The flow noise is seeded per condition, so its outcomes do not depend
+    on which conditions ran before it, or in which process."""
+    torch.manual_seed(list(SUITE).index(name))
+    perturb = SUITE[name]
+    res = evaluate(policy, task, args.episodes, args.seed, perturb or None, progress=progress)
+    print(f"suite: {name} {perturb or ''}: {res['success']:.0%} of {res['episodes']}", flush=True)
+    keep = ("episodes", "success", "ci95", "task_score", "mean_length", "outcomes") + ("gate_profile",) * (not perturb)
+    return {"perturb": perturb, **{k: res[k] for k in keep}}
+
+
+def suite_worker(job):
+    """A worker process's condition: its own copy of the policy on one thread."""
+    path, args, name = job
+    torch.set_num_threads(1)
+    policy, ck = load_for_eval(path, args)
+    return name, suite_condition(policy, ck["meta"]["task"], name, args, progress=False)
+
+
 def run_suite(policy, ck, path, args):
-    """One checkpoint on every SUITE condition; a record with per-episode outcomes for each."""
-    task, conditions = ck["meta"]["task"], {}
-    for name, perturb in SUITE.items():
-        print(f"suite: {name} {perturb or ''}", flush=True)
-        res = evaluate(policy, task, args.episodes, args.seed, perturb or None)
-        keep = ("episodes", "success", "ci95", "task_score", "mean_length", "outcomes") + ("gate_profile",) * (not perturb)
-        conditions[name] = {"perturb": perturb, **{k: res[k] for k in keep}}
+    """One checkpoint on every SUITE condition; a record with per-episode outcomes for each.
+    With --workers 2 the conditions run in two one-thread processes: the sim renders and steps
+    on one core, so one process leaves the second core idle for most of an episode."""
+    task = ck["meta"]["task"]
+    if args.workers > 1:
+        with torch.multiprocessing.get_context("spawn").Pool(args.workers) as pool:
+            done = dict(pool.imap_unordered(suite_worker, [(path, args, name) for name in SUITE]))
+        conditions = {name: done[name] for name in SUITE}
+    else:
+        conditions = {name: suite_condition(policy, task, name, args) for name in SUITE}
     setting = ck["meta"]["run"].get("setting", "clean")
     return {"task": task, "variant": policy.cfg.variant, "setting": "plus-trained" if setting == "plus" else "zero-shot",
             "checkpoint": path, "step": ck["step"], "seed0": args.seed, "conditions": conditions}
@@ -310,6 +335,8 @@ def main(argv=None):
     perturb = parse_perturb(args.perturb)
     if args.suite and perturb:
         raise SystemExit("--suite runs its own perturbations; drop --perturb")
+    if args.workers < 1:
+        raise SystemExit(f"--workers must be at least 1, got {args.workers}")
     paths = args.checkpoint or sorted(glob.glob(os.path.join(args.out, "*", "ckpt.pt")))
     if not paths:
         raise SystemExit(f"no checkpoints found under {args.out}/*/ckpt.pt; run python train.py first")

@@ -307,6 +307,10 @@ def test_plus_setting_trains_on_perturbed_scenes_and_the_suite_reports_every_con
     assert json.load(open(out / "stack_cac" / f"eval_suite_plus_seed{E.TEST_SEED0}.json")) == rec
     assert rec["setting"] == "plus-trained" and set(rec["conditions"]) == set(E.SUITE)
     assert all(len(c["outcomes"]) == 1 for c in rec["conditions"].values())
+    E.main(["--out", str(out), "--episodes", "1", "--suite", "plus", "--workers", "1"])   # one process
+    alone = json.load(open(out / "eval_suite_plus.json"))[0]
+    assert E.parse_args([]).workers == min(2, os.cpu_count() or 1)
+    assert [c["outcomes"] for c in alone["conditions"].values()] == [c["outcomes"] for c in rec["conditions"].values()]
     table = (out / "eval_suite_plus.md").read_text()
     assert all(col in table for col in ("Camera", "Robot", "Language", "Light", "Background", "Noise", "Layout",
                                         "Avg.", "Unseen words", "Combined", "Grounding"))
