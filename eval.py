@@ -77,40 +77,63 @@ def wilson(k, n, z=1.96):
 
 
 @torch.no_grad()
-def evaluate(policy, task, episodes=100, seed0=TEST_SEED0, perturb=None, lockstep=25, keep_frames=False,
-             progress=True):
-    """Roll `episodes` episodes on seeds seed0, seed0 + 1, ..., `lockstep` environments at a time
-    with batched inference. Returns aggregate metrics, per-episode outcomes and, if asked, the
-    frames of one success and one failure."""
-    envs = [sim_ur7e.UR7eEnv(task, perturb=perturb) for _ in range(min(lockstep, episodes))]
-    results, frames, profile = [], {}, {}
-    bar = Progress(f"eval {task}", episodes, enabled=progress)
-    for start in range(0, episodes, len(envs)):
-        group = envs[:min(len(envs), episodes - start)]
-        obs = [e.reset(seed=seed0 + start + j)[0] for j, e in enumerate(group)]
-        done, infos, movie = [False] * len(group), [None] * len(group), [[] for _ in group]
-        policy.reset()
-        for _ in range(group[0].cfg.max_steps):
-            acts = policy.select_action(obs)
-            if policy.new_chunk:
-                record_gates(profile, policy.last_trace, [e.phase for e in group], done)
-            for j, e in enumerate(group):
-                if done[j]:
-                    continue
+def rollout_group(policy, envs, seed0, keep_frames=False, on_step=None):
+    """Episodes on seeds seed0, seed0 + 1, ..., one per environment, side by side with batched
+    inference. The flow noise is seeded by seed0, so an episode's outcome depends on its group
+    only (not on the process or on the groups before it), and every suite condition draws the
+    same noise for the same episode, pairing the conditions further.
+    Returns (per-episode infos, gate sums per phase, {"success"/"failure": (seed, frames)})."""
+    torch.manual_seed(seed0)
+    n = len(envs)
+    obs = [e.reset(seed=seed0 + j)[0] for j, e in enumerate(envs)]
+    done, infos, movie, profile = [False] * n, [None] * n, [[] for _ in envs], {}
+    policy.reset()
+    for _ in range(envs[0].cfg.max_steps):
+        acts = policy.select_action(obs)
+        if policy.new_chunk:
+            record_gates(profile, policy.last_trace, [e.phase for e in envs], done)
+        for j, e in enumerate(envs):
+            if not done[j]:
                 if keep_frames:
                     movie[j].append(obs[j]["images"])
                 obs[j], _, term, trunc, infos[j] = e.step(acts[j])
                 done[j] = term or trunc
-            bar.update(start + sum(done), f"{sum(r['success'] for r in results + [i for i in infos if i])} successes")
-            if all(done):
-                break
-        for j, info in enumerate(infos):
-            results.append({"seed": seed0 + start + j, **info})
-            kind = "success" if info["success"] else "failure"
-            if keep_frames and kind not in frames:
-                frames[kind] = (start + j, movie[j])
+        if on_step:
+            on_step(sum(done), sum(i["success"] for i in infos if i))
+        if all(done):
+            break
+    results = [{"seed": seed0 + j, **info} for j, info in enumerate(infos)]
+    frames = {}
+    for r, m in zip(results, movie if keep_frames else []):
+        frames.setdefault("success" if r["success"] else "failure", (r["seed"], m))
+    return results, profile, frames
+
+
+def run_groups(policy, task, perturb, grps, keep_frames=False, bar=None):
+    """rollout_group() on each (first seed, size) group, reusing the environments: a new one
+    pays for its renderer at its first reset (~0.25 s)."""
+    envs = [sim_ur7e.UR7eEnv(task, perturb=perturb) for _ in range(max(n for _, n in grps))]
+    parts = []
+    for s, n in grps:
+        before, wins = sum(len(p[0]) for p in parts), sum(r["success"] for p in parts for r in p[0])
+        on_step = bar and (lambda d, w: bar.update(before + d, f"{wins + w} successes"))
+        parts.append(rollout_group(policy, envs[:n], s, keep_frames, on_step))
     for e in envs:
         e.close()
+    return parts
+
+
+def summarise(parts, seed0):
+    """One condition's metrics from its groups' rollout_group() outputs, in any order."""
+    parts = sorted(parts, key=lambda part: part[0][0]["seed"])
+    results, profile, frames = [r for part in parts for r in part[0]], {}, {}
+    for _, prof, fr in parts:
+        for ph, d in prof.items():
+            acc = profile.setdefault(ph, {"gate": 0.0, "strength": 0.0, "n": 0})
+            for key in acc:
+                acc[key] = acc[key] + d[key]
+        for kind, f in fr.items():
+            frames.setdefault(kind, f)
     k = sum(r["success"] for r in results)
     lo, hi = wilson(k, len(results))
     return {"episodes": len(results), "success": k / len(results), "ci95": [lo, hi], "seed0": seed0,
@@ -119,6 +142,50 @@ def evaluate(policy, task, episodes=100, seed0=TEST_SEED0, perturb=None, lockste
             "outcomes": [{k: r[k] for k in ("seed", "success", "task_score", "steps")} for r in results],
             "gate_profile": {ph: {"gate": (d["gate"] / d["n"]).tolist(), "strength": (d["strength"] / d["n"]).tolist(),
                                   "chunks": d["n"]} for ph, d in profile.items()}}
+
+
+def groups(episodes, seed0, lockstep):
+    """(first seed, size) of each group of `lockstep` episodes."""
+    return [(seed0 + s, min(lockstep, episodes - s)) for s in range(0, episodes, lockstep)]
+
+
+def evaluate(policy, task, episodes=100, seed0=TEST_SEED0, perturb=None, lockstep=25, keep_frames=False,
+             progress=True):
+    """Roll `episodes` episodes on seeds seed0, seed0 + 1, ... in this process, `lockstep` at a
+    time (one inference batch). Returns aggregate metrics, per-episode outcomes and, if asked,
+    the frames of one success and one failure."""
+    bar = Progress(f"eval {task}", episodes, enabled=progress)
+    return summarise(run_groups(policy, task, perturb, groups(episodes, seed0, lockstep), keep_frames, bar), seed0)
+
+
+def share_worker(job):
+    """A worker process's job: some groups of one condition, its own copy of the policy, one thread."""
+    path, args, name, perturb, grps, keep_frames = job
+    torch.set_num_threads(1)
+    policy, ck = load_for_eval(path, args)
+    return name, run_groups(policy, ck["meta"]["task"], perturb, grps, keep_frames)
+
+
+def evaluate_conditions(policy, task, path, args, conditions, keep_frames=False):
+    """{name: evaluate()'s result} for {name: perturb}: in this process with all its threads
+    (--workers 1), or spread over --workers one-thread processes, since the sim renders and
+    steps on one core and one process leaves the second core idle for most of an episode. A
+    condition is split into shares of its groups only where there are fewer conditions than
+    workers (each share builds its own environments). The outcomes are the same either way."""
+    if args.workers == 1:
+        return {name: evaluate(policy, task, args.episodes, args.seed, perturb, args.lockstep, keep_frames)
+                for name, perturb in conditions.items()}
+    grps = groups(args.episodes, args.seed, args.lockstep)
+    shares = min(len(grps), -(-args.workers // len(conditions)))
+    jobs = [(path, args, name, perturb, grps[i::shares], keep_frames) for name, perturb in conditions.items()
+            for i in range(shares)]
+    parts = {name: [] for name in conditions}
+    bar = Progress(f"eval {len(conditions)} condition(s) in {args.workers} processes", len(jobs))
+    with torch.multiprocessing.get_context("spawn").Pool(args.workers) as pool:
+        for i, (name, part) in enumerate(pool.imap_unordered(share_worker, jobs)):
+            parts[name] += part
+            bar.update(i + 1, "jobs")
+    return {name: summarise(p, args.seed) for name, p in parts.items()}
 
 
 def record_gates(profile, trace, phases, done):
@@ -205,8 +272,10 @@ def parse_args(argv=None):
                    help="plus: clean + the seven perturbation dimensions at the test ranges + unseen words + combined "
                         "+ grounding, --episodes each; writes eval_suite_plus.json/.md")
     p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
-                   help="--suite: processes that evaluate conditions side by side, one thread each (1: this "
-                        "process, all its threads); the outcomes are the same either way")
+                   help="processes that roll the groups of --lockstep episodes side by side, one thread each (1: "
+                        "this process, all its threads); the outcomes are the same either way")
+    p.add_argument("--lockstep", type=int, default=25,
+                   help="episodes stepped together, one inference batch; each group seeds its own flow noise")
     p.add_argument("--video", action="store_true", help="save GIFs of one success and one failure")
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the sampler (tens of seconds per batch size; ms/chunk is then compiled)")
@@ -247,36 +316,15 @@ SUITE = {"Clean": {}, "Camera": {"camera": 1.0}, "Robot": {"robot_init": 1.0}, "
 DIMENSIONS = ("Camera", "Robot", "Language", "Light", "Background", "Noise", "Layout")     # the paper's Avg.
 
 
-def suite_condition(policy, task, name, args, progress=True):
-    """One SUITE condition. The flow noise is seeded per condition, so its outcomes do not depend
-    on which conditions ran before it, or in which process."""
-    torch.manual_seed(list(SUITE).index(name))
-    perturb = SUITE[name]
-    res = evaluate(policy, task, args.episodes, args.seed, perturb or None, progress=progress)
-    print(f"suite: {name} {perturb or ''}: {res['success']:.0%} of {res['episodes']}", flush=True)
-    keep = ("episodes", "success", "ci95", "task_score", "mean_length", "outcomes") + ("gate_profile",) * (not perturb)
-    return {"perturb": perturb, **{k: res[k] for k in keep}}
-
-
-def suite_worker(job):
-    """A worker process's condition: its own copy of the policy on one thread."""
-    path, args, name = job
-    torch.set_num_threads(1)
-    policy, ck = load_for_eval(path, args)
-    return name, suite_condition(policy, ck["meta"]["task"], name, args, progress=False)
-
-
 def run_suite(policy, ck, path, args):
-    """One checkpoint on every SUITE condition; a record with per-episode outcomes for each.
-    With --workers 2 the conditions run in two one-thread processes: the sim renders and steps
-    on one core, so one process leaves the second core idle for most of an episode."""
+    """One checkpoint on every SUITE condition; a record with per-episode outcomes for each."""
     task = ck["meta"]["task"]
-    if args.workers > 1:
-        with torch.multiprocessing.get_context("spawn").Pool(args.workers) as pool:
-            done = dict(pool.imap_unordered(suite_worker, [(path, args, name) for name in SUITE]))
-        conditions = {name: done[name] for name in SUITE}
-    else:
-        conditions = {name: suite_condition(policy, task, name, args) for name in SUITE}
+    done = evaluate_conditions(policy, task, path, args, {name: perturb or None for name, perturb in SUITE.items()})
+    conditions = {}
+    for name, res in done.items():
+        print(f"suite: {name} {SUITE[name] or ''}: {res['success']:.0%} of {res['episodes']}", flush=True)
+        keep = ("episodes", "success", "ci95", "task_score", "mean_length", "outcomes") + ("gate_profile",) * (not SUITE[name])
+        conditions[name] = {"perturb": SUITE[name], **{k: res[k] for k in keep}}
     setting = ck["meta"]["run"].get("setting", "clean")
     return {"task": task, "variant": policy.cfg.variant, "setting": "plus-trained" if setting == "plus" else "zero-shot",
             "checkpoint": path, "step": ck["step"], "seed0": args.seed, "conditions": conditions}
@@ -323,6 +371,15 @@ def print_report(rows):
     return table
 
 
+def write_tables(out, stem, obj, table):
+    """out/<stem>.json (the records) and out/<stem>.md (the printed table)."""
+    os.makedirs(out, exist_ok=True)
+    with open(os.path.join(out, stem + ".json"), "w") as f:
+        json.dump(obj, f, indent=1)
+    with open(os.path.join(out, stem + ".md"), "w") as f:
+        f.write(table + "\n")
+
+
 def save_beside(path, name, obj):
     """Each checkpoint's own result, next to it: out/eval_*.json holds the latest command's
     checkpoints only, and evaluating another checkpoint or seed range must not lose this one."""
@@ -335,46 +392,35 @@ def main(argv=None):
     perturb = parse_perturb(args.perturb)
     if args.suite and perturb:
         raise SystemExit("--suite runs its own perturbations; drop --perturb")
-    if args.workers < 1:
-        raise SystemExit(f"--workers must be at least 1, got {args.workers}")
+    if args.workers < 1 or args.lockstep < 1:
+        raise SystemExit(f"--workers and --lockstep must be at least 1, got {args.workers} and {args.lockstep}")
     paths = args.checkpoint or sorted(glob.glob(os.path.join(args.out, "*", "ckpt.pt")))
     if not paths:
         raise SystemExit(f"no checkpoints found under {args.out}/*/ckpt.pt; run python train.py first")
     print(f"machine: {machine_line()}", flush=True)
-    torch.manual_seed(0)
     if args.suite:
         records = [run_suite(*load_for_eval(path, args), path, args) for path in paths]
         for path, rec in zip(paths, records):
             save_beside(path, f"eval_suite_{args.suite}_seed{args.seed}.json", rec)
-        table = print_suite(records)
-        os.makedirs(args.out, exist_ok=True)
-        with open(os.path.join(args.out, f"eval_suite_{args.suite}.json"), "w") as f:
-            json.dump(records, f, indent=1)
-        with open(os.path.join(args.out, f"eval_suite_{args.suite}.md"), "w") as f:
-            f.write(table + "\n")
+        write_tables(args.out, f"eval_suite_{args.suite}", records, print_suite(records))
         return
     rows = []
     for path in paths:
         policy, ck = load_for_eval(path, args)
         task = ck["meta"]["task"]
-        res = evaluate(policy, task, args.episodes, args.seed, perturb, keep_frames=args.video)
+        res = evaluate_conditions(policy, task, path, args, {"run": perturb}, keep_frames=args.video)["run"]
         res["ms_per_chunk"] = chunk_ms(policy, task)
         res["sensitivity_cm"] = sensitivity(policy, task, seed0=args.seed)
-        for kind, (ep, frames) in res.pop("frames").items():
-            gif = os.path.join(os.path.dirname(path), f"rollout_{kind}_seed{args.seed + ep}.gif")
+        for kind, (seed, frames) in res.pop("frames").items():
+            gif = os.path.join(os.path.dirname(path), f"rollout_{kind}_seed{seed}.gif")
             save_gif(frames, gif)
             print(f"wrote {gif}")
         rows.append({"task": task, "variant": policy.cfg.variant, "checkpoint": path, "step": ck["step"],
                      "n_action_steps": policy.cfg.n_action_steps, "perturb": perturb, "compiled": args.compile, **res})
-    table = print_report(rows)
-    os.makedirs(args.out, exist_ok=True)
     tag = "_".join(f"{k}{v}" for k, v in perturb.items()) or "clean"
     for row in rows:
         save_beside(row["checkpoint"], f"eval_{tag}_seed{args.seed}.json", row)
-    with open(os.path.join(args.out, f"eval_{tag}.json"), "w") as f:
-        json.dump(rows, f, indent=1)
-    with open(os.path.join(args.out, f"eval_{tag}.md"), "w") as f:
-        f.write(table + "\n")
+    write_tables(args.out, f"eval_{tag}", rows, print_report(rows))
 
 
 if __name__ == "__main__":

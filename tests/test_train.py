@@ -155,9 +155,15 @@ def test_chunks_are_padded_with_the_last_action_and_masked():
 def test_eval_cli_writes_table_and_videos(data_dir, tmp_path, capsys):
     out = tmp_path / "o"
     T.main(TINY + ["--steps", "2", "--data", str(data_dir), "--out", str(out)])
-    E.main(["--out", str(out), "--episodes", "1", "--video", "--perturb", "noise=0.5", "--n-action-steps", "4"])
+    E.main(["--out", str(out), "--episodes", "3", "--lockstep", "2", "--video", "--perturb", "noise=0.5",
+            "--n-action-steps", "4"])
     rows = json.load(open(out / "eval_noise0.5.json"))
-    assert rows[0]["episodes"] == 1 and 0 <= rows[0]["ci95"][0] <= rows[0]["ci95"][1] <= 1
+    assert rows[0]["episodes"] == 3 and 0 <= rows[0]["ci95"][0] <= rows[0]["ci95"][1] <= 1
+    assert [o["seed"] for o in rows[0]["outcomes"]] == [E.TEST_SEED0 + i for i in range(3)]
+    # Two groups (2 + 1 episodes), each seeding its own flow noise: one process gives the same episodes.
+    E.main(["--out", str(out), "--episodes", "3", "--lockstep", "2", "--perturb", "noise=0.5", "--n-action-steps", "4",
+            "--workers", "1"])
+    assert json.load(open(out / "eval_noise0.5.json"))[0]["outcomes"] == rows[0]["outcomes"]
     assert rows[0]["n_action_steps"] == 4
     beside = json.load(open(out / "stack_cac" / f"eval_noise0.5_seed{E.TEST_SEED0}.json"))   # kept per checkpoint
     assert beside["checkpoint"] == rows[0]["checkpoint"] and beside["outcomes"] == rows[0]["outcomes"]
