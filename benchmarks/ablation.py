@@ -230,7 +230,10 @@ def main(argv=None):
             print(f"ablation: {name} ({len(done)} runs done)", flush=True)
             run_one(name, flags, args, results)
             done.add(name)
-    report = analyse(results)
+    required = [name for name, _, req in matrix() if req]
+    left = [name for name in required if name not in done]
+    report = analyse(results) + (f"\n\nruns: {len(required) - len(left)} of the {len(required)} the matrix requires; "
+                                 f"next: {', '.join(left[:4]) or 'none'}{' ...' * (len(left) > 4)}")
     print(report)
     with open(os.path.splitext(args.results)[0] + ".md", "w") as f:
         f.write(report + "\n")

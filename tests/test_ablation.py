@@ -70,6 +70,7 @@ def test_one_tiny_run_records_every_condition_and_is_skipped_next_time(tmp_path)
     mtime = os.path.getmtime(res)
     A.main(argv)                                               # finished runs are skipped
     assert os.path.getmtime(res) == mtime and len(json.load(open(res))) == len(recs)
+    assert "runs: 1 of the 30 the matrix requires; next: stack/no_gate/plus/s0" in (tmp_path / "ablation.md").read_text()
     assert (tmp_path / "ablation.md").exists() and (tmp_path / "ablation_dimensions.png").stat().st_size > 1000
 
 
