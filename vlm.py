@@ -43,7 +43,7 @@ class VLMConfig:
     mlp_ratio: int = 4       # every transformer MLP (VLM and expert) is D -> mlp_ratio * D -> D, as in ViT
     n_queries: int = 8       # K; 0 gives the pi0.5-style baseline with no latent path
     # Grounding head: the prefix summary also regresses the poses of the objects the
-    # instruction names (training only, from the sim's true state: train.grounding_targets,
+    # instruction names (training only, from the sim's true state: demos.grounding_targets,
     # 9 values). It stands in for the pretrained VLM the paper starts from, which already
     # knows where "the red block" is. 0 switches it off.
     ground_dim: int = 9

@@ -21,6 +21,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 import torch  # noqa: E402
 
+import demos  # noqa: E402
 import train  # noqa: E402
 from eval import machine_line  # noqa: E402
 
@@ -39,7 +40,7 @@ def main(argv=None):
         for steps in a.steps:
             args = train.parse_args(["--task", a.task, "--data", a.data, "--oat-steps", str(steps)]
                                     + a.train_args.split())
-            data, key = train.load_or_make_demos(args, print)
+            data, key = demos.load_or_make_demos(args, print)
             policy, chunks, masks = train.build_policy(args, data, torch.device("cpu"))
             args.data = scratch                          # train, never load: the scratch folder is empty
             t0, logged = time.time(), []

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+import demos
 import eval as E
 import train as T
 from expert import CACPolicy, config_from_json
@@ -144,7 +145,7 @@ def test_same_weights_whether_the_caches_existed_or_not(tmp_path):
 def test_chunks_are_padded_with_the_last_action_and_masked():
     acts = np.arange(7 * 2, dtype=np.float32).reshape(7, 2)
     data = {"episode": np.array([0, 0, 0, 1, 1, 1, 1]), "actions": acts}
-    chunks, mask = T.make_chunks(data, 4)
+    chunks, mask = demos.make_chunks(data, 4)
     assert chunks.shape == (7, 4, 2) and mask.shape == (7, 4)
     assert torch.equal(chunks[0], torch.from_numpy(acts[[0, 1, 2, 2]]))        # episode 0 ends at frame 2
     assert mask[0].tolist() == [True, True, True, False] and mask[2].tolist() == [True, False, False, False]

@@ -1,0 +1,143 @@
+"""Demonstrations: the scripted expert's episodes as training arrays, made once and cached.
+
+    python demos.py            # four stack demos in plus scenes: shapes and the frames per episode
+
+The expert reads the sim's true state (sim_ur7e.ScriptedExpert); a policy learns from its
+cameras, words and gripper opening only. Demos are made on two worker processes (the sim
+renders and steps on one core), kept only where the episode succeeded, and cached under
+data/ by a key of every setting that makes them, the sim's source included.
+
+Shapes: N frames, E episodes, V cameras (2), S image size (64), H chunk, A action dim (5).
+"""
+import hashlib
+import json
+import math
+import os
+import time
+
+import numpy as np
+import torch
+
+import sim_ur7e
+from eval import Progress
+
+DATA_VERSION = 8          # bump when the demo format changes
+
+
+def generate_demos(task, seeds, setting="clean", plus_p=sim_ur7e.PLUS_P, image_size=64, noise=0.005, counter=None):
+    """Run the scripted expert on each seed; keep successes. Returns a dict of arrays. The plus
+    setting perturbs a random subset of dimensions per scene, from the training ranges."""
+    env = sim_ur7e.UR7eEnv(task, image_size=image_size, perturb="plus" if setting == "plus" else None, plus_p=plus_p)
+    cols = {k: [] for k in ("images", "state", "actions", "episode", "phase", "objects")}
+    instructions, perturbed = [], []
+    for seed in seeds:
+        expert = sim_ur7e.ScriptedExpert(env, noise=noise, seed=seed)
+        obs, info = env.reset(seed=seed)
+        rows = []
+        for _ in range(env.cfg.max_steps):
+            act = expert.act(obs)
+            where = grounding_targets(env)
+            rows.append((obs["images"], obs["state"], expert.clean_action.astype(np.float32), expert.phase, where))
+            obs, _, term, trunc, info = env.step(act)
+            if term or trunc:
+                break
+        if counter is not None:
+            with counter.get_lock():
+                counter.value += 1
+        if not info["success"]:
+            continue
+        for img, st, a, ph, where in rows:
+            for k, v in zip(cols, (img, st, a, len(instructions), ("approach", "grasp", "move", "drop").index(ph), where)):
+                cols[k].append(v)
+        instructions.append(env.instruction)
+        perturbed.append(",".join(env.perturbed))
+    env.close()
+    out = {k: np.stack(v) for k, v in cols.items()}
+    out["instructions"], out["perturbed"] = np.array(instructions), np.array(perturbed)
+    return out
+
+
+def grounding_targets(env):
+    """What the VLM's grounding head regresses (training only; the policy never reads it), (9,):
+    table xy of the named block and of its goal (base block / basket); the block relative to
+    the TCP (xyz); the block's yaw relative to the gripper as cos/sin of 4x the angle (a cube
+    looks the same every 90 deg)."""
+    p, byaw = env.block_pose(env.target)
+    tcp, tyaw = env.tcp_pose()
+    rel = 4 * (byaw - tyaw)
+    return np.array([*p[:2], *env.place_target()[:2], *(p - tcp), math.cos(rel), math.sin(rel)], dtype=np.float32)
+
+
+def _init_worker(counter):
+    global _COUNTER
+    _COUNTER = counter
+
+
+def _demo_worker(job):
+    return generate_demos(*job, counter=_COUNTER)
+
+
+def demo_cache(args):
+    """(path, key) of the demo cache: a key of the settings that make the demos. The sim's source
+    is part of it: an edited expert or scene must never reuse old demos."""
+    with open(sim_ur7e.__file__, "rb") as f:
+        sim_src = hashlib.sha1(f.read()).hexdigest()
+    key = hashlib.sha1(json.dumps([DATA_VERSION, args.task, args.demos, args.seed, sim_src]
+                                  + ([args.setting, args.plus_p] if args.setting != "clean" else [])).encode()).hexdigest()[:10]
+    return os.path.join(args.data, f"demos_{args.task}_{args.setting}_{args.demos}_{key}.npz"), key
+
+
+def load_or_make_demos(args, log):
+    """Demos from the cache, or made by the scripted expert on two worker processes; a bad cache is rebuilt."""
+    path, key = demo_cache(args)
+    if os.path.exists(path):
+        try:
+            with np.load(path) as f:
+                data = {k: f[k] for k in f.files}
+            assert len(data["images"]) == len(data["actions"]) == len(data["episode"]) > 0
+            log(f"demos: loaded {len(data['instructions'])} episodes from {path}")
+            return data, key
+        except Exception as e:  # a partial or corrupt cache: rebuild rather than train on garbage
+            log(f"demos: cache {path} unreadable ({e!r}); rebuilding")
+    seeds = list(sim_ur7e.training_seeds(args.seed, args.demos))
+    t0, ctx = time.time(), torch.multiprocessing.get_context("spawn")
+    counter, bar = ctx.Value("i", 0), Progress("demos", args.demos)
+    with ctx.Pool(2, initializer=_init_worker, initargs=(counter,)) as pool:       # one worker per core
+        job = pool.map_async(_demo_worker, [(args.task, seeds[i::2], args.setting, args.plus_p) for i in range(2)])
+        while not job.ready():
+            job.wait(1.0)
+            bar.update(min(counter.value, args.demos - 1))
+        parts = job.get()
+    bar.update(args.demos)
+    data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    data["episode"] = np.concatenate([parts[0]["episode"], parts[1]["episode"] + len(parts[0]["instructions"])])
+    os.makedirs(args.data, exist_ok=True)
+    tmp = path + ".tmp.npz"
+    np.savez(tmp, **data)
+    os.replace(tmp, path)
+    log(f"demos: {len(data['instructions'])}/{args.demos} successful episodes, {len(data['actions'])} frames "
+        f"in {time.time() - t0:.0f}s -> {path}")
+    return data, key
+
+
+def make_chunks(data, horizon):
+    """Action chunk a[t:t+H] for every frame, padded with the episode's last action and masked."""
+    ep, acts = data["episode"], data["actions"]
+    N = len(acts)
+    idx = np.arange(N)[:, None] + np.arange(horizon)[None]                       # (N, H)
+    last = np.array([np.nonzero(ep == e)[0].max() for e in range(ep.max() + 1)])[ep]  # (N,) episode end
+    mask = idx <= last[:, None]
+    idx = np.minimum(idx, last[:, None])
+    return torch.from_numpy(acts[idx]), torch.from_numpy(mask)                       # (N, H, A), (N, H)
+
+
+# ---------------------------------------------------------------------------- 2. tokenizer
+
+
+if __name__ == "__main__":
+    data = generate_demos("stack", range(4), setting="plus")
+    for k, v in data.items():
+        print(f"{k:12s} {tuple(v.shape)} {v.dtype}")                   # images (N, V, S, S, 3) uint8 ...
+    chunks, mask = make_chunks(data, 10)
+    print(f"chunks {tuple(chunks.shape)}, mask {tuple(mask.shape)}; frames per episode",
+          np.bincount(data["episode"]).tolist(), "; perturbed:", data["perturbed"].tolist())
