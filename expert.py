@@ -244,16 +244,17 @@ class CACPolicy(nn.Module):
                 "origin": self.origin(state)}
 
     # ------------------------------------------------------------------ inference
-    def sample(self, images, text, state, noise):
+    def sample(self, images, text, state, noise, z=None):
         """The cached sampler on normalised actions (Sec. 3.4, inference): the VLM runs once, the
-        expert reads c = phi_c(z_hat). Its prefix K/V, the CAC K/V and the adaLN modulation of
-        every Euler time (none depends on x_t) are computed once for all 10 steps.
-        noise (B, H, A) -> (x_0 (B, H, A), per step the per-layer gate stats)."""
+        expert reads c = phi_c(z_hat), or phi_c(z) where given (a probe's stand-in latents). Its
+        prefix K/V, the CAC K/V and the adaLN modulation of every Euler time (none depends on x_t)
+        are computed once for all 10 steps.
+        noise (B, H, A), z None or (B, K, C) -> (x_0 (B, H, A), per step the per-layer gate stats)."""
         out = self.vlm(images, text, state)[0]
         B, S = noise.shape[0], self.cfg.flow_steps
         times = 1.0 - torch.arange(S, device=noise.device).repeat_interleave(B) / S            # (S*B,)
         mods = self.expert.modulation(times, out["summary"].repeat(S, 1))    # per layer 4 x (S*B, 1, D)
-        mem_kv = self.expert.memory_kv(self.memory(out["z_hat"]))
+        mem_kv = self.expert.memory_kv(self.memory(out["z_hat"] if z is None else z))
         trace = []
 
         def velocity(x, t):
@@ -271,20 +272,21 @@ class CACPolicy(nn.Module):
         return self
 
     @torch.no_grad()
-    def predict_action_chunk(self, batch, use_cache=True, return_stats=False, noise=None):
+    def predict_action_chunk(self, batch, use_cache=True, return_stats=False, noise=None, z=None):
         """images/text/state/origin -> absolute actions (B, H, A) in env units. use_cache=False reruns
-        the VLM at every Euler step (the slow path the benchmark compares against)."""
+        the VLM at every Euler step (the slow path the benchmark compares against). z (B, K, C):
+        latents the expert reads instead of z_hat (benchmarks/latent_probe.py: the demo's own code)."""
         B = batch["images"].shape[0]
         if noise is None:
             noise = torch.randn(B, self.cfg.horizon, self.cfg.action_dim, device=batch["images"].device)
         if use_cache:
-            x, trace = self.sample(batch["images"], batch["text"], batch["state"], noise)
+            x, trace = self.sample(batch["images"], batch["text"], batch["state"], noise, z)
         else:
             trace = []
 
             def velocity(x, t):
                 o = self.vlm(batch["images"], batch["text"], batch["state"])[0]
-                v, stats = self.expert(x, t, o, self.memory(o["z_hat"]))
+                v, stats = self.expert(x, t, o, self.memory(o["z_hat"] if z is None else z))
                 trace.append(stats)
                 return v
             x = euler_sample(velocity, noise, self.cfg.flow_steps)

@@ -335,3 +335,27 @@ def test_coarse_to_fine_figure_finds_the_runs_tokenizer(data_dir, tmp_path):
     assert (tmp_path / "c.png").stat().st_size > 1000
     with pytest.raises(SystemExit, match="no tokenizer"):
         coarse_to_fine.main(["--checkpoint", ckpt, "--data", str(tmp_path), "--png", str(tmp_path / "d.png")])
+
+
+def test_latent_probe_reads_the_oracle_code_only_where_the_variant_reads_latents(data_dir, tmp_path):
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import latent_probe
+    paths = {}
+    for variant in ("cac", "baseline"):
+        T.main(TINY + ["--steps", "1", "--variant", variant, "--data", str(data_dir), "--out", str(tmp_path)])
+        paths[variant] = str(tmp_path / f"stack_{variant}" / "ckpt.pt")
+    policy, _ = CACPolicy.from_checkpoint(paths["cac"])
+    frames = latent_probe.probe_frames("stack", None, 1, E.TEST_SEED0, 10)
+    b = policy.obs_to_batch([o for o, _ in frames[:3]])
+    noise, z = torch.randn(3, 10, 5), torch.rand(3, 8, 4) * 2 - 1
+    for layer in policy.expert.layers:                  # open the gate so that the latents matter
+        torch.nn.init.constant_(layer.cac.w_g.bias, 5.0)
+    assert not torch.allclose(policy.predict_action_chunk(b, noise=noise), policy.predict_action_chunk(b, noise=noise, z=z))
+    out = str(tmp_path / "probe")
+    latent_probe.main(["--checkpoint", paths["cac"], paths["baseline"], "--data", str(data_dir), "--episodes", "1",
+                       "--out", out])
+    recs = {r["variant"]: r["conditions"] for r in json.load(open(out + ".json"))["records"]}
+    assert set(recs["cac"]) == {"Clean", *E.DIMENSIONS}
+    assert all(c["frames"] > 0 and c["z_err"] >= 0 and c["cm_z_oat"] > 0 for c in recs["cac"].values())
+    assert all(c["z_err"] is None and c["cm_z_oat"] is None and c["cm_z_hat"] > 0 for c in recs["baseline"].values())
+    assert "| cac - baseline | paired |" in open(out + ".md").read()

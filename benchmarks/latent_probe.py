@@ -1,0 +1,145 @@
+"""Is a wrong z_hat what costs the latent-reading variants their robustness?
+
+For scripted held-out episodes in the clean scene and in each of the suite's seven perturbed
+dimensions (test ranges, the suite's episode seeds), at every fifth frame:
+- z error: the VLM's z_hat against the OAT code z_oat of the demo's next H_l actions
+  (CAC-VLA Eq. 6's SmoothL1, the alignment loss the VLM was trained on);
+- chunk error: the policy's chunk against the demo's next H_e actions, mean TCP distance in cm,
+  with the expert reading z_hat (as deployed) and, for the variants that read latents, z_oat
+  (an oracle: the chunk a right z_hat would give), on the same flow noise.
+If a wrong z_hat off-distribution costs the points, the z_hat - z_oat gap grows under the
+perturbations the suite found hard. Open-loop: it explains closed-loop results, never replaces them.
+
+    python benchmarks/latent_probe.py --checkpoint out/*/ckpt.pt --data data [--episodes 10]
+
+Every checkpoint must be of one task; the tokenizer is the one its run cached in --data.
+"""
+import argparse
+import json
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+import torch.nn.functional as F  # noqa: E402
+
+import sim_ur7e  # noqa: E402
+from coarse_to_fine import find_tokenizer  # noqa: E402
+from eval import DIMENSIONS, SUITE  # noqa: E402
+from expert import CACPolicy  # noqa: E402
+
+STRIDE = 5      # one probe frame per executed chunk of the default n_action_steps
+
+
+def probe_frames(task, perturb, episodes, seed0, horizon):
+    """Scripted episodes in the perturbed scenes: [(obs, clean next `horizon` actions (H, A))]."""
+    env, out = sim_ur7e.UR7eEnv(task, perturb=perturb), []
+    for seed in range(seed0, seed0 + episodes):
+        expert = sim_ur7e.ScriptedExpert(env, seed=seed)
+        obs, _ = env.reset(seed=seed)
+        steps = []
+        for _ in range(env.cfg.max_steps):
+            act = expert.act(obs)
+            steps.append((obs, expert.clean_action.copy()))
+            obs, _, term, trunc, _ = env.step(act)
+            if term or trunc:
+                break
+        out += [(steps[i][0], np.stack([s[1] for s in steps[i:i + horizon]]))
+                for i in range(0, len(steps) - horizon + 1, STRIDE)]
+    env.close()
+    return out
+
+
+@torch.no_grad()
+def probe(policy, oat, frames, batch=64, seed=0):
+    """Per-frame z error and chunk errors (cm) of one checkpoint on one condition's frames."""
+    z_err, cm_hat, cm_oat = [], [], []
+    g = torch.Generator().manual_seed(seed)
+    for i in range(0, len(frames), batch):
+        part = frames[i:i + batch]
+        b = policy.obs_to_batch([o for o, _ in part])
+        demo = torch.tensor(np.stack([a for _, a in part]), dtype=torch.float32)           # (B, H, A) absolute
+        noise = torch.randn(len(part), policy.cfg.horizon, policy.cfg.action_dim, generator=g)
+        target = demo[:, :policy.cfg.horizon, :3]
+        cm = lambda chunk: 100 * (chunk[..., :3] - target).norm(dim=-1).mean(-1)          # (B,)
+        cm_hat += cm(policy.predict_action_chunk(b, noise=noise)).tolist()
+        if policy.latent:
+            code = policy.normalizer.normalize(policy.to_relative(demo[:, :oat.cfg.horizon], b["origin"]))
+            z_oat = oat.encode(code)                                                        # (B, K, C)
+            z_hat = policy.vlm(b["images"], b["text"], b["state"])[0]["z_hat"]
+            z_err += F.smooth_l1_loss(z_hat, z_oat, reduction="none").mean((1, 2)).tolist()
+            if policy.mode != "none":
+                cm_oat += cm(policy.predict_action_chunk(b, noise=noise, z=z_oat)).tolist()
+    mean = lambda x: float(np.mean(x)) if x else None
+    return {"frames": len(frames), "z_err": mean(z_err), "cm_z_hat": mean(cm_hat), "cm_z_oat": mean(cm_oat),
+            "per_frame_cm": [round(v, 3) for v in cm_hat]}
+
+
+def paired_cm(records, a, b, cond, draws=2000, seed=0):
+    """Variant a's deployed chunk error minus b's on the same frames, seed by seed where both have
+    the seed, averaged over those seeds: (mean, 95% bootstrap interval over the frames)."""
+    by = lambda v: {r["seed"]: np.array(r["conditions"][cond]["per_frame_cm"]) for r in records if r["variant"] == v}
+    ra, rb = by(a), by(b)
+    diff = np.mean([ra[s] - rb[s] for s in sorted(set(ra) & set(rb))], axis=0)                 # (frames,)
+    idx = np.random.default_rng(seed).integers(0, len(diff), (draws, len(diff)))
+    lo, hi = np.percentile(diff[idx].mean(1), [2.5, 97.5])
+    return float(diff.mean()), float(lo), float(hi)
+
+
+def table(records):
+    """Markdown: per variant (mean over its checkpoints) and condition, z error and chunk errors
+    (as deployed, and with the oracle z_oat where the variant reads latents)."""
+    conds = ["Clean", *DIMENSIONS]
+    fmt = lambda v, f: "-" if v is None else f.format(v)
+    lines = ["| variant | runs | measure | " + " | ".join(conds) + " |", "|---" * (3 + len(conds)) + "|"]
+    for variant in dict.fromkeys(r["variant"] for r in records):
+        rs = [r for r in records if r["variant"] == variant]
+        for key, name, f in (("z_err", "z error", "{:.3f}"), ("cm_z_hat", "chunk cm", "{:.2f}"),
+                             ("cm_z_oat", "chunk cm, reading z_oat", "{:.2f}")):
+            vals = [[r["conditions"][c][key] for r in rs] for c in conds]
+            if all(v is None for col in vals for v in col):
+                continue
+            cells = [fmt(None if None in col else float(np.mean(col)), f) for col in vals]
+            lines.append(f"| {variant} | {len(rs)} | {name} | " + " | ".join(cells) + " |")
+    first = records[0]["variant"]
+    for other in [v for v in dict.fromkeys(r["variant"] for r in records) if v != first]:
+        if {r["seed"] for r in records if r["variant"] == first} & {r["seed"] for r in records if r["variant"] == other}:
+            cells = ["{:+.2f} [{:+.2f}, {:+.2f}]".format(*paired_cm(records, first, other, c)) for c in conds]
+            lines.append(f"| {first} - {other} | paired | chunk cm | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", nargs="+", required=True, help="policy checkpoints, all of one task")
+    ap.add_argument("--data", default="data", help="the cache folder their runs used (their tokenizers)")
+    ap.add_argument("--episodes", type=int, default=10, help="scripted episodes per condition")
+    ap.add_argument("--seed", type=int, default=sim_ur7e.TEST_SEED0, help="first episode seed (held out)")
+    ap.add_argument("--out", default="results/latent_probe", help="writes <out>.json and <out>.md")
+    args = ap.parse_args(argv)
+    loaded = [CACPolicy.from_checkpoint(p) for p in args.checkpoint]
+    tasks = {ck["meta"]["task"] for _, ck in loaded}
+    if len(tasks) != 1:
+        raise SystemExit(f"checkpoints of several tasks {sorted(tasks)}: probe one task at a time")
+    task = tasks.pop()
+    oats = [find_tokenizer(p, args.data)[0] if p.latent else None for p, _ in loaded]
+    horizon = max([p.cfg.horizon for p, _ in loaded] + [o.cfg.horizon for o in oats if o is not None])
+    records = [{"checkpoint": path, "variant": p.cfg.variant, "seed": ck["meta"]["run"]["seed"], "conditions": {}}
+               for path, (p, ck) in zip(args.checkpoint, loaded)]
+    for cond in ("Clean", *DIMENSIONS):
+        frames = probe_frames(task, SUITE[cond] or None, args.episodes, args.seed, horizon)
+        for rec, (p, _), oat in zip(records, loaded, oats):
+            rec["conditions"][cond] = probe(p, oat, frames)
+        print(f"probe: {cond}: {len(frames)} frames", flush=True)
+    md = table(records)
+    print(md)
+    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+    with open(args.out + ".json", "w") as f:
+        json.dump({"seed0": args.seed, "episodes": args.episodes, "records": records}, f, indent=1)
+    with open(args.out + ".md", "w") as f:
+        f.write(md + "\n")
+
+
+if __name__ == "__main__":
+    main()
