@@ -171,6 +171,24 @@ def analyse(records):
             if n < 2 and verdict != "inside the noise":   # the interval knows no run-to-run spread yet
                 verdict += " (one training seed: episode noise only)"
             lines.append(f"| {task} | {variant} | {kind} | {c} | {n} | {mean:+.1%} [{lo:+.1%}, {hi:+.1%}] | {verdict} |")
+    return "\n".join(lines + ["", failures(records)])
+
+
+def failures(records):
+    """Where the perturbed episodes fail, per (task, variant, kind), the seven dimensions pooled
+    over every seed: before the named block was ever lifted (task score 0) or after (0.5:
+    lifted, never placed). Returns the Markdown."""
+    out = {}
+    for r in (r for r in records if r["condition"] in DIMENSIONS):
+        acc = out.setdefault((r["task"], r["variant"], r["kind"]), [0, 0, 0])
+        for o in r["outcomes"]:
+            acc[0] += 1
+            acc[1] += (not o["success"]) and o["task_score"] == 0.0
+            acc[2] += (not o["success"]) and o["task_score"] == 0.5
+    lines = ["| task | variant | setting | episodes (7 dimensions) | failed before lifting the block | "
+             "failed after lifting it |", "|---|---|---|---|---|---|"]
+    lines += [f"| {k[0]} | {k[1]} | {k[2]} | {n} | {before / n:.1%} | {after / n:.1%} |"
+              for k, (n, before, after) in sorted(out.items())]
     return "\n".join(lines)
 
 

@@ -33,7 +33,7 @@ STRIDE = 5      # one probe frame per executed chunk of the default n_action_ste
 
 
 def probe_frames(task, perturb, episodes, seed0, horizon):
-    """Scripted episodes in the perturbed scenes: [(obs, clean next `horizon` actions (H, A))]."""
+    """Scripted episodes in the perturbed scenes: [(obs, clean next `horizon` actions (H, A), phase)]."""
     env, out = sim_ur7e.UR7eEnv(task, perturb=perturb), []
     for seed in range(seed0, seed0 + episodes):
         expert = sim_ur7e.ScriptedExpert(env, seed=seed)
@@ -41,11 +41,11 @@ def probe_frames(task, perturb, episodes, seed0, horizon):
         steps = []
         for _ in range(env.cfg.max_steps):
             act = expert.act(obs)
-            steps.append((obs, expert.clean_action.copy()))
+            steps.append((obs, expert.clean_action.copy(), expert.phase))
             obs, _, term, trunc, _ = env.step(act)
             if term or trunc:
                 break
-        out += [(steps[i][0], np.stack([s[1] for s in steps[i:i + horizon]]))
+        out += [(steps[i][0], np.stack([s[1] for s in steps[i:i + horizon]]), steps[i][2])
                 for i in range(0, len(steps) - horizon + 1, STRIDE)]
     env.close()
     return out
@@ -58,8 +58,8 @@ def probe(policy, oat, frames, batch=64, seed=0):
     g = torch.Generator().manual_seed(seed)
     for i in range(0, len(frames), batch):
         part = frames[i:i + batch]
-        b = policy.obs_to_batch([o for o, _ in part])
-        demo = torch.tensor(np.stack([a for _, a in part]), dtype=torch.float32)           # (B, H, A) absolute
+        b = policy.obs_to_batch([f[0] for f in part])
+        demo = torch.tensor(np.stack([f[1] for f in part]), dtype=torch.float32)           # (B, H, A) absolute
         noise = torch.randn(len(part), policy.cfg.horizon, policy.cfg.action_dim, generator=g)
         target = demo[:, :policy.cfg.horizon, :3]
         cm = lambda chunk: 100 * (chunk[..., :3] - target).norm(dim=-1).mean(-1)          # (B,)
@@ -73,15 +73,24 @@ def probe(policy, oat, frames, batch=64, seed=0):
                 cm_oat += cm(policy.predict_action_chunk(b, noise=noise, z=z_oat)).tolist()
     mean = lambda x: float(np.mean(x)) if x else None
     return {"frames": len(frames), "z_err": mean(z_err), "cm_z_hat": mean(cm_hat), "cm_z_oat": mean(cm_oat),
-            "per_frame_cm": [round(v, 3) for v in cm_hat]}
+            "per_frame_cm": [round(v, 3) for v in cm_hat], "per_frame_phase": [f[2] for f in frames]}
 
 
-def paired_cm(records, a, b, cond, draws=2000, seed=0):
-    """Variant a's deployed chunk error minus b's on the same frames, seed by seed where both have
-    the seed, averaged over those seeds: (mean, 95% bootstrap interval over the frames)."""
-    by = lambda v: {r["seed"]: np.array(r["conditions"][cond]["per_frame_cm"]) for r in records if r["variant"] == v}
+def paired_cm(records, a, b, conds, phase=None, draws=2000, seed=0):
+    """Variant a's deployed chunk error minus b's on the same frames (those of `conds`, of one
+    expert phase if given), seed by seed where both have the seed, averaged over those seeds:
+    (mean, 95% bootstrap interval over the frames)."""
+    def by(v):
+        out = {}
+        for r in (r for r in records if r["variant"] == v):
+            c = [r["conditions"][k] for k in conds]
+            out[r["seed"]] = np.array([e for x in c for e, ph in zip(x["per_frame_cm"], x["per_frame_phase"])
+                                       if phase in (None, ph)])
+        return out
     ra, rb = by(a), by(b)
     diff = np.mean([ra[s] - rb[s] for s in sorted(set(ra) & set(rb))], axis=0)                 # (frames,)
+    if diff.size == 0:
+        return float("nan"), float("nan"), float("nan")
     idx = np.random.default_rng(seed).integers(0, len(diff), (draws, len(diff)))
     lo, hi = np.percentile(diff[idx].mean(1), [2.5, 97.5])
     return float(diff.mean()), float(lo), float(hi)
@@ -103,10 +112,27 @@ def table(records):
             cells = [fmt(None if None in col else float(np.mean(col)), f) for col in vals]
             lines.append(f"| {variant} | {len(rs)} | {name} | " + " | ".join(cells) + " |")
     first = records[0]["variant"]
-    for other in [v for v in dict.fromkeys(r["variant"] for r in records) if v != first]:
-        if {r["seed"] for r in records if r["variant"] == first} & {r["seed"] for r in records if r["variant"] == other}:
-            cells = ["{:+.2f} [{:+.2f}, {:+.2f}]".format(*paired_cm(records, first, other, c)) for c in conds]
-            lines.append(f"| {first} - {other} | paired | chunk cm | " + " | ".join(cells) + " |")
+    for other in partners(records, first):
+        cells = ["{:+.2f} [{:+.2f}, {:+.2f}]".format(*paired_cm(records, first, other, [c])) for c in conds]
+        lines.append(f"| {first} - {other} | paired | chunk cm | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n\n" + phase_table(records, first)
+
+
+def partners(records, first):
+    """The other variants that share a training seed with `first` (so that they pair)."""
+    seeds = lambda v: {r["seed"] for r in records if r["variant"] == v}
+    return [v for v in dict.fromkeys(r["variant"] for r in records) if v != first and seeds(v) & seeds(first)]
+
+
+def phase_table(records, first):
+    """Markdown: the paired chunk-error differences by the scripted expert's phase, on the clean
+    frames and on the seven dimensions' frames pooled."""
+    phases = ("approach", "grasp", "move", "drop")
+    lines = ["| pair | frames | " + " | ".join(phases) + " |", "|---" * (2 + len(phases)) + "|"]
+    for other in partners(records, first):
+        for name, conds in (("clean", ["Clean"]), ("7 dimensions", list(DIMENSIONS))):
+            cells = ["{:+.2f} [{:+.2f}, {:+.2f}]".format(*paired_cm(records, first, other, conds, ph)) for ph in phases]
+            lines.append(f"| {first} - {other} | {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 

@@ -12,7 +12,7 @@ import gate_figure  # noqa: E402
 TINY_TRAIN = ("--demos 2 --oat-steps 5 --batch-size 4 --width 32 --layers 1 --steps 2 --save-every 2")
 
 
-def _records(variant, p, seeds=3, n=40, rng=None):
+def _records(variant, p, seeds=3, n=40, rng=None, lifted=0.0):
     rng = rng or np.random.default_rng(0)
     out = []
     for s in range(seeds):
@@ -20,7 +20,8 @@ def _records(variant, p, seeds=3, n=40, rng=None):
             ok = rng.random(n) < p
             out.append({"run": f"stack/{variant}/plus/s{s}", "task": "stack", "variant": variant, "kind": "plus",
                         "seed": s, "condition": cond, "episodes": n, "successes": int(ok.sum()),
-                        "outcomes": [{"seed": 10**6 + i, "success": bool(o)} for i, o in enumerate(ok)]})
+                        "outcomes": [{"seed": 10**6 + i, "success": bool(o), "task_score": 1.0 if o else lifted}
+                                     for i, o in enumerate(ok)]})
     return out
 
 
@@ -33,6 +34,12 @@ def test_paired_difference_finds_a_real_gap_and_not_a_fake_one():
     assert lo < 0 < hi and n == 3                              # same rate: the interval straddles zero
     report = A.analyse(_records("cac", 0.95) + _records("baseline", 0.5))
     assert "| stack | baseline | plus | Avg. | 3 |" in report and "cac better" in report
+
+
+def test_failures_split_by_whether_the_block_was_lifted():
+    report = A.failures(_records("cac", 0.0, n=10, lifted=0.5) + _records("baseline", 1.0, n=10))
+    assert "| stack | cac | plus | 210 | 0.0% | 100.0% |" in report
+    assert "| stack | baseline | plus | 210 | 0.0% | 0.0% |" in report
 
 
 def test_compare_pairs_two_suite_files_episode_by_episode(tmp_path):

@@ -346,7 +346,7 @@ def test_latent_probe_reads_the_oracle_code_only_where_the_variant_reads_latents
         paths[variant] = str(tmp_path / f"stack_{variant}" / "ckpt.pt")
     policy, _ = CACPolicy.from_checkpoint(paths["cac"])
     frames = latent_probe.probe_frames("stack", None, 1, E.TEST_SEED0, 10)
-    b = policy.obs_to_batch([o for o, _ in frames[:3]])
+    b = policy.obs_to_batch([f[0] for f in frames[:3]])
     noise, z = torch.randn(3, 10, 5), torch.rand(3, 8, 4) * 2 - 1
     for layer in policy.expert.layers:                  # open the gate so that the latents matter
         torch.nn.init.constant_(layer.cac.w_g.bias, 5.0)
