@@ -102,7 +102,10 @@ def rollout_group(policy, envs, seed0, keep_frames=False, on_step=None):
             on_step(sum(done), sum(i["success"] for i in infos if i))
         if all(done):
             break
-    results = [{"seed": seed0 + j, **info} for j, info in enumerate(infos)]
+    # How far the named block ended from where it belongs (xy, cm): with the final phase, this
+    # tells a failure that carried the block to the wrong place from one that never reached it.
+    goal_cm = [100 * float(np.linalg.norm(e.block_pose(e.target)[0][:2] - e.place_target()[:2])) for e in envs]
+    results = [{"seed": seed0 + j, **info, "goal_cm": round(cm, 2)} for j, (info, cm) in enumerate(zip(infos, goal_cm))]
     frames = {}
     for r, m in zip(results, movie if keep_frames else []):
         frames.setdefault("success" if r["success"] else "failure", (r["seed"], m))
@@ -139,7 +142,8 @@ def summarise(parts, seed0):
     return {"episodes": len(results), "success": k / len(results), "ci95": [lo, hi], "seed0": seed0,
             "task_score": float(np.mean([r["task_score"] for r in results])),
             "mean_length": float(np.mean([r["steps"] for r in results])), "frames": frames,
-            "outcomes": [{k: r[k] for k in ("seed", "success", "task_score", "steps")} for r in results],
+            "outcomes": [{k: r[k] for k in ("seed", "success", "task_score", "steps", "phase", "goal_cm")}
+                         for r in results],
             "gate_profile": {ph: {"gate": (d["gate"] / d["n"]).tolist(), "strength": (d["strength"] / d["n"]).tolist(),
                                   "chunks": d["n"]} for ph, d in profile.items()}}
 
@@ -362,6 +366,12 @@ def print_report(rows):
     for r in rows:
         print(f"{r['task']}/{r['variant']} first-chunk shift (cm) when swapping an input with another episode's: "
               + ", ".join(f"{k} {v:.1f}" for k, v in r["sensitivity_cm"].items()) + " (noise = new flow-noise seed)")
+        fails = [o for o in r["outcomes"] if not o["success"]]
+        if fails:
+            ended = {ph: sum(o["phase"] == ph for o in fails) for ph in ("approach", "grasp", "move", "drop")}
+            print(f"{r['task']}/{r['variant']} failures by the phase they ended in: "
+                  + ", ".join(f"{ph} {n}" for ph, n in ended.items())
+                  + f"; the named block ended a median {np.median([o['goal_cm'] for o in fails]):.1f} cm from its goal")
         for ph in ("approach", "grasp", "move", "drop"):
             g = r["gate_profile"].get(ph)
             if g and r["variant"] != "baseline":

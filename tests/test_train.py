@@ -169,6 +169,7 @@ def test_eval_cli_writes_table_and_videos(data_dir, tmp_path, capsys):
     beside = json.load(open(out / "stack_cac" / f"eval_noise0.5_seed{E.TEST_SEED0}.json"))   # kept per checkpoint
     assert beside["checkpoint"] == rows[0]["checkpoint"] and beside["outcomes"] == rows[0]["outcomes"]
     assert "Stacking SR" in (out / "eval_noise0.5.md").read_text()
+    assert "failures by the phase they ended in" in capsys.readouterr().out        # an untrained policy fails
     assert list((out / "stack_cac").glob("rollout_*.gif"))
     with pytest.raises(SystemExit):
         E.main(["--out", str(out), "--perturb", "gravity=1"])
@@ -176,6 +177,21 @@ def test_eval_cli_writes_table_and_videos(data_dir, tmp_path, capsys):
         E.main(["--out", str(out), "--n-action-steps", "11"])
     with pytest.raises(SystemExit, match="overlap"):                # training seeds are 0..N-1 for --seed 0
         E.main(["--out", str(out), "--seed", "0", "--episodes", "1"])
+
+
+def test_outcomes_say_where_the_named_block_ended():
+    class Scripted:                                   # the scripted expert behind the policy interface
+        def reset(self):
+            self.new_chunk = False
+
+        def select_action(self, obs_list):
+            return [x.act(o) for x, o in zip(self.experts, obs_list)]
+    envs = [E.sim_ur7e.UR7eEnv("stack")]
+    policy = Scripted()
+    policy.experts = [E.sim_ur7e.ScriptedExpert(envs[0])]
+    results, _, _ = E.rollout_group(policy, envs, E.TEST_SEED0)
+    assert results[0]["success"] and results[0]["phase"] == "drop" and results[0]["goal_cm"] < 2.5
+    envs[0].close()
 
 
 def test_sensitivity_catches_a_policy_that_ignores_its_cameras(data_dir, tmp_path):
