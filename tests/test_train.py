@@ -375,3 +375,17 @@ def test_latent_probe_reads_the_oracle_code_only_where_the_variant_reads_latents
     assert all(c["frames"] > 0 and c["z_err"] >= 0 and c["cm_z_oat"] > 0 for c in recs["cac"].values())
     assert all(c["z_err"] is None and c["cm_z_oat"] is None and c["cm_z_hat"] > 0 for c in recs["baseline"].values())
     assert "| cac - baseline | paired |" in open(out + ".md").read()
+    import latent_closed_loop as C                    # closed loop: the latent path cut, or read from the clean view
+    cut = C.cut_latent_path(policy)
+    assert torch.allclose(cut.predict_action_chunk(b, noise=noise), cut.predict_action_chunk(b, noise=noise, z=z))
+    C.main(["--checkpoint", paths["cac"], "--conditions", "Clean", "Light", "--episodes", "2", "--out", out + "_c"])
+    recs = json.load(open(out + "_c.json"))["records"]
+    assert set(recs[0]) >= {"deployed", "cut", "swapped"} and "clean-view" not in recs[0] and len(recs[0]["cut"]) == 2
+    assert len(recs[1]["clean-view"]) == 2                      # lighting is visual: a clean twin renders it
+    twin = C.Intervened(policy, [E.sim_ur7e.UR7eEnv("stack", perturb={"lighting": 1.0})], "clean-view")
+    obs, _ = twin.envs[0].reset(seed=E.TEST_SEED0)
+    clean_env = E.sim_ur7e.UR7eEnv("stack")
+    clean, _ = clean_env.reset(seed=E.TEST_SEED0)               # the same scene, unperturbed
+    assert np.array_equal(twin.clean_obs(1)[0]["images"], clean["images"]) and not np.array_equal(obs["images"], clean["images"])
+    with pytest.raises(SystemExit, match="no path to intervene"):
+        C.main(["--checkpoint", paths["baseline"], "--episodes", "1", "--out", out + "_c"])

@@ -1,0 +1,144 @@
+"""Closed loop: does reading z_hat help or hurt a trained policy under a perturbation?
+
+The same checkpoint rolled out on the same episodes and flow noise (suite conditions, test
+ranges) as deployed and with one intervention on its latent path at inference:
+- cut: every CAC layer in mode "none", the expert skips its cross-attention to phi_c(z_hat).
+  A distribution shift for an expert trained with the path: a drop says it relies on it.
+- swapped: the expert reads the z_hat of another episode of the lock-stepped group (rolled by
+  one; groups of two or more), the rest of the policy its own inputs. A drop says the expert
+  reads what z_hat says, not just that it is there.
+- clean-view: the expert reads the z_hat that the VLM computes from the *unperturbed* view of
+  the same physical state (a clean twin of each environment, synced before every chunk,
+  renders it), while everything else sees the perturbed view. Visual dimensions only
+  (camera, lighting, background, noise). A rise says that the latent path's sensitivity to
+  the perturbation is what costs the episodes.
+
+    python benchmarks/latent_closed_loop.py --checkpoint out/stack_cac/ckpt.pt --conditions Background Camera
+
+Writes <out>.json (per-episode outcomes) and <out>.md.
+"""
+import argparse
+import json
+import os
+import sys
+from collections import deque
+from dataclasses import replace
+
+import mujoco
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from ablation import paired_difference  # noqa: E402
+import sim_ur7e  # noqa: E402
+from eval import SUITE, TEST_SEED0, groups, refuse_training_seeds, rollout_group  # noqa: E402
+from expert import CACPolicy  # noqa: E402
+
+VISUAL = ("camera", "lighting", "background", "noise")     # a clean twin can render the same state
+
+
+def cut_latent_path(policy):
+    """Every CAC layer of the expert in mode 'none' (CACLayer.forward returns x unchanged)."""
+    for layer in policy.expert.layers:
+        layer.cac.cfg = replace(layer.cac.cfg, mode="none")
+    return policy
+
+
+class Intervened:
+    """The policy interface eval.rollout_group drives, for `policy` whose expert reads other
+    latents than its own z_hat: another episode's ("swapped") or those of the clean view
+    ("clean-view": before every chunk each environment's physical state is copied into an
+    unperturbed twin, which renders the images the VLM's latent queries see)."""
+
+    def __init__(self, policy, envs, mode):
+        self.policy, self.envs, self.mode, self.queue = policy, envs, mode, deque()
+        self.twins = [sim_ur7e.UR7eEnv(env.task) for env in envs] if mode == "clean-view" else []
+        for twin in self.twins:
+            twin.reset(seed=0)
+
+    def reset(self):
+        self.queue.clear()
+
+    def clean_obs(self, n):
+        out = []
+        for env, twin in zip(self.envs[:n], self.twins):
+            twin.data.qpos[:], twin.data.qvel[:] = env.data.qpos, env.data.qvel
+            if env.task == "pick_place":            # the basket is placed per seed, in the model
+                basket = env.model.body("basket").id
+                twin.model.body_pos[basket] = env.model.body_pos[basket]
+            twin.instruction = env.instruction
+            mujoco.mj_forward(twin.model, twin.data)
+            out.append(twin._obs())
+        return out
+
+    @torch.no_grad()
+    def select_action(self, obs_list):
+        self.new_chunk = not self.queue
+        if self.new_chunk:
+            p = self.policy
+            b = p.obs_to_batch(self.clean_obs(len(obs_list)) if self.mode == "clean-view" else obs_list)
+            z = p.vlm(b["images"], b["text"], b["state"])[0]["z_hat"]                            # (B, K, C)
+            z = z.roll(1, 0) if self.mode == "swapped" else z
+            chunk, self.last_trace = p.predict_action_chunk(p.obs_to_batch(obs_list), return_stats=True, z=z)
+            self.queue.extend(chunk.cpu().numpy()[:, i] for i in range(p.cfg.n_action_steps))  # (B, A) each
+        return self.queue.popleft()
+
+
+def rollouts(policy, task, perturb, episodes, seed0, intervention=None, lockstep=25):
+    """Outcome records of `episodes` held-out episodes, grouped and seeded as eval.evaluate does,
+    with the policy deployed or under `intervention` ("cut" needs a cut copy: cut_latent_path)."""
+    envs = [sim_ur7e.UR7eEnv(task, perturb=perturb) for _ in range(min(lockstep, episodes))]
+    driver = Intervened(policy, envs, intervention) if intervention in ("swapped", "clean-view") else policy
+    results = [r for s, n in groups(episodes, seed0, lockstep) for r in rollout_group(driver, envs[:n], s)[0]]
+    for e in envs + getattr(driver, "twins", []):
+        e.close()
+    return [{k: r[k] for k in ("seed", "success", "task_score", "steps", "phase", "goal_cm")} for r in results]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", nargs="+", required=True, help="checkpoints of variants that read latents")
+    ap.add_argument("--conditions", nargs="+", default=["Clean", "Background"], choices=list(SUITE),
+                    help="suite conditions to roll out")
+    ap.add_argument("--interventions", nargs="+", default=["cut", "swapped", "clean-view"],
+                    choices=["cut", "swapped", "clean-view"],
+                    help="clean-view runs only where the condition is visual (camera, lighting, background, noise)")
+    ap.add_argument("--episodes", type=int, default=100, help="held-out episodes per condition")
+    ap.add_argument("--seed", type=int, default=TEST_SEED0, help="first episode seed (held out)")
+    ap.add_argument("--out", default="results/latent_closed_loop", help="writes <out>.json and <out>.md")
+    args = ap.parse_args(argv)
+    lines = ["| checkpoint | variant | seed | condition | deployed | intervention | success | minus deployed (95% CI) |",
+             "|---|---|---|---|---|---|---|---|"]
+    records = []
+    for path in args.checkpoint:
+        policy, ck = CACPolicy.from_checkpoint(path)
+        if policy.mode == "none":
+            raise SystemExit(f"{path}: variant {policy.cfg.variant} reads no latents; there is no path to intervene on")
+        refuse_training_seeds(ck, args.seed, args.episodes, path)
+        task, seed = ck["meta"]["task"], ck["meta"]["run"]["seed"]
+        cut = cut_latent_path(CACPolicy.from_checkpoint(path)[0])
+        for cond in args.conditions:
+            perturb = SUITE[cond] or None
+            visual = perturb is not None and set(perturb) <= set(VISUAL)
+            todo = [i for i in args.interventions if i != "clean-view" or visual]
+            out = {"deployed": rollouts(policy, task, perturb, args.episodes, args.seed)}
+            for i in todo:
+                out[i] = rollouts(cut if i == "cut" else policy, task, perturb, args.episodes, args.seed, i)
+            ok = {k: np.array([o["success"] for o in v], float) for k, v in out.items()}
+            for i in todo:
+                mean, lo, hi, _ = paired_difference({0: ok[i]}, {0: ok["deployed"]})
+                lines.append(f"| {path} | {policy.cfg.variant} | {seed} | {cond} | {ok['deployed'].mean():.0%} | {i} | "
+                             f"{ok[i].mean():.0%} | {mean:+.1%} [{lo:+.1%}, {hi:+.1%}] |")
+                print(lines[-1], flush=True)
+            records.append({"checkpoint": path, "variant": policy.cfg.variant, "seed": seed, "condition": cond, **out})
+    md = "\n".join(lines)
+    print(md)
+    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+    with open(args.out + ".json", "w") as f:
+        json.dump({"seed0": args.seed, "episodes": args.episodes, "records": records}, f, indent=1)
+    with open(args.out + ".md", "w") as f:
+        f.write(md + "\n")
+
+
+if __name__ == "__main__":
+    main()
