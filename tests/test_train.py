@@ -153,6 +153,14 @@ def test_chunks_are_padded_with_the_last_action_and_masked():
     assert torch.equal(chunks[6], torch.from_numpy(acts[[6, 6, 6, 6]]))         # never reads the next episode
 
 
+def assert_same_outcomes(a, b):
+    """The same episodes: every discrete field equal. Not where the block ended (goal_cm): one
+    process with two threads and one with one sum the model's floats in another order, and
+    over 100 steps of an untrained policy pushing blocks that moves them by centimetres."""
+    drop = lambda outcomes: [{k: v for k, v in o.items() if k != "goal_cm"} for o in outcomes]
+    assert drop(a) == drop(b)
+
+
 def test_eval_cli_writes_table_and_videos(data_dir, tmp_path, capsys):
     out = tmp_path / "o"
     T.main(TINY + ["--steps", "2", "--data", str(data_dir), "--out", str(out)])
@@ -164,10 +172,11 @@ def test_eval_cli_writes_table_and_videos(data_dir, tmp_path, capsys):
     # Two groups (2 + 1 episodes), each seeding its own flow noise: one process gives the same episodes.
     E.main(["--out", str(out), "--episodes", "3", "--lockstep", "2", "--perturb", "noise=0.5", "--n-action-steps", "4",
             "--workers", "1"])
-    assert json.load(open(out / "eval_noise0.5.json"))[0]["outcomes"] == rows[0]["outcomes"]
+    assert_same_outcomes(json.load(open(out / "eval_noise0.5.json"))[0]["outcomes"], rows[0]["outcomes"])
     assert rows[0]["n_action_steps"] == 4
     beside = json.load(open(out / "stack_cac" / f"eval_noise0.5_seed{E.TEST_SEED0}.json"))   # kept per checkpoint
-    assert beside["checkpoint"] == rows[0]["checkpoint"] and beside["outcomes"] == rows[0]["outcomes"]
+    assert beside["checkpoint"] == rows[0]["checkpoint"]
+    assert_same_outcomes(beside["outcomes"], rows[0]["outcomes"])
     assert "Stacking SR" in (out / "eval_noise0.5.md").read_text()
     assert "failures by the phase they ended in" in capsys.readouterr().out        # an untrained policy fails
     assert list((out / "stack_cac").glob("rollout_*.gif"))
@@ -333,7 +342,8 @@ def test_plus_setting_trains_on_perturbed_scenes_and_the_suite_reports_every_con
     E.main(["--out", str(out), "--episodes", "1", "--suite", "plus", "--workers", "1"])   # one process
     alone = json.load(open(out / "eval_suite_plus.json"))[0]
     assert E.parse_args([]).workers == min(2, os.cpu_count() or 1)
-    assert [c["outcomes"] for c in alone["conditions"].values()] == [c["outcomes"] for c in rec["conditions"].values()]
+    for a, b in zip(alone["conditions"].values(), rec["conditions"].values()):
+        assert_same_outcomes(a["outcomes"], b["outcomes"])
     table = (out / "eval_suite_plus.md").read_text()
     assert all(col in table for col in ("Camera", "Robot", "Language", "Light", "Background", "Noise", "Layout",
                                         "Avg.", "Unseen words", "Combined", "Grounding"))
