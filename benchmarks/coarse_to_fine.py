@@ -39,9 +39,9 @@ def find_tokenizer(policy, data):
     return oat.eval(), paths[-1]
 
 
-def episode(task, seed):
-    """One scripted held-out episode: observations and the clean actions it executed."""
-    env = sim_ur7e.UR7eEnv(task)
+def episode(task, seed, perturb=None):
+    """One scripted held-out episode: [(observation, the clean action it executed, phase)]."""
+    env = sim_ur7e.UR7eEnv(task, perturb=perturb)
     expert = sim_ur7e.ScriptedExpert(env, seed=seed)
     obs, _ = env.reset(seed=seed)
     frames = []

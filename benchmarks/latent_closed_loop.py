@@ -18,7 +18,6 @@ ranges) as deployed and with one intervention on its latent path at inference:
 Writes <out>.json (per-episode outcomes) and <out>.md.
 """
 import argparse
-import json
 import os
 import sys
 from collections import deque
@@ -31,7 +30,7 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from ablation import paired_difference  # noqa: E402
 import sim_ur7e  # noqa: E402
-from eval import SUITE, TEST_SEED0, groups, refuse_training_seeds, rollout_group  # noqa: E402
+from eval import SUITE, TEST_SEED0, groups, refuse_training_seeds, rollout_group, write_tables  # noqa: E402
 from expert import CACPolicy  # noqa: E402
 
 VISUAL = ("camera", "lighting", "background", "noise")     # a clean twin can render the same state
@@ -133,11 +132,8 @@ def main(argv=None):
             records.append({"checkpoint": path, "variant": policy.cfg.variant, "seed": seed, "condition": cond, **out})
     md = "\n".join(lines)
     print(md)
-    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-    with open(args.out + ".json", "w") as f:
-        json.dump({"seed0": args.seed, "episodes": args.episodes, "records": records}, f, indent=1)
-    with open(args.out + ".md", "w") as f:
-        f.write(md + "\n")
+    write_tables(os.path.dirname(args.out) or ".", os.path.basename(args.out),
+                 {"seed0": args.seed, "episodes": args.episodes, "records": records}, md)
 
 
 if __name__ == "__main__":

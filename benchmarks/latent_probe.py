@@ -15,7 +15,6 @@ perturbations the suite found hard. Open-loop: it explains closed-loop results, 
 Every checkpoint must be of one task; the tokenizer is the one its run cached in --data.
 """
 import argparse
-import json
 import os
 import sys
 
@@ -25,8 +24,8 @@ import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 
 import sim_ur7e  # noqa: E402
-from coarse_to_fine import find_tokenizer  # noqa: E402
-from eval import DIMENSIONS, SUITE  # noqa: E402
+from coarse_to_fine import episode, find_tokenizer  # noqa: E402
+from eval import DIMENSIONS, SUITE, write_tables  # noqa: E402
 from expert import CACPolicy  # noqa: E402
 
 STRIDE = 5      # one probe frame per executed chunk of the default n_action_steps
@@ -34,20 +33,11 @@ STRIDE = 5      # one probe frame per executed chunk of the default n_action_ste
 
 def probe_frames(task, perturb, episodes, seed0, horizon):
     """Scripted episodes in the perturbed scenes: [(obs, clean next `horizon` actions (H, A), phase)]."""
-    env, out = sim_ur7e.UR7eEnv(task, perturb=perturb), []
+    out = []
     for seed in range(seed0, seed0 + episodes):
-        expert = sim_ur7e.ScriptedExpert(env, seed=seed)
-        obs, _ = env.reset(seed=seed)
-        steps = []
-        for _ in range(env.cfg.max_steps):
-            act = expert.act(obs)
-            steps.append((obs, expert.clean_action.copy(), expert.phase))
-            obs, _, term, trunc, _ = env.step(act)
-            if term or trunc:
-                break
+        steps = episode(task, seed, perturb)
         out += [(steps[i][0], np.stack([s[1] for s in steps[i:i + horizon]]), steps[i][2])
                 for i in range(0, len(steps) - horizon + 1, STRIDE)]
-    env.close()
     return out
 
 
@@ -160,11 +150,8 @@ def main(argv=None):
         print(f"probe: {cond}: {len(frames)} frames", flush=True)
     md = table(records)
     print(md)
-    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-    with open(args.out + ".json", "w") as f:
-        json.dump({"seed0": args.seed, "episodes": args.episodes, "records": records}, f, indent=1)
-    with open(args.out + ".md", "w") as f:
-        f.write(md + "\n")
+    write_tables(os.path.dirname(args.out) or ".", os.path.basename(args.out),
+                 {"seed0": args.seed, "episodes": args.episodes, "records": records}, md)
 
 
 if __name__ == "__main__":
