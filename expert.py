@@ -167,6 +167,7 @@ class CACPolicy(nn.Module):
                                                n_tokens=max(cfg.vlm.n_queries, 1)))
         self.normalizer = Normalizer(cfg.action_dim, quantile=cfg.norm_quantile)
         self._queue = deque()
+        self.z_source = None    # obs_list -> latents (B, K, C) read instead of z_hat (benchmarks/latent_closed_loop.py)
 
     # ------------------------------------------------------------------ training
     def memory(self, z):
@@ -301,7 +302,8 @@ class CACPolicy(nn.Module):
         """Batched control: returns (B, A) numpy actions, replanning every n_action_steps."""
         self.new_chunk = not self._queue
         if self.new_chunk:  # keep the gate trace: eval profiles it by task phase and flow step
-            chunk, self.last_trace = self.predict_action_chunk(self.obs_to_batch(obs_list), return_stats=True)
+            z = self.z_source(obs_list) if self.z_source else None
+            chunk, self.last_trace = self.predict_action_chunk(self.obs_to_batch(obs_list), return_stats=True, z=z)
             self._queue.extend(chunk.cpu().numpy()[:, i] for i in range(self.cfg.n_action_steps))  # (B, A) each
         return self._queue.popleft()
 

@@ -20,7 +20,6 @@ Writes <out>.json (per-episode outcomes) and <out>.md.
 import argparse
 import os
 import sys
-from collections import deque
 from dataclasses import replace
 
 import mujoco
@@ -43,20 +42,17 @@ def cut_latent_path(policy):
     return policy
 
 
-class Intervened:
-    """The policy interface eval.rollout_group drives, for `policy` whose expert reads other
-    latents than its own z_hat: another episode's ("swapped") or those of the clean view
-    ("clean-view": before every chunk each environment's physical state is copied into an
-    unperturbed twin, which renders the images the VLM's latent queries see)."""
+class LatentSource:
+    """The latents `policy`'s expert reads instead of its own z_hat (CACPolicy.z_source): another
+    episode's ("swapped") or those of the clean view ("clean-view": before every chunk each
+    environment's physical state is copied into an unperturbed twin, which renders the images
+    the VLM's latent queries see)."""
 
     def __init__(self, policy, envs, mode):
-        self.policy, self.envs, self.mode, self.queue = policy, envs, mode, deque()
+        self.policy, self.envs, self.mode = policy, envs, mode
         self.twins = [sim_ur7e.UR7eEnv(env.task) for env in envs] if mode == "clean-view" else []
         for twin in self.twins:
             twin.reset(seed=0)
-
-    def reset(self):
-        self.queue.clear()
 
     def clean_obs(self, n):
         out = []
@@ -71,25 +67,24 @@ class Intervened:
         return out
 
     @torch.no_grad()
-    def select_action(self, obs_list):
-        self.new_chunk = not self.queue
-        if self.new_chunk:
-            p = self.policy
-            b = p.obs_to_batch(self.clean_obs(len(obs_list)) if self.mode == "clean-view" else obs_list)
-            z = p.vlm(b["images"], b["text"], b["state"])[0]["z_hat"]                            # (B, K, C)
-            z = z.roll(1, 0) if self.mode == "swapped" else z
-            chunk, self.last_trace = p.predict_action_chunk(p.obs_to_batch(obs_list), return_stats=True, z=z)
-            self.queue.extend(chunk.cpu().numpy()[:, i] for i in range(p.cfg.n_action_steps))  # (B, A) each
-        return self.queue.popleft()
+    def __call__(self, obs_list):
+        p = self.policy
+        b = p.obs_to_batch(self.clean_obs(len(obs_list)) if self.mode == "clean-view" else obs_list)
+        z = p.vlm(b["images"], b["text"], b["state"])[0]["z_hat"]                                # (B, K, C)
+        return z.roll(1, 0) if self.mode == "swapped" else z
 
 
 def rollouts(policy, task, perturb, episodes, seed0, intervention=None, lockstep=25):
     """Outcome records of `episodes` held-out episodes, grouped and seeded as eval.evaluate does,
     with the policy deployed or under `intervention` ("cut" needs a cut copy: cut_latent_path)."""
     envs = [sim_ur7e.UR7eEnv(task, perturb=perturb) for _ in range(min(lockstep, episodes))]
-    driver = Intervened(policy, envs, intervention) if intervention in ("swapped", "clean-view") else policy
-    results = [r for s, n in groups(episodes, seed0, lockstep) for r in rollout_group(driver, envs[:n], s)[0]]
-    for e in envs + getattr(driver, "twins", []):
+    source = LatentSource(policy, envs, intervention) if intervention in ("swapped", "clean-view") else None
+    policy.z_source = source
+    try:
+        results = [r for s, n in groups(episodes, seed0, lockstep) for r in rollout_group(policy, envs[:n], s)[0]]
+    finally:
+        policy.z_source = None
+    for e in envs + (source.twins if source else []):
         e.close()
     return [{k: r[k] for k in ("seed", "success", "task_score", "steps", "phase", "goal_cm")} for r in results]
 

@@ -392,7 +392,7 @@ def test_latent_probe_reads_the_oracle_code_only_where_the_variant_reads_latents
     recs = json.load(open(out + "_c.json"))["records"]
     assert set(recs[0]) >= {"deployed", "cut", "swapped"} and "clean-view" not in recs[0] and len(recs[0]["cut"]) == 2
     assert len(recs[1]["clean-view"]) == 2                      # lighting is visual: a clean twin renders it
-    twin = C.Intervened(policy, [E.sim_ur7e.UR7eEnv("stack", perturb={"lighting": 1.0})], "clean-view")
+    twin = C.LatentSource(policy, [E.sim_ur7e.UR7eEnv("stack", perturb={"lighting": 1.0})], "clean-view")
     obs, _ = twin.envs[0].reset(seed=E.TEST_SEED0)
     clean_env = E.sim_ur7e.UR7eEnv("stack")
     clean, _ = clean_env.reset(seed=E.TEST_SEED0)               # the same scene, unperturbed
