@@ -171,6 +171,18 @@ def analyse(records):
             if n < 2 and verdict != "inside the noise":   # the interval knows no run-to-run spread yet
                 verdict += " (one training seed: episode noise only)"
             lines.append(f"| {task} | {variant} | {kind} | {c} | {n} | {mean:+.1%} [{lo:+.1%}, {hi:+.1%}] | {verdict} |")
+    # Where the difference lies: the same paired bootstrap per dimension (** where the interval misses 0).
+    lines += ["", "| task | cac vs | setting | seeds | " + " | ".join(DIMENSIONS) + " |", "|---" * (4 + len(DIMENSIONS)) + "|"]
+    for key in rows:
+        ref = (key[0], "cac", key[2] if key[2] in ("pure", "zero-shot") else "plus")
+        if key == ref or ref not in rows:
+            continue
+        res = [paired_difference(seeds_of(ref, d), seeds_of(key, d)) for d in DIMENSIONS]
+        if any(r is None for r in res):
+            continue
+        cells = [f"{'**' * (lo > 0 or hi < 0)}{m:+.0%} [{lo:+.0%}, {hi:+.0%}]{'**' * (lo > 0 or hi < 0)}"
+                 for m, lo, hi, _ in res]
+        lines.append(f"| {key[0]} | {key[1]} | {key[2]} | {res[0][3]} | " + " | ".join(cells) + " |")
     return "\n".join(lines + ["", failures(records)])
 
 

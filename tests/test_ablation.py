@@ -34,6 +34,8 @@ def test_paired_difference_finds_a_real_gap_and_not_a_fake_one():
     assert lo < 0 < hi and n == 3                              # same rate: the interval straddles zero
     report = A.analyse(_records("cac", 0.95) + _records("baseline", 0.5))
     assert "| stack | baseline | plus | Avg. | 3 |" in report and "cac better" in report
+    per_dim = next(ln for ln in report.splitlines() if ln.startswith("| stack | baseline | plus | 3 |") and "[" in ln)
+    assert per_dim.count("**+") == len(A.DIMENSIONS)         # 95% vs 50%: every dimension's interval misses 0
 
 
 def test_failures_split_by_whether_the_block_was_lifted():
