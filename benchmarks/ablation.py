@@ -131,6 +131,12 @@ def compare(path_a, path_b):
     return "\n".join(lines)
 
 
+def suite_averages(per, key):
+    """The paper's Avg. (the mean over the seven dimensions) of each training seed of `key` that ran all seven."""
+    return [np.mean([per[d][key][s].mean() for d in DIMENSIONS]) for s in per["Camera"].get(key, {})
+            if all(s in per[d].get(key, {}) for d in DIMENSIONS)]
+
+
 def analyse(records):
     """Per (task, variant, kind): mean and spread over training seeds per condition; then cac
     against every other row of the same task, paired. Returns the Markdown."""
@@ -144,8 +150,7 @@ def analyse(records):
     for key in rows:
         seed_means = {c: [v.mean() for v in per[c].get(key, {}).values()] for c in conds}
         cell = lambda c: (f"{np.mean(seed_means[c]):.0%} +-{np.std(seed_means[c]):.0%}" if seed_means[c] else "-")
-        avg = [np.mean([per[d][key][s].mean() for d in DIMENSIONS]) for s in per["Camera"].get(key, {})
-               if all(s in per[d].get(key, {}) for d in DIMENSIONS)]
+        avg = suite_averages(per, key)
         avg_cell = f"{np.mean(avg):.1%} +-{np.std(avg):.1%}" if avg else "-"
         lines.append(f"| {key[0]} | {key[1]} | {key[2]} | {len(seed_means['Clean'])} | "
                      + " | ".join(cell(c) for c in conds[:8]) + f" | {avg_cell} | "
@@ -211,6 +216,7 @@ def plot(records, path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     conds = list(SUITE)
+    ticks = conds[:8] + ["Avg."] + conds[8:]
     per = {c: table(records, c) for c in conds}
     tasks = sorted({r["task"] for r in records})
     fig, axes = plt.subplots(len(tasks), 1, figsize=(11, 3.2 * len(tasks)), squeeze=False)
@@ -219,17 +225,18 @@ def plot(records, path):
         width = 0.8 / len(rows)
         for i, key in enumerate(rows):
             rates = [[v.mean() for v in per[c].get(key, {}).values()] or [np.nan] for c in conds]
+            rates.insert(conds.index("Unseen words"), suite_averages(per, key) or [np.nan])
             mean = np.array([np.mean(r) for r in rates])
-            err = np.array([[m - min(r), max(r) - m] for m, r in zip(mean, rates)]).T
-            ax.bar(np.arange(len(conds)) + i * width, mean, width, yerr=err, capsize=2,
+            err = np.clip([[m - min(r), max(r) - m] for m, r in zip(mean, rates)], 0, None).T   # float round-off
+            ax.bar(np.arange(len(ticks)) + i * width, mean, width, yerr=err, capsize=2,
                    label=f"{key[1]} ({key[2]}, {len(per['Clean'].get(key, {}))} seeds)")
-        ax.set_xticks(np.arange(len(conds)) + 0.4 - width / 2, conds, fontsize=8)
+        ax.set_xticks(np.arange(len(ticks)) + 0.4 - width / 2, ticks, fontsize=8)
         ax.set_ylim(0, 1.05)
         ax.set_ylabel(f"{task} success")
-        ax.legend(fontsize=7, ncol=3)
+        ax.legend(fontsize=7, ncol=4, loc="upper center", bbox_to_anchor=(0.5, -0.1))   # below: bars reach 1
     fig.tight_layout()
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
     print(f"wrote {path}")
 
 
