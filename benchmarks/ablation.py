@@ -137,6 +137,11 @@ def suite_averages(per, key):
             if all(s in per[d].get(key, {}) for d in DIMENSIONS)]
 
 
+def reference(key):
+    """The cac row that (task, variant, kind) is compared with: the same setting; H_l rows against H_l = 10."""
+    return key[0], "cac", key[2] if key[2] in ("pure", "zero-shot") else "plus"
+
+
 def analyse(records):
     """Per (task, variant, kind): mean and spread over training seeds per condition; then cac
     against every other row of the same task, paired. Returns the Markdown."""
@@ -164,7 +169,7 @@ def analyse(records):
               "|---|---|---|---|---|---|---|"]
     for key in rows:
         task, variant, kind = key
-        ref = (task, "cac", kind if kind in ("pure", "zero-shot") else "plus")   # H_l rows: against H_l = 10
+        ref = reference(key)
         if key == ref or ref not in rows:
             continue
         for c in ("Avg.", "Clean"):
@@ -179,7 +184,7 @@ def analyse(records):
     # Where the difference lies: the same paired bootstrap per dimension (** where the interval misses 0).
     lines += ["", "| task | cac vs | setting | seeds | " + " | ".join(DIMENSIONS) + " |", "|---" * (4 + len(DIMENSIONS)) + "|"]
     for key in rows:
-        ref = (key[0], "cac", key[2] if key[2] in ("pure", "zero-shot") else "plus")
+        ref = reference(key)
         if key == ref or ref not in rows:
             continue
         res = [paired_difference(seeds_of(ref, d), seeds_of(key, d)) for d in DIMENSIONS]
