@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 import sim_ur7e
-from eval import Progress
+from progress import Progress
 
 DATA_VERSION = 8          # bump when the demo format changes
 

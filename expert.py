@@ -400,7 +400,8 @@ if __name__ == "__main__":
     opt = torch.optim.AdamW(policy.parameters(), 1e-3)
     for step in range(80):
         info, loss = policy(batch)
-        first = loss.item() if step == 0 else first
+        if step == 0:
+            first = loss.item()
         opt.zero_grad()
         loss.backward()
         opt.step()

@@ -26,7 +26,8 @@ from torch.nn.parallel import DistributedDataParallel as DDP
 
 import sim_ur7e
 from demos import demo_cache, load_or_make_demos, make_chunks
-from eval import Progress, evaluate, machine_line
+from eval import evaluate
+from progress import Progress, machine_line
 from expert import CHECKPOINT_FORMAT, VARIANTS, CACPolicy, PolicyConfig, config_from_json, save_atomic
 from oat import OAT, OATConfig
 from vlm import VLMConfig, augment_images

@@ -26,7 +26,8 @@ import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-from eval import DIMENSIONS, SUITE, machine_line  # noqa: E402
+from eval import DIMENSIONS, SUITE  # noqa: E402
+from progress import machine_line  # noqa: E402
 
 
 def matrix(seeds=3, extra_seeds=5):

@@ -23,7 +23,7 @@ import torch  # noqa: E402
 
 import demos  # noqa: E402
 import train  # noqa: E402
-from eval import machine_line  # noqa: E402
+from progress import machine_line  # noqa: E402
 
 
 def main(argv=None):

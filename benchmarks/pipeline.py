@@ -21,7 +21,7 @@ import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-from eval import machine_line  # noqa: E402
+from progress import machine_line  # noqa: E402
 
 PHASES = {"demos": r"^demos: .* in (\d+)s", "oat": r"^oat: \d+ steps in (\d+)s",
           "policy": r"^trained \d+ steps in ([\d.]+) min"}
