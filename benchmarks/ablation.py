@@ -150,7 +150,8 @@ def analyse(records):
     per = {c: table(records, c) for c in conds}
     rows = sorted({k for t in per.values() for k in t})
     commits = sorted({r.get("commit", "?") for r in records})       # the matrix should come from one commit
-    lines = [f"records: {len(records)}, from commit(s) {', '.join(commits)}", "",
+    lines = [f"records: {len(records)}, from commit(s) {', '.join(commits)}; each cell: the mean over training seeds "
+             "+- their standard deviation", "",
              "| task | variant | setting | seeds | " + " | ".join(conds[:8]) + " | Avg. | " + " | ".join(conds[8:]) + " |",
              "|---" * (len(conds) + 5) + "|"]
     for key in rows:
@@ -254,7 +255,7 @@ def main(argv=None):
     ap.add_argument("--episodes", type=int, default=100, help="held-out episodes per condition")
     ap.add_argument("--seed0", type=int, default=10**6, help="first episode seed (test seeds)")
     ap.add_argument("--only", default="", help="run only the runs whose name starts with this")
-    ap.add_argument("--extra", action="store_true", help="also seeds 4-5 of stack cac/baseline (when intervals straddle 0)")
+    ap.add_argument("--extra", action="store_true", help="also the fourth and fifth training seeds (s3, s4) of stack cac/baseline (when intervals straddle 0)")
     ap.add_argument("--train-args", default="", help="extra train.py flags for every run (e.g. a tiny config in tests)")
     ap.add_argument("--analyse-only", action="store_true", help="skip training; print the analysis")
     ap.add_argument("--compare", nargs=2, metavar=("A", "B"),
