@@ -138,6 +138,42 @@ def suite_averages(per, key):
             if all(s in per[d].get(key, {}) for d in DIMENSIONS)]
 
 
+def seed_outcomes(per, key, c):
+    """{training seed: outcomes} of row `key` under condition c; "Avg.": the seven dimensions'
+    episodes side by side, per seed that ran all seven."""
+    if c != "Avg.":
+        return per[c].get(key, {})
+    return {s: np.concatenate([per[d][key][s] for d in DIMENSIONS]) for s in per["Camera"].get(key, {})
+            if all(s in per[d].get(key, {}) for d in DIMENSIONS)}
+
+
+def setting_effects(per, rows):
+    """What a setting changes, paired over the seeds both ran: each variant's paper-pure (no
+    summary in adaLN) or zero-shot row minus its plus row, and whether cac - baseline moves
+    with the setting ((cac - baseline) in it, minus the same in plus): does the summary path
+    hide what the latent path adds? Returns Markdown lines."""
+    lines = ["", "| task | difference | condition | seeds | difference (95% CI) |", "|---|---|---|---|---|"]
+    for task, variant, kind in rows:
+        plus = (task, variant, "plus")
+        if kind not in ("pure", "zero-shot") or plus not in rows:
+            continue
+        pairs = [(f"{variant}: {kind} - plus", (task, variant, kind), plus, None)]
+        base = {k: (task, "baseline", k) for k in (kind, "plus")}
+        if variant == "cac" and all(b in rows for b in base.values()):
+            pairs.append((f"cac - baseline: {kind} - plus", (task, variant, kind), plus, base))
+        for label, a, b, sub in pairs:
+            for c in ("Avg.", "Clean"):
+                x, y = seed_outcomes(per, a, c), seed_outcomes(per, b, c)
+                if sub:                                         # the interaction: subtract baseline in each setting
+                    xb, yb = seed_outcomes(per, sub[kind], c), seed_outcomes(per, sub["plus"], c)
+                    x = {s: x[s] - xb[s] for s in set(x) & set(xb)}
+                    y = {s: y[s] - yb[s] for s in set(y) & set(yb)}
+                res = paired_difference(x, y)
+                if res:
+                    lines.append(f"| {task} | {label} | {c} | {res[3]} | {res[0]:+.1%} [{res[1]:+.1%}, {res[2]:+.1%}] |")
+    return lines if len(lines) > 3 else []
+
+
 def reference(key):
     """The cac row that (task, variant, kind) is compared with: the same setting; H_l rows against H_l = 10."""
     return key[0], "cac", key[2] if key[2] in ("pure", "zero-shot") else "plus"
@@ -162,11 +198,6 @@ def analyse(records):
         lines.append(f"| {key[0]} | {key[1]} | {key[2]} | {len(seed_means['Clean'])} | "
                      + " | ".join(cell(c) for c in conds[:8]) + f" | {avg_cell} | "
                      + " | ".join(cell(c) for c in conds[8:]) + " |")
-    def seeds_of(key, c):            # "Avg.": the seven dimensions' episodes side by side, per seed
-        if c != "Avg.":
-            return per[c].get(key, {})
-        return {s: np.concatenate([per[d][key][s] for d in DIMENSIONS]) for s in per["Camera"].get(key, {})
-                if all(s in per[d].get(key, {}) for d in DIMENSIONS)}
     lines += ["", "| task | cac vs | setting | condition | seeds | difference (95% CI) | verdict |",
               "|---|---|---|---|---|---|---|"]
     for key in rows:
@@ -175,7 +206,7 @@ def analyse(records):
         if key == ref or ref not in rows:
             continue
         for c in ("Avg.", "Clean"):
-            res = paired_difference(seeds_of(ref, c), seeds_of(key, c))
+            res = paired_difference(seed_outcomes(per, ref, c), seed_outcomes(per, key, c))
             if res is None:
                 continue
             mean, lo, hi, n = res
@@ -189,13 +220,13 @@ def analyse(records):
         ref = reference(key)
         if key == ref or ref not in rows:
             continue
-        res = [paired_difference(seeds_of(ref, d), seeds_of(key, d)) for d in DIMENSIONS]
+        res = [paired_difference(seed_outcomes(per, ref, d), seed_outcomes(per, key, d)) for d in DIMENSIONS]
         if any(r is None for r in res):
             continue
         cells = [f"{'**' * (lo > 0 or hi < 0)}{m:+.0%} [{lo:+.0%}, {hi:+.0%}]{'**' * (lo > 0 or hi < 0)}"
                  for m, lo, hi, _ in res]
         lines.append(f"| {key[0]} | {key[1]} | {key[2]} | {res[0][3]} | " + " | ".join(cells) + " |")
-    return "\n".join(lines + ["", failures(records)])
+    return "\n".join(lines + setting_effects(per, rows) + ["", failures(records)])
 
 
 def failures(records):

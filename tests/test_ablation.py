@@ -12,13 +12,13 @@ import gate_figure  # noqa: E402
 TINY_TRAIN = ("--demos 2 --oat-steps 5 --batch-size 4 --width 32 --layers 1 --steps 2 --save-every 2")
 
 
-def _records(variant, p, seeds=3, n=40, rng=None, lifted=0.0):
+def _records(variant, p, seeds=3, n=40, rng=None, lifted=0.0, kind="plus"):
     rng = rng or np.random.default_rng(0)
     out = []
     for s in range(seeds):
         for cond in A.SUITE:
             ok = rng.random(n) < p
-            out.append({"run": f"stack/{variant}/plus/s{s}", "task": "stack", "variant": variant, "kind": "plus",
+            out.append({"run": f"stack/{variant}/{kind}/s{s}", "task": "stack", "variant": variant, "kind": kind,
                         "seed": s, "condition": cond, "episodes": n, "successes": int(ok.sum()),
                         "outcomes": [{"seed": 10**6 + i, "success": bool(o), "task_score": 1.0 if o else lifted}
                                      for i, o in enumerate(ok)]})
@@ -36,6 +36,22 @@ def test_paired_difference_finds_a_real_gap_and_not_a_fake_one():
     assert "| stack | baseline | plus | Avg. | 3 |" in report and "cac better" in report
     per_dim = next(ln for ln in report.splitlines() if ln.startswith("| stack | baseline | plus | 3 |") and "[" in ln)
     assert per_dim.count("**+") == len(A.DIMENSIONS)         # 95% vs 50%: every dimension's interval misses 0
+
+
+def test_setting_effects_find_what_the_summary_path_hides():
+    rng = np.random.default_rng(2)
+    records = (_records("cac", 0.9, rng=rng) + _records("cac", 0.5, rng=rng, kind="pure")
+               + _records("baseline", 0.6, rng=rng) + _records("baseline", 0.6, rng=rng, kind="pure"))
+    rows = {ln.split(" | ")[1] + " " + ln.split(" | ")[2]: ln for ln in A.analyse(records).splitlines()
+            if ln.count(" | ") == 4 and " - plus" in ln}
+
+    def interval(label):
+        lo, hi = rows[label].split("[")[1].split("]")[0].split(", ")
+        return float(lo[:-1]), float(hi[:-1])
+    assert interval("cac: pure - plus Avg.")[1] < 0                    # 90% -> 50%: a real drop
+    assert interval("cac - baseline: pure - plus Avg.")[1] < 0         # and only cac drops
+    lo, hi = interval("baseline: pure - plus Avg.")
+    assert lo < 0 < hi                                                  # 60% both: inside the noise
 
 
 def test_failures_split_by_whether_the_block_was_lifted():
