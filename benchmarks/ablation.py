@@ -132,12 +132,6 @@ def compare(path_a, path_b):
     return "\n".join(lines)
 
 
-def suite_averages(per, key):
-    """The paper's Avg. (the mean over the seven dimensions) of each training seed of `key` that ran all seven."""
-    return [np.mean([per[d][key][s].mean() for d in DIMENSIONS]) for s in per["Camera"].get(key, {})
-            if all(s in per[d].get(key, {}) for d in DIMENSIONS)]
-
-
 def seed_outcomes(per, key, c):
     """{training seed: outcomes} of row `key` under condition c; "Avg.": the seven dimensions'
     episodes side by side, per seed that ran all seven."""
@@ -145,6 +139,11 @@ def seed_outcomes(per, key, c):
         return per[c].get(key, {})
     return {s: np.concatenate([per[d][key][s] for d in DIMENSIONS]) for s in per["Camera"].get(key, {})
             if all(s in per[d].get(key, {}) for d in DIMENSIONS)}
+
+
+def suite_averages(per, key):
+    """The paper's Avg. (the mean over the seven dimensions, as many episodes each) per training seed of `key`."""
+    return [v.mean() for v in seed_outcomes(per, key, "Avg.").values()]
 
 
 def setting_effects(per, rows):
