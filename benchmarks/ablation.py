@@ -4,6 +4,7 @@
     python benchmarks/ablation.py --analyse-only     # the tables from results/ablation.json
     python benchmarks/ablation.py --only stack/cac   # a subset (matches the run name's start)
     python benchmarks/ablation.py --compare A/eval_suite_plus.json B/eval_suite_plus.json   # B - A
+    python benchmarks/ablation.py --code ../matrix   # train and evaluate a checkout of the recorded commit
 
 Every run trains `python train.py --setting plus ...` into runs/<name>/ and evaluates it with
 `python eval.py --suite plus` on the held-out test seeds; the zero-shot rows train on clean
@@ -38,9 +39,10 @@ def matrix(seeds=3, extra_seeds=5):
             runs.append((f"stack/{variant}/plus/s{s}", ["--task", "stack", "--variant", variant, "--seed", str(s),
                                                          "--setting", "plus"], s < seeds))
     for variant in ("cac", "baseline"):
-        for s in range(seeds):
+        for s in range(extra_seeds):
             runs.append((f"pick_place/{variant}/plus/s{s}", ["--task", "pick_place", "--variant", variant,
-                                                              "--seed", str(s), "--setting", "plus"], True))
+                                                              "--seed", str(s), "--setting", "plus"], s < seeds))
+        for s in range(seeds):
             runs.append((f"stack/{variant}/pure/s{s}", ["--task", "stack", "--variant", variant, "--seed", str(s),
                                                         "--setting", "plus", "--no-summary-adaln"], s < 2))
             runs.append((f"stack/{variant}/zero-shot/s{s}", ["--task", "stack", "--variant", variant,
@@ -55,9 +57,10 @@ def matrix(seeds=3, extra_seeds=5):
     return sorted(runs, key=lambda r: (not core(r[0]), int(r[0].rsplit("/s", 1)[1])))
 
 
-def commit():
-    r = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True)
-    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT, capture_output=True,
+def commit(code=ROOT):
+    """The short hash of the checkout that trains and evaluates, "-dirty" if its tracked files changed."""
+    r = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=code, capture_output=True, text=True)
+    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=code, capture_output=True,
                            text=True).stdout.strip()
     return r.stdout.strip() + ("-dirty" if dirty else "")
 
@@ -69,10 +72,10 @@ def run_one(name, flags, args, results):
              *args.train_args.split()]
     if os.path.exists(out):
         train.append("--resume")                 # an interrupted run continues from its checkpoint
-    subprocess.run(train, cwd=ROOT, check=True)
+    subprocess.run(train, cwd=args.code, check=True)
     ckpt = next(os.path.join(out, d, "ckpt.pt") for d in sorted(os.listdir(out)) if os.path.isdir(os.path.join(out, d)))
     subprocess.run([sys.executable, "eval.py", "--suite", "plus", "--checkpoint", ckpt, "--episodes",
-                    str(args.episodes), "--seed", str(args.seed0), "--out", out], cwd=ROOT, check=True)
+                    str(args.episodes), "--seed", str(args.seed0), "--out", out], cwd=args.code, check=True)
     rec = json.load(open(os.path.join(out, "eval_suite_plus.json")))[0]
     task, variant, kind, seed = name.split("/")
     machine = machine_line(0.3)                    # sessions run on different machines: say which
@@ -285,7 +288,11 @@ def main(argv=None):
     ap.add_argument("--episodes", type=int, default=100, help="held-out episodes per condition")
     ap.add_argument("--seed0", type=int, default=10**6, help="first episode seed (test seeds)")
     ap.add_argument("--only", default="", help="run only the runs whose name starts with this")
-    ap.add_argument("--extra", action="store_true", help="also the fourth and fifth training seeds (s3, s4) of stack cac/baseline (when intervals straddle 0)")
+    ap.add_argument("--extra", action="store_true",
+                    help="also the fourth and fifth training seeds (s3, s4) of cac/baseline on both tasks (when intervals straddle 0)")
+    ap.add_argument("--code", default=ROOT,
+                    help="the checkout whose train.py and eval.py run, and whose commit the records name (the matrix's "
+                         "recorded commit, e.g. a `git worktree` of it); this script's matrix and analysis drive it")
     ap.add_argument("--train-args", default="", help="extra train.py flags for every run (e.g. a tiny config in tests)")
     ap.add_argument("--analyse-only", action="store_true", help="skip training; print the analysis")
     ap.add_argument("--compare", nargs=2, metavar=("A", "B"),
@@ -294,7 +301,8 @@ def main(argv=None):
     if args.compare:
         print(compare(*args.compare))
         return
-    args.commit = commit()
+    args.code, args.runs, args.data = (os.path.abspath(p) for p in (args.code, args.runs, args.data))  # train runs in code
+    args.commit = commit(args.code)
     results = json.load(open(args.results)) if os.path.exists(args.results) else []
     done = {r["run"] for r in results}
     if not args.analyse_only:

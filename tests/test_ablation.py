@@ -1,6 +1,7 @@
 """The ablation script (paired statistics on known data, one tiny run end to end) and the gate figure."""
 import json
 import os
+import subprocess
 import sys
 
 import numpy as np
@@ -82,6 +83,9 @@ def test_the_matrix_pairs_every_stack_variant_seed_by_seed():
     for s in range(3):                         # all four variants at seed s before any at seed s + 1
         assert {n.split("/")[1] for n in stack[4 * s:4 * s + 4]} == {"cac", "no_gate", "no_latent", "baseline"}
         assert all(n.endswith(f"/s{s}") for n in stack[4 * s:4 * s + 4])
+    extra = [name for name, _, required in A.matrix() if not required and "/plus/" in name]   # --extra: seeds 4-5, both tasks
+    assert sorted(extra) == sorted(f"{t}/{v}/plus/s{s}" for t in ("stack", "pick_place") for v in ("cac", "baseline")
+                                   for s in (3, 4))
 
 
 def test_one_tiny_run_records_every_condition_and_is_skipped_next_time(tmp_path):
@@ -107,3 +111,15 @@ def test_gate_figure_draws_every_layer_from_an_eval_profile(tmp_path):
                {"task": "stack", "variant": "baseline", "gate_profile": {}}], open(path, "w"))
     gate_figure.main([str(path), "--png", str(tmp_path / "g.png")])
     assert (tmp_path / "g.png").stat().st_size > 1000
+
+
+def test_records_name_the_commit_of_the_checkout_that_runs(tmp_path):
+    git = lambda *a: subprocess.run(["git", "-C", str(tmp_path), *a], check=True, capture_output=True, text=True)
+    git("init", "-q")
+    (tmp_path / "train.py").write_text("print()\n")
+    git("add", "train.py")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "x")
+    head = git("rev-parse", "--short", "HEAD").stdout.strip()
+    assert A.commit(str(tmp_path)) == head != A.commit()
+    (tmp_path / "train.py").write_text("print(1)\n")             # a changed tracked file marks the record
+    assert A.commit(str(tmp_path)) == head + "-dirty"
