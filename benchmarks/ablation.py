@@ -249,34 +249,53 @@ def failures(records):
     return "\n".join(lines)
 
 
+def mean_interval(outcomes, boots=1000):
+    """The mean success of {training seed: outcomes} and its 95% interval, resampling training
+    seeds and episodes as paired_difference does (here against nothing)."""
+    return paired_difference(outcomes, {s: np.zeros_like(v) for s, v in outcomes.items()}, boots)
+
+
 def plot(records, path):
-    """Per-dimension success per (variant, setting), one panel per task: the mean over training
-    seeds, with the lowest and highest seed as the error bar."""
+    """Per-dimension success with 95% intervals (over training seeds and episodes), one panel
+    per task and group: the plus-trained variants (the paper's table, H_l rows included), then
+    cac and baseline across the settings. Colour: variant; hatching: setting."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     conds = list(SUITE)
     ticks = conds[:8] + ["Avg."] + conds[8:]
     per = {c: table(records, c) for c in conds}
-    tasks = sorted({r["task"] for r in records})
-    fig, axes = plt.subplots(len(tasks), 1, figsize=(11, 3.2 * len(tasks)), squeeze=False)
-    for ax, task in zip(axes[:, 0], tasks):
-        rows = sorted({k for t in per.values() for k in t if k[0] == task})
+    keys = sorted({k for c in conds for k in per[c]})
+    per["Avg."] = {key: seed_outcomes(per, key, "Avg.") for key in keys}
+    variants, hatch = ("cac", "no_gate", "no_latent", "baseline"), {"plus": "", "pure": "//", "zero-shot": "..",
+                                                                      "hl20": "\\\\", "hl30": "xx"}
+    colour = {v: f"C{i}" for i, v in enumerate(variants)}
+    keys.sort(key=lambda k: (k[0], variants.index(k[1]) if k[1] in variants else 9, list(hatch).index(k[2])
+                             if k[2] in hatch else 9))
+    panels = []
+    for task in sorted({k[0] for k in keys}):
+        panels.append((f"{task}, plus-trained", [k for k in keys if k[0] == task and (k[2] == "plus" or "hl" in k[2])]))
+        other = [k for k in keys if k[0] == task and k[1] in ("cac", "baseline") and k[2] in ("plus", "pure", "zero-shot")]
+        if any(k[2] != "plus" for k in other):
+            panels.append((f"{task}, by setting", other))
+    fig, axes = plt.subplots(len(panels), 1, figsize=(11, 3.2 * len(panels)), squeeze=False)
+    for ax, (title, rows) in zip(axes[:, 0], panels):
         width = 0.8 / len(rows)
         for i, key in enumerate(rows):
-            rates = [[v.mean() for v in per[c].get(key, {}).values()] or [np.nan] for c in conds]
-            rates.insert(conds.index("Unseen words"), suite_averages(per, key) or [np.nan])
-            mean = np.array([np.mean(r) for r in rates])
-            err = np.clip([[m - min(r), max(r) - m] for m, r in zip(mean, rates)], 0, None).T   # float round-off
-            ax.bar(np.arange(len(ticks)) + i * width, mean, width, yerr=err, capsize=2,
-                   label=f"{key[1]} ({key[2]}, {len(per['Clean'].get(key, {}))} seeds)")
+            stats = [mean_interval(per[c].get(key, {})) or (np.nan,) * 4 for c in ticks]
+            mean = np.array([m for m, *_ in stats])
+            err = np.clip([[m - lo, hi - m] for m, lo, hi, _ in stats], 0, None).T          # float round-off
+            n = len(per["Clean"].get(key, {}))
+            ax.bar(np.arange(len(ticks)) + i * width, mean, width, yerr=err, capsize=2, color=colour.get(key[1], "C7"),
+                   hatch=hatch.get(key[2], ""), edgecolor="white", label=f"{key[1]} ({key[2]}, {n} seed{'s' * (n > 1)})")
         ax.set_xticks(np.arange(len(ticks)) + 0.4 - width / 2, ticks, fontsize=8)
         ax.set_ylim(0, 1.05)
-        ax.set_ylabel(f"{task} success")
-        ax.legend(fontsize=7, ncol=4, loc="upper center", bbox_to_anchor=(0.5, -0.1))   # below: bars reach 1
+        ax.set_ylabel("success")
+        ax.set_title(title, fontsize=9)
+        ax.legend(fontsize=7, ncol=min(len(rows), 5), loc="upper center", bbox_to_anchor=(0.5, -0.1))  # bars reach 1
     fig.tight_layout()
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    fig.savefig(path, dpi=120, bbox_inches="tight")
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     print(f"wrote {path}")
 
 
