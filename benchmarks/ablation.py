@@ -78,7 +78,7 @@ def run_one(name, flags, args, results):
                     str(args.episodes), "--seed", str(args.seed0), "--out", out], cwd=args.code, check=True)
     rec = json.load(open(os.path.join(out, "eval_suite_plus.json")))[0]
     task, variant, kind, seed = name.split("/")
-    machine = machine_line(0.3)                    # sessions run on different machines: say which
+    machine = machine_line(0.3)                    # the matrix spans days and machines: say which
     for cond, c in rec["conditions"].items():
         results.append({"run": name, "task": task, "variant": variant, "kind": kind, "seed": int(seed[1:]),
                         "condition": cond, "episodes": c["episodes"], "successes": round(c["success"] * c["episodes"]),
