@@ -1,6 +1,7 @@
 """Model speed: ms per action chunk (batch 1, VLM once + 10 Euler steps with the KV cache,
 and without it), training step ms at the default batch, and the achieved FLOP rate
-against a plain fp32 matmul measured in the same run.  Run: python benchmarks/bench_model.py"""
+against a plain fp32 matmul measured in the same run (--levers: cheaper shapes; --bf16: CPU
+bf16 autocast).  Run: python benchmarks/bench_model.py"""
 import argparse
 import os
 import sys
@@ -68,11 +69,12 @@ def make_batch(policy, B):
             "z_oat": torch.rand(B, 8, 4)}
 
 
-def train_step_fn(policy, batch):
+def train_step_fn(policy, batch, bf16=False):
     opt = torch.optim.AdamW(policy.parameters(), 1e-4, fused=True)  # as train.py
 
     def step():
-        _, loss = policy(batch)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):  # forward only, as torch's AMP recipe
+            _, loss = policy(batch)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -100,6 +102,35 @@ def levers(args, rounds=4):
               f"x{ratio[len(ratio) // 2]:.2f} of the default (rounds {ratio[0]:.2f}-{ratio[-1]:.2f})")
 
 
+def bf16_rounds(args, rounds=4):
+    """Training-step ms in fp32 and under CPU bf16 autocast, in turns, and the loss gap on one
+    batch. CPUs with AMX (Xeon 4th gen and later; lscpu flag amx_bf16) run bf16 matmuls on the
+    tile unit; without it bf16 is emulated and can be slower than fp32."""
+    torch.manual_seed(0)
+    policy = CACPolicy(PolicyConfig(variant=args.variant, vlm=VLMConfig(vocab=tuple(sim_ur7e.instruction_vocabulary()))))
+    policy.normalizer.fit(torch.rand(100, 5))
+    batch = make_batch(policy, args.batch_size)
+    losses = []
+    for bf16 in (False, True):
+        torch.manual_seed(1)                      # the same flow noise and times for both
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            losses.append(policy(batch)[1].item())
+    steps = [train_step_fn(policy, batch), train_step_fn(policy, batch, bf16=True)]
+    ms = [[], []]
+    for _ in range(rounds):
+        for i, step in enumerate(steps):
+            ms[i].append(1000 * timed(step, 5))
+    n = 2048
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    rate = [2 * n ** 3 / timed(lambda: x @ y, 10) / 1e9 for x, y in ((a, b), (a.bfloat16(), b.bfloat16()))]
+    ratio = sorted(x / y for x, y in zip(ms[1], ms[0]))
+    print(f"training step, batch {args.batch_size}, {rounds} rounds of 5 steps in turn ({torch.get_num_threads()} threads): "
+          f"fp32 {min(ms[0]):.0f}-{max(ms[0]):.0f} ms, bf16 autocast {min(ms[1]):.0f}-{max(ms[1]):.0f} ms, "
+          f"x{ratio[len(ratio) // 2]:.2f} of fp32 (rounds {ratio[0]:.2f}-{ratio[-1]:.2f})")
+    print(f"loss on one batch: fp32 {losses[0]:.4f}, bf16 autocast {losses[1]:.4f}; "
+          f"{n}^3 matmul fp32 {rate[0]:.0f}, bf16 {rate[1]:.0f} GFLOP/s")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--batch-size", type=int, default=64, help="training batch (train.py's default)")
@@ -110,9 +141,13 @@ def main():
     ap.add_argument("--compile-train", action="store_true", help="also time the torch.compile-d training step (slow to start)")
     ap.add_argument("--levers", action="store_true", help="only time the training step of cheaper "
                     "VLM shapes (MLP ratio, ViT block, depth, width), in turns with the default")
+    ap.add_argument("--bf16", action="store_true", help="only time the training step in fp32 against CPU bf16 "
+                    "autocast, in turns (fast where the CPU has AMX)")
     args = ap.parse_args()
     if args.levers:
         return levers(args)
+    if args.bf16:
+        return bf16_rounds(args)
     torch.manual_seed(0)
     policy = CACPolicy(PolicyConfig(variant=args.variant, vlm=VLMConfig(
         width=args.width, heads=args.heads, vocab=tuple(sim_ur7e.instruction_vocabulary()))))
