@@ -74,15 +74,15 @@ class CACLayer(nn.Module):
         """xn (B, H, D) -> g (B, 1, D): pooled over action tokens, shared by all of them."""
         return torch.sigmoid(self.w_g(torch.tanh(self.w_x(xn.mean(1, keepdim=True)))))
 
-    def forward(self, x, c, kv=None):
-        """x (B, H, D) action hidden states, c (B, K, D) conditioning tokens (None in mode 'none');
-        kv: memory_kv(c) if already computed. Returns x+ (B, H, D) and stats
+    def forward(self, x, kv):
+        """x (B, H, D) action hidden states; kv = memory_kv(c) of the conditioning tokens c, or
+        None (no latents; mode 'none' ignores them too). Returns x+ (B, H, D) and stats
         {gate (B,), strength (B,) = ||g*u|| / ||x||}."""
-        if self.cfg.mode == "none" or (c is None and kv is None):
+        if self.cfg.mode == "none" or kv is None:
             zero = x.new_zeros(x.shape[0])
             return x, {"gate": zero, "strength": zero}
         xn = self.norm(x)
-        u = self.cross_attn(xn, self.memory_kv(c) if kv is None else kv)
+        u = self.cross_attn(xn, kv)
         g = self.gate(xn) if self.cfg.mode == "gated" else torch.ones_like(u[:, :1])
         update = g * u
         strength = update.flatten(1).norm(dim=1) / x.flatten(1).norm(dim=1).clamp(min=1e-8)
@@ -94,7 +94,7 @@ if __name__ == "__main__":
     cfg = CACConfig()
     phi, layer = LatentProjector(cfg), CACLayer(cfg)
     x, z = torch.randn(4, 10, cfg.width), torch.rand(4, 8, 4) * 2 - 1
-    x_new, stats = layer(x, phi(z))
+    x_new, stats = layer(x, layer.memory_kv(phi(z)))
     print(f"x {tuple(x.shape)} + z {tuple(z.shape)} -> {tuple(x_new.shape)}; gate at init "
           f"{stats['gate'].mean():.4f} (sigmoid(-5) = {torch.sigmoid(torch.tensor(-5.0)):.4f}), "
           f"strength {stats['strength'].mean():.2e}")
@@ -102,7 +102,7 @@ if __name__ == "__main__":
     target = x + phi(z).detach().mean(1, keepdim=True)
     opt = torch.optim.Adam(list(phi.parameters()) + list(layer.parameters()), 3e-3)
     for _ in range(200):
-        x_new, stats = layer(x, phi(z))
+        x_new, stats = layer(x, layer.memory_kv(phi(z)))
         loss = F.mse_loss(x_new, target)
         opt.zero_grad()
         loss.backward()

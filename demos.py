@@ -18,6 +18,7 @@ import time
 import numpy as np
 import torch
 
+import plus
 import sim_ur7e
 from progress import Progress
 
@@ -79,9 +80,12 @@ def _demo_worker(job):
 
 def demo_cache(args):
     """(path, key) of the demo cache: a key of the settings that make the demos. The sim's source
-    is part of it: an edited expert or scene must never reuse old demos."""
-    with open(sim_ur7e.__file__, "rb") as f:
-        sim_src = hashlib.sha1(f.read()).hexdigest()
+    and its perturbations' are part of it: an edited expert or scene must never reuse old demos."""
+    sim_src = hashlib.sha1()
+    for module in (sim_ur7e, plus):
+        with open(module.__file__, "rb") as f:
+            sim_src.update(f.read())
+    sim_src = sim_src.hexdigest()
     key = hashlib.sha1(json.dumps([DATA_VERSION, args.task, args.demos, args.seed, sim_src]
                                   + ([args.setting, args.plus_p] if args.setting != "clean" else [])).encode()).hexdigest()[:10]
     return os.path.join(args.data, f"demos_{args.task}_{args.setting}_{args.demos}_{key}.npz"), key

@@ -13,14 +13,16 @@ import glob
 import json
 import math
 import os
+import sys
 import time
+from collections import deque
 from dataclasses import replace
 
 import numpy as np
 import torch
 
 import sim_ur7e
-from expert import CACPolicy
+from checkpoint import load_policy
 from progress import Progress, machine_line
 
 TEST_SEED0 = sim_ur7e.TEST_SEED0
@@ -37,21 +39,26 @@ def wilson(k, n, z=1.96):
 
 
 @torch.no_grad()
-def rollout_group(policy, envs, seed0, keep_frames=False, on_step=None):
+def rollout_group(policy, envs, seed0, keep_frames=False, on_step=None, z_source=None):
     """Episodes on seeds seed0, seed0 + 1, ..., one per environment, side by side with batched
     inference. The flow noise is seeded by seed0, so an episode's outcome depends on its group
     only (not on the process or on the groups before it), and every suite condition draws the
-    same noise for the same episode, pairing the conditions further.
-    Returns (per-episode infos, gate sums per phase, {"success"/"failure": (seed, frames)})."""
+    same noise for the same episode, pairing the conditions further. The chunk queue is
+    CACPolicy.select_action's, kept here to profile each chunk's gates by task phase.
+    z_source: obs_list -> latents (B, K, C) that the expert reads instead of z_hat
+    (benchmarks/latent_closed_loop.py). Returns (per-episode infos, gate sums per phase,
+    {"success"/"failure": (seed, frames)})."""
     torch.manual_seed(seed0)
     n = len(envs)
     obs = [e.reset(seed=seed0 + j)[0] for j, e in enumerate(envs)]
-    done, infos, movie, profile = [False] * n, [None] * n, [[] for _ in envs], {}
-    policy.reset()
+    done, infos, movie, profile, queue = [False] * n, [None] * n, [[] for _ in envs], {}, deque()
     for _ in range(envs[0].cfg.max_steps):
-        acts = policy.select_action(obs)
-        if policy.new_chunk:
-            record_gates(profile, policy.last_trace, [e.phase for e in envs], done)
+        if not queue:
+            z = z_source(obs) if z_source else None
+            chunk, trace = policy.predict_action_chunk(policy.obs_to_batch(obs), return_stats=True, z=z)
+            queue.extend(chunk.cpu().numpy()[:, i] for i in range(policy.cfg.n_action_steps))   # (B, A) each
+            record_gates(profile, trace, [e.phase for e in envs], done)
+        acts = queue.popleft()
         for j, e in enumerate(envs):
             if not done[j]:
                 if keep_frames:
@@ -214,16 +221,19 @@ def parse_perturb(items):
     for item in items or []:
         name, _, sev = item.partition("=")
         if name not in sim_ur7e.PERTURBATIONS + sim_ur7e.EVAL_ONLY:
-            raise SystemExit(f"unknown perturbation {name!r}; choose from {sim_ur7e.PERTURBATIONS + sim_ur7e.EVAL_ONLY}")
+            refuse(f"unknown perturbation {name!r}; choose from {sim_ur7e.PERTURBATIONS + sim_ur7e.EVAL_ONLY}")
         try:
             out[name] = float(sev)
         except ValueError:
-            raise SystemExit(f"--perturb {item!r}: severity must be a number in [0, 1]") from None
+            out[name] = -1.0
+        if not 0.0 <= out[name] <= 1.0:
+            refuse(f"--perturb {item!r}: the severity must be a number in [0, 1]")
     return out
 
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.error = refuse                                   # a usage error, too, in one line (not the whole usage)
     p.add_argument("--checkpoint", nargs="*", help="checkpoint files (default: every out/*/ckpt.pt)")
     p.add_argument("--out", default="out", help="folder searched for checkpoints and written with results")
     p.add_argument("--episodes", type=int, default=100, help="held-out episodes per checkpoint")
@@ -248,21 +258,44 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
+def refuse(msg):
+    """Bad input at the command line: one plain line on stderr, exit status 2, no traceback."""
+    print(f"error: {msg}", file=sys.stderr)
+    raise SystemExit(2)
+
+
 def refuse_training_seeds(ck, seed0, episodes, path):
     """Evaluation seeds seed0 .. seed0 + episodes - 1 must miss the checkpoint's training seeds."""
     train_seeds = sim_ur7e.training_seeds(ck["meta"]["run"]["seed"], ck["meta"]["run"]["demos"])
     if range(max(seed0, train_seeds.start), min(seed0 + episodes, train_seeds.stop)):
-        raise SystemExit(f"seeds {seed0}..{seed0 + episodes - 1} overlap {path}'s training seeds "
-                         f"{train_seeds.start}..{train_seeds.stop - 1}; use >= {TEST_SEED0} (test) or a disjoint range")
+        refuse(f"seeds {seed0}..{seed0 + episodes - 1} overlap {path}'s training seeds "
+               f"{train_seeds.start}..{train_seeds.stop - 1}; use >= {TEST_SEED0} (test) or a disjoint range")
+
+
+def open_checkpoint(path):
+    """load_policy, with a missing or unreadable file refused in one line."""
+    try:
+        return load_policy(path)
+    except FileNotFoundError:
+        refuse(f"no checkpoint at {path}: train one with python train.py, or pass an existing --checkpoint")
+    except ValueError as e:
+        refuse(str(e))
+
+
+def checkpoint_record(path, ck):
+    """How a results file names a checkpoint: its run folder and file (no machine's absolute
+    path) and the commit that trained it, so a reader can rebuild it."""
+    return {"checkpoint": os.path.join(os.path.basename(os.path.dirname(os.path.abspath(path))), os.path.basename(path)),
+            "commit": ck.get("commit")}
 
 
 def load_for_eval(path, args):
     """The checkpoint's EMA policy, checked against the requested seeds and overrides."""
-    policy, ck = CACPolicy.from_checkpoint(path)
+    policy, ck = open_checkpoint(path)
     refuse_training_seeds(ck, args.seed, args.episodes, path)
     if args.n_action_steps is not None:
         if not 1 <= args.n_action_steps <= policy.cfg.horizon:
-            raise SystemExit(f"--n-action-steps {args.n_action_steps}: choose 1..{policy.cfg.horizon} (the chunk)")
+            refuse(f"--n-action-steps {args.n_action_steps}: choose 1..{policy.cfg.horizon} (the chunk)")
         policy.cfg = replace(policy.cfg, n_action_steps=args.n_action_steps)
     if args.compile:
         policy.compile_sampler()
@@ -291,7 +324,7 @@ def run_suite(policy, ck, path, args):
         conditions[name] = {"perturb": SUITE[name], **{k: res[k] for k in keep}}
     setting = ck["meta"]["run"].get("setting", "clean")
     return {"task": task, "variant": policy.cfg.variant, "setting": "plus-trained" if setting == "plus" else "zero-shot",
-            "checkpoint": path, "step": ck["step"], "seed0": args.seed, "conditions": conditions}
+            **checkpoint_record(path, ck), "step": ck["step"], "seed0": args.seed, "conditions": conditions}
 
 
 def print_suite(records):
@@ -361,12 +394,17 @@ def main(argv=None):
     args = parse_args(argv)
     perturb = parse_perturb(args.perturb)
     if args.suite and perturb:
-        raise SystemExit("--suite runs its own perturbations; drop --perturb")
-    if args.workers < 1 or args.lockstep < 1:
-        raise SystemExit(f"--workers and --lockstep must be at least 1, got {args.workers} and {args.lockstep}")
+        refuse("--suite runs its own perturbations; drop --perturb")
+    for name in ("episodes", "workers", "lockstep"):
+        if getattr(args, name) < 1:
+            refuse(f"--{name} must be >= 1, got {getattr(args, name)}")
+    if args.seed < 0:
+        refuse(f"--seed must be >= 0, got {args.seed}")
     paths = args.checkpoint or sorted(glob.glob(os.path.join(args.out, "*", "ckpt.pt")))
     if not paths:
-        raise SystemExit(f"no checkpoints found under {args.out}/*/ckpt.pt; run python train.py first")
+        refuse(f"no checkpoints found under {args.out}/*/ckpt.pt; run python train.py first")
+    for path in paths:                       # every file checked before the first rollout
+        open_checkpoint(path)
     print(f"machine: {machine_line()}", flush=True)
     if args.suite:
         records = [run_suite(*load_for_eval(path, args), path, args) for path in paths]
@@ -385,11 +423,11 @@ def main(argv=None):
             gif = os.path.join(os.path.dirname(path), f"rollout_{kind}_seed{seed}.gif")
             save_gif(frames, gif)
             print(f"wrote {gif}")
-        rows.append({"task": task, "variant": policy.cfg.variant, "checkpoint": path, "step": ck["step"],
+        rows.append({"task": task, "variant": policy.cfg.variant, **checkpoint_record(path, ck), "step": ck["step"],
                      "n_action_steps": policy.cfg.n_action_steps, "perturb": perturb, "compiled": args.compile, **res})
     tag = "_".join(f"{k}{v}" for k, v in perturb.items()) or "clean"
-    for row in rows:
-        save_beside(row["checkpoint"], f"eval_{tag}_seed{args.seed}.json", row)
+    for path, row in zip(paths, rows):
+        save_beside(path, f"eval_{tag}_seed{args.seed}.json", row)
     write_tables(args.out, f"eval_{tag}", rows, print_report(rows))
 
 

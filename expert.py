@@ -1,5 +1,4 @@
-"""Flow-matching action expert and the CAC-VLA policy (VLM + gate + expert), with its
-checkpoint format.
+"""Flow-matching action expert and the CAC-VLA policy (VLM + gate + expert).
 
 The expert has its own weights and the VLM's depth. In every layer its action tokens
 attend jointly to [that layer's prefix K/V ; their own K/V] (pi0's mixture of weights,
@@ -10,11 +9,9 @@ noise, x_t = t*eps + (1-t)*a, target u = eps - a, 10 Euler steps from t = 1 to 0
 Shapes: B batch, H chunk (H_e), A action dim, K latent tokens, C latent dim, N prefix
 tokens, D width, h heads, d head dim, R relative action dims (TCP x, y, z, yaw), S state dim.
 """
-import json
 import math
-import os
 from collections import deque
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -27,7 +24,6 @@ from vlm import MLP, VLM, Attention, VLMConfig, align_loss
 
 VARIANTS = {  # variant -> (CAC mode, latent queries + alignment loss)
     "cac": ("gated", True), "no_gate": ("ungated", True), "no_latent": ("none", True), "baseline": ("none", False)}
-CHECKPOINT_FORMAT = "nanovla-1"
 
 
 @dataclass
@@ -36,11 +32,6 @@ class PolicyConfig:
     horizon: int = 10            # H_e
     action_dim: int = 5
     flow_steps: int = 10
-    # Flow-matching draws (t, eps) per training frame. The expert is about a fifth of a step's
-    # time, so each extra draw costs a fraction of a step while averaging out the noise of
-    # the flow loss that the VLM's gradient sees (MAR, arXiv 2406.11838, trains its diffusion
-    # head with 4 draws per token for the same reason).
-    flow_samples: int = 1
     align_weight: float = 0.1    # lambda_align (CAC-VLA Eq. 12)
     ground_weight: float = 1.0   # weight of the VLM's grounding loss (vlm.VLMConfig.ground_dim), when targets are given
     mem_noise_std: float = 0.05  # training memory z_oat + noise on a fraction of samples (the authors' code)
@@ -104,7 +95,7 @@ class ExpertLayer(nn.Module):
         """mod: this layer's (s1, b1, s2, b2), each (B, 1, D); mem_kv: the CAC K/V of c or None."""
         s1, b1, s2, b2 = mod
         a, _ = self.attn(self.ln1(x) * (1 + s1) + b1, mask, prefix_kv)
-        x, stats = self.cac(x + a, None, mem_kv)
+        x, stats = self.cac(x + a, mem_kv)
         return x + self.mlp(self.ln2(x) * (1 + s2) + b2), stats
 
 
@@ -155,7 +146,7 @@ class ActionExpert(nn.Module):
 
 class CACPolicy(nn.Module):
     """VLM + latent projector phi_c + gated expert. forward(batch) -> (info, loss) for training;
-    predict_action_chunk / select_action for control; from_checkpoint to load a trained one."""
+    predict_action_chunk / select_action for control (checkpoint.load_policy loads a trained one)."""
 
     def __init__(self, cfg: PolicyConfig):
         super().__init__()
@@ -167,7 +158,6 @@ class CACPolicy(nn.Module):
                                                n_tokens=max(cfg.vlm.n_queries, 1)))
         self.normalizer = Normalizer(cfg.action_dim, quantile=cfg.norm_quantile)
         self._queue = deque()
-        self.z_source = None    # obs_list -> latents (B, K, C) read instead of z_hat (benchmarks/latent_closed_loop.py)
 
     # ------------------------------------------------------------------ training
     def memory(self, z):
@@ -195,14 +185,8 @@ class CACPolicy(nn.Module):
         targets. Returns ({l_act, l_align, l_ground, gate (layers,)}, loss)."""
         a, mask = batch["actions"], batch["action_mask"].float()
         z_oat = batch.get("z_oat") if self.latent else None
-        out, _ = self.vlm(batch["images"], batch["text"], batch["state"])
+        out = self.vlm(batch["images"], batch["text"], batch["state"])
         c = self.memory(self.training_memory(z_oat, out["z_hat"]))
-        n = self.cfg.flow_samples              # the VLM's outputs tiled: n flow draws per frame
-        if n > 1:
-            tile = lambda x: None if x is None else x.repeat(n, *([1] * (x.dim() - 1)))      # (n*B, ...)
-            out = {**out, "prefix_kv": [(tile(k), tile(v)) for k, v in out["prefix_kv"]],
-                   "prefix_valid": tile(out["prefix_valid"]), "summary": tile(out["summary"])}
-            a, mask, c = tile(a), tile(mask), tile(c)
         # Flow matching: the expert regresses the velocity u = eps - a at x_t = t*eps + (1-t)*a.
         t = sample_time(a.shape[0], a.device)
         eps = torch.randn_like(a)
@@ -251,7 +235,7 @@ class CACPolicy(nn.Module):
         prefix K/V, the CAC K/V and the adaLN modulation of every Euler time (none depends on x_t)
         are computed once for all 10 steps.
         noise (B, H, A), z None or (B, K, C) -> (x_0 (B, H, A), per step the per-layer gate stats)."""
-        out = self.vlm(images, text, state)[0]
+        out = self.vlm(images, text, state)
         B, S = noise.shape[0], self.cfg.flow_steps
         times = 1.0 - torch.arange(S, device=noise.device).repeat_interleave(B) / S            # (S*B,)
         mods = self.expert.modulation(times, out["summary"].repeat(S, 1))    # per layer 4 x (S*B, 1, D)
@@ -286,7 +270,7 @@ class CACPolicy(nn.Module):
             trace = []
 
             def velocity(x, t):
-                o = self.vlm(batch["images"], batch["text"], batch["state"])[0]
+                o = self.vlm(batch["images"], batch["text"], batch["state"])
                 v, stats = self.expert(x, t, o, self.memory(o["z_hat"] if z is None else z))
                 trace.append(stats)
                 return v
@@ -300,46 +284,10 @@ class CACPolicy(nn.Module):
     @torch.no_grad()
     def select_action(self, obs_list):
         """Batched control: returns (B, A) numpy actions, replanning every n_action_steps."""
-        self.new_chunk = not self._queue
-        if self.new_chunk:  # keep the gate trace: eval profiles it by task phase and flow step
-            z = self.z_source(obs_list) if self.z_source else None
-            chunk, self.last_trace = self.predict_action_chunk(self.obs_to_batch(obs_list), return_stats=True, z=z)
+        if not self._queue:
+            chunk = self.predict_action_chunk(self.obs_to_batch(obs_list))
             self._queue.extend(chunk.cpu().numpy()[:, i] for i in range(self.cfg.n_action_steps))  # (B, A) each
         return self._queue.popleft()
-
-    # ------------------------------------------------------------------ checkpoints
-    @classmethod
-    def from_checkpoint(cls, path, device="cpu", expect_run=None, expect_policy=None):
-        """-> (EMA policy in eval mode, raw checkpoint dict with its parsed config as "meta").
-        weights_only=True: a checkpoint cannot run code. Corrupt files and mismatched configs get
-        a clear error. expect_run (train.py's settings) and expect_policy (a PolicyConfig) guard
-        a resumed run: same flags under other code defaults must not silently switch the model."""
-        try:
-            ck = torch.load(path, map_location=device, weights_only=True)
-        except Exception as e:
-            raise ValueError(f"checkpoint {path} is corrupt or not a torch file: {type(e).__name__}: {e}") from None
-        if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
-            raise ValueError(f"{path} is not a nanoVLA checkpoint (no 'format': '{CHECKPOINT_FORMAT}')")
-        meta = ck["meta"] = json.loads(ck["config"])
-        if expect_run is not None and meta["run"] != json.loads(json.dumps(expect_run)):
-            diff = sorted(k for k in set(meta["run"]) | set(expect_run) if meta["run"].get(k) != expect_run.get(k))
-            raise ValueError(f"checkpoint {path} was made with other settings ({', '.join(diff)}): "
-                             f"{ {k: meta['run'].get(k) for k in diff} } vs { {k: expect_run.get(k) for k in diff} }")
-        policy = cls(config_from_json(ck["config"])).to(device)
-        if expect_policy is not None:
-            theirs, ours = (json.loads(json.dumps(asdict(c))) for c in (policy.cfg, resolved(expect_policy)))
-            if theirs != ours:
-                diff = sorted(k for k in ours if theirs.get(k) != ours[k])
-                raise ValueError(f"checkpoint {path} has another model config ({', '.join(diff)}); "
-                                 f"use another --out or delete it")
-            if any(k.startswith("vlm.patch.") for k in ck["model"]):
-                raise ValueError(f"checkpoint {path} has the older module layout (vlm.patch.*): it loads for "
-                                 "evaluation but cannot be resumed; use another --out")
-        try:
-            policy.load_state_dict(upgrade_state_dict(ck["model"], len(policy.cfg.vlm.stem)))
-        except RuntimeError as e:
-            raise ValueError(f"checkpoint {path} does not match its own config: {e}") from None
-        return policy.eval(), ck
 
 
 def resolved(cfg):
@@ -349,40 +297,6 @@ def resolved(cfg):
         raise ValueError(f"unknown variant {cfg.variant!r}; choose one of {tuple(VARIANTS)}")
     n_queries = cfg.vlm.n_queries if VARIANTS[cfg.variant][1] else 0
     return replace(cfg, vlm=replace(cfg.vlm, n_queries=n_queries, state_dim=len(cfg.state_indices)))
-
-
-def config_from_json(text):
-    """A checkpoint's stored config -> PolicyConfig. A switch missing from an older checkpoint's
-    config means its feature did not exist yet: it loads as it was trained."""
-    d = json.loads(text)["policy"]
-    d = {"norm_quantile": 0.0, "flow_samples": 1, **d}
-    d["vlm"] = {"film": False, "ground_dim": 0, "gelu": "tanh", "image_norm": "fixed", **d["vlm"]}
-    d["vlm"] = VLMConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["vlm"].items()})
-    return PolicyConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
-
-
-def upgrade_state_dict(sd, n_stem):
-    """Older checkpoints kept the stem convs, their GELUs and the patchify in one Sequential
-    `vlm.patch` (conv i at index 2i, the patchify last) and FiLM beside it: rename to
-    vlm.stem.convs.i / vlm.patchify / vlm.stem.film*."""
-    out = {}
-    for k, v in sd.items():
-        if k.startswith("vlm.patch."):
-            i, rest = k[len("vlm.patch."):].split(".", 1)
-            k = f"vlm.patchify.{rest}" if int(i) == 2 * n_stem else f"vlm.stem.convs.{int(i) // 2}.{rest}"
-        elif k.startswith(("vlm.film.", "vlm.film_words.", "vlm.film_text.")):
-            k = "vlm.stem." + k[len("vlm."):]
-        out[k] = v
-    return out
-
-
-def save_atomic(obj, path):
-    """torch.save to a temp file, then rename: an interrupted save never leaves a torn file
-    (train.py removes the temp files a killed save leaves behind)."""
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    tmp = f"{path}.tmp{os.getpid()}"
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
 
 
 if __name__ == "__main__":

@@ -30,24 +30,16 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering on CPU (Mesa)
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+import plus  # noqa: E402  (the LIBERO-Plus perturbations; plus.py never imports this file)
+from plus import EVAL_ONLY, PERTURBATIONS, PLUS_P, PLUS_RANGES, plus_draw, random_unit  # noqa: E402,F401  (re-exported)
+
 TASKS = ("pick_place", "stack")
-PERTURBATIONS = ("camera", "robot_init", "language", "lighting", "background", "noise", "layout")
-# Evaluation-only conditions (never in a training set): wordings with words no training
-# instruction uses, and the same scene with the instruction naming another block.
-EVAL_ONLY = ("paraphrase", "grounding")
 COLOURS = {"red": (0.85, 0.1, 0.1), "green": (0.1, 0.7, 0.15), "blue": (0.1, 0.25, 0.9), "yellow": (0.95, 0.85, 0.1)}
 TEMPLATES = {
     "pick_place": ["put the {a} block in the basket", "place the {a} block into the basket",
                    "pick up the {a} block and drop it in the basket"],
     "stack": ["stack the {a} block on the {b} block", "put the {a} block on top of the {b} block",
               "place the {a} block onto the {b} block"],
-}
-# Wordings with words no training instruction uses (the `paraphrase` condition).
-PARAPHRASES = {
-    "pick_place": ["could you move the {a} cube into the bin", "grab the {a} one and put it in the basket",
-                   "the {a} block belongs in the basket"],
-    "stack": ["set the {a} cube on the {b} cube", "pile the {a} block onto the {b} one",
-              "the {a} block belongs on top of the {b} block"],
 }
 ARM_JOINTS = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint",
               "wrist_1_joint", "wrist_2_joint", "wrist_3_joint")
@@ -80,6 +72,11 @@ def instruction_vocabulary():
     wordings = [t for ts in TEMPLATES.values() for t in ts] + [t for task in TASKS for t in plus_wordings(task, "train")]
     words = {w for t in wordings for w in t.split() if "{" not in w}
     return sorted(words | set(COLOURS))
+
+
+def plus_wordings(task, split):
+    """The plus grammar's `split` instructions for `task` (plus.plus_wordings)."""
+    return plus.plus_wordings(task, split, TEMPLATES[task])
 
 
 def dh_forward(q):
@@ -141,12 +138,12 @@ def build_xml(image_size=64):
     # Distractors park inside the box the parked blocks and basket already span: a larger model
     # extent would move the cameras' clip planes and change every clean image.
     blocks += "".join(f'<body name="{n}" pos="{PARK[0] + 0.1 * i} {PARK[1] - 0.3} {HALF}"><freejoint/>{g}</body>'
-                      for i, (n, (g, _)) in enumerate(DISTRACTORS.items()))
+                      for i, (n, (g, _)) in enumerate(plus.DISTRACTORS.items()))
     return f"""<mujoco model="ur7e_tabletop">
 <compiler angle="radian" autolimits="true"/>
 <option timestep="0.002" integrator="implicitfast" cone="elliptic" impratio="10"/>
 <visual><global offwidth="{max(image_size, 256)}" offheight="{max(image_size, 256)}"/><quality shadowsize="0" offsamples="0" numslices="12" numstacks="4" numquads="1"/></visual>
-<asset>{TABLE_TEXTURE_XML}</asset>
+<asset>{plus.TABLE_TEXTURE_XML}</asset>
 <default>
  <joint armature="0.1" damping="0" range="-6.2832 6.2832"/>
  <geom condim="4" friction="1.0 0.01 0.001"/>
@@ -173,105 +170,6 @@ def build_xml(image_size=64):
 </mujoco>"""
 
 
-# =============================================================================== perturbations
-# A LIBERO-Plus-style robustness setting (arXiv 2510.13626): seven dimensions, each with a
-# *train* range (the plus training set, `perturb="plus"`) and a *test* range (evaluation) that
-# never overlap. A perturbed scene is the clean scene of the same seed plus the perturbation
-# (its draws come from a second RNG stream), so conditions pair episode by episode.
-#
-# Every continuous parameter has a full magnitude range below. The range is cut into SLICES
-# equal slices, alternately train and test, and a draw lands inside one of its split's slices,
-# SLICE_MARGIN of a slice away from the edges: no training value comes near a test value, as
-# LIBERO-Plus keeps its training camera poses 5 deg from any test pose, yet training covers the
-# whole range the test probes. Severity s in [0, 1] scales every magnitude (the suite: s = 1).
-SLICES, SLICE_MARGIN = 6, 0.1
-PLUS_RANGES = {            # parameter: full magnitude (unit); "+-" = either sign, drawn at random
-    "camera_azimuth": 30.0,     # deg, +-: the front camera circles the vertical through the workspace
-    "camera_elevation": 10.0,   # deg, +-: ... and rises or sinks on that sphere
-    "camera_distance": 0.2,     # relative, +-: ... and moves nearer or farther
-    "camera_turn": 4.0,         # deg: ... and turns away from the workspace centre, any direction
-    "robot_init": 0.3,          # rad: joint offset at reset along a random unit direction (6 joints)
-    "light_level": 1.25,        # log2 of the factor on all light, +-: x0.42 .. x2.4
-    "light_direction": 50.0,    # deg the sun tilts away from its default direction, any way
-    "light_colour": 0.5,        # relative RGB tint of the sun and the headlight, random hue
-    "table_colour": 0.8,        # blend of the table colour towards a random colour
-    "pixel_noise": 24.0,        # Gaussian pixel noise sigma (grey levels), front image only
-    "blur": 1.5,                # Gaussian blur sigma (pixels), front image only (before the noise)
-    "layout_shift": 0.08,       # m the named block sits beyond the edge of the usual block region
-}
-# Discrete choices, split the same way. Background: the table's texture (plus the colour
-# above); layout: 1-2 distractor objects among free spots (plus the target shift above).
-TABLE_TEXTURES = {"train": (None, "checker", "speckle"), "test": ("grid", "fine_checker")}
-TABLE_TEXTURE_XML = (
-    '<texture name="checker" type="2d" builtin="checker" rgb1="1 1 1" rgb2=".65 .65 .65" width="64" height="64"/>'
-    '<texture name="speckle" type="2d" builtin="flat" mark="random" random=".2" rgb1="1 1 1" markrgb=".5 .5 .5" '
-    'width="128" height="128"/>'
-    '<texture name="grid" type="2d" builtin="flat" mark="edge" rgb1="1 1 1" markrgb=".4 .4 .4" width="64" height="64"/>'
-    '<material name="checker" texture="checker" texrepeat="6 6"/><material name="speckle" texture="speckle" texrepeat="3 3"/>'
-    '<material name="grid" texture="grid" texrepeat="12 12"/><material name="fine_checker" texture="checker" texrepeat="30 30"/>')
-DISTRACTORS = {            # name: (geom, resting height); free bodies parked out of view until used
-    "brick": ('<geom type="box" size=".035 .015 .015" mass=".04" rgba=".5 .2 .6 1"/>', .015),
-    "can": ('<geom type="cylinder" size=".02 .03" mass=".04" rgba=".9 .9 .9 1"/>', .03),
-    "ball": ('<geom type="sphere" size=".022" mass=".04" rgba="1 .5 0 1"/>', .022),
-    "bar": ('<geom type="capsule" size=".012 .04" quat="1 0 1 0" mass=".04" rgba=".2 .8 .8 1"/>', .012),
-}
-LAYOUT_DISTRACTORS = {"train": ("spare_block", "brick", "can"), "test": ("ball", "bar")}
-# Language: a grammar of phrasings x verbs x an optional clause (which may name a distractor
-# block {c}). The plus training set uses most combinations; the `language` test wordings are
-# the held-out ones, made only of words the training combinations use (a test checks this).
-# The clean TEMPLATES are training combinations; PARAPHRASES (new words) are `paraphrase`.
-GRAMMAR = {
-    "stack": (("stack", "put", "place", "set"),
-              ("{v} the {a} block on the {b} block", "{v} the {a} block on top of the {b} block",
-               "{v} the {a} block onto the {b} block", "on the {b} block {v} the {a} block",
-               "the {a} block goes on the {b} block")),
-    "pick_place": (("put", "place", "drop", "move"),
-                   ("{v} the {a} block in the basket", "{v} the {a} block into the basket",
-                    "pick up the {a} block and {v} it in the basket", "into the basket {v} the {a} block",
-                    "the {a} block goes in the basket")),
-}
-CLAUSES = ("{x}", "please {x}", "{x} now", "ignore the {c} block and {x}", "{x} not the {c} block")
-# The plus training set turns each dimension on with this probability. 0.3 left 8% of the
-# scenes clean and cost most of the clean success; 0.1 (48% clean) at 6000 steps kept it (docs/EXPERIMENTS.md).
-PLUS_P = 0.1
-
-
-def plus_wordings(task, split):
-    """The grammar's instructions for `split`: every 4th combination (in a fixed order) is test."""
-    verbs, cores = GRAMMAR[task]
-    combos = sorted({cl.replace("{x}", core.replace("{v}", v)) for core in cores for v in verbs for cl in CLAUSES})
-    clean = set(TEMPLATES[task])
-    test = [c for c in combos if c not in clean][3::4]
-    return test if split == "test" else [c for c in combos if c not in test]
-
-
-def plus_draw(rng, split, s=1.0, signed=False):
-    """A magnitude in [0, s] inside one of `split`'s slices (uniform within it)."""
-    k = 2 * rng.integers(SLICES // 2) + (split == "test")
-    u = rng.uniform(k + SLICE_MARGIN, k + 1 - SLICE_MARGIN) / SLICES
-    return s * u * (rng.choice([-1.0, 1.0]) if signed else 1.0)
-
-
-def plus_training_draw(rng, p=PLUS_P):
-    """The dimensions one plus training scene perturbs (each with probability p), severity 1."""
-    return {dim: 1.0 for dim in PERTURBATIONS if rng.random() < p}
-
-
-def random_unit(rng, n=3):
-    v = rng.normal(size=n)
-    return v / np.linalg.norm(v)
-
-
-def gaussian_blur(img, sigma):
-    """Separable Gaussian blur of one uint8 image (H, W, 3)."""
-    r = max(1, int(math.ceil(3 * sigma)))
-    k = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
-    k /= k.sum()
-    x = np.pad(img.astype(np.float32), ((r, r), (r, r), (0, 0)), mode="edge")
-    x = sum(k[i] * x[i:i + img.shape[0]] for i in range(2 * r + 1))                 # (H, W + 2r, 3)
-    return sum(k[i] * x[:, i:i + img.shape[1]] for i in range(2 * r + 1))          # (H, W, 3) float
-
-
 @dataclass
 class SimConfig:
     task: str = "stack"
@@ -295,16 +193,7 @@ class UR7eEnv:
         probability plus_p), train ranges."""
         if task not in TASKS:
             raise ValueError(f"unknown task {task!r}; choose one of {TASKS}")
-        if split not in ("train", "test"):
-            raise ValueError(f"split must be 'train' or 'test', got {split!r}")
-        if not 0.0 <= plus_p <= 1.0:
-            raise ValueError(f"plus_p must be a probability in [0, 1], got {plus_p!r}")
-        perturb = "plus" if perturb == "plus" else dict(perturb or {})
-        for k, v in ({} if perturb == "plus" else perturb).items():
-            if k not in PERTURBATIONS + EVAL_ONLY:
-                raise ValueError(f"unknown perturbation {k!r}; choose from {PERTURBATIONS + EVAL_ONLY} or 'plus'")
-            if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
-                raise ValueError(f"perturbation severity for {k!r} must be a number in [0, 1], got {v!r}")
+        perturb = plus.checked(perturb, split, plus_p)
         self.cfg = SimConfig(task=task, image_size=image_size, perturb=perturb, max_steps=max_steps,
                              split="train" if perturb == "plus" else split, plus_p=plus_p)
         self.task, self.render_images = task, render
@@ -323,11 +212,9 @@ class UR7eEnv:
         self._geom_body = m.geom_bodyid
         self._gripper_list = [m.body(b).id for b in ("gripper", "finger_l", "finger_r")]
         self._finger_geoms = (m.geom("finger_l").id, m.geom("finger_r").id)
-        self._distractor_q = {n: m.joint(m.body(n).jntadr[0]).qposadr[0] for n in DISTRACTORS}
+        self._distractor_q = {n: m.joint(m.body(n).jntadr[0]).qposadr[0] for n in plus.DISTRACTORS}
         self._look, self._table = m.body("look_at").id, m.geom("table").id
-        self._defaults = {k: getattr(m, k).copy() for k in ("cam_pos", "body_pos", "light_diffuse", "light_dir",
-                                                            "geom_rgba", "geom_matid")}
-        self._headlight = (m.vis.headlight.ambient.copy(), m.vis.headlight.diffuse.copy())
+        self._defaults = plus.model_defaults(m)            # what the visual perturbations edit
         self._renderer, self._front_noise = None, None
         self.home_q = self._solve_ik(np.array([0.0, -1.2, 1.9, -2.27, -1.57, 0.0]), HOME_TCP, 0.0, iters=200)
 
@@ -381,11 +268,9 @@ class UR7eEnv:
         rng = np.random.default_rng(seed)
         prng = np.random.default_rng([seed, 1])     # the perturbations' own stream: the clean scene stays
         m, d = self.model, self.data
-        p = plus_training_draw(prng, self.cfg.plus_p) if self.cfg.perturb == "plus" else self.cfg.perturb
+        p = plus.plus_training_draw(prng, self.cfg.plus_p) if self.cfg.perturb == "plus" else self.cfg.perturb
         self.perturbed = dict(p)                    # this episode's dimensions and severities
-        for k, v in self._defaults.items():
-            getattr(m, k)[:] = v
-        m.vis.headlight.ambient[:], m.vis.headlight.diffuse[:] = self._headlight
+        plus.restore_defaults(m, self._defaults)
         mujoco.mj_resetData(m, d)
         colours = list(rng.permutation(list(COLOURS)))
         self.active = colours[:3]
@@ -397,20 +282,16 @@ class UR7eEnv:
         self._noise_rng = np.random.default_rng(rng.integers(2**32))
         split = self.cfg.split
         if p.get("layout", 0) > 0:
-            self._perturb_layout(prng, split, p["layout"], colours[3])
+            plus.perturb_layout(self, prng, split, p["layout"], colours[3], (BLOCK_X, BLOCK_Y), HALF)
         if p.get("robot_init", 0) > 0:
             q0 = q0 + plus_draw(prng, split, p["robot_init"]) * PLUS_RANGES["robot_init"] * random_unit(prng, 6)
         d.qpos[self._arm_q] = q0
         d.qpos[self._fingers] = FINGER_OPEN
         d.ctrl[:6], d.ctrl[6:] = q0, FINGER_OPEN
-        self._perturb_visuals(prng, split, p)
+        self._front_noise = plus.perturb_visuals(m, prng, split, p, self._look, self._table)
         if p.get("grounding", 0) > 0:               # same scene, the instruction names another block
             self.target = self.active[2]
-        if p.get("language", 0) > 0:
-            wordings = plus_wordings(self.task, split)
-            wording = wordings[prng.integers(len(wordings))]
-        if p.get("paraphrase", 0) > 0:
-            wording = PARAPHRASES[self.task][prng.integers(len(PARAPHRASES[self.task]))]
+        wording = plus.perturb_wording(prng, self.task, split, p, wording, TEMPLATES[self.task])
         other = [c for c in self.active if c not in (self.target, self.base_block)]
         self.instruction = wording.format(a=self.target, b=self.base_block, c=other[0])
         mujoco.mj_forward(m, d)
@@ -438,81 +319,6 @@ class UR7eEnv:
             spots.append((xy, 0.03))
             yaw = rng.uniform(-0.6, 0.6)   # within +-34 deg the grasp yaw is unique (a cube repeats every 90)
             self.data.qpos[a:a + 7] = [xy[0], xy[1], HALF, math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)]
-
-    # ------------------------------------------------------------ perturbations (see PLUS_RANGES)
-    def _free_spot(self, rng, sample, radius=0.03):
-        """A sampled xy that keeps clear of every object placed so far (None if none is found)."""
-        for _ in range(200):
-            xy = sample()
-            if all(np.linalg.norm(xy - s) > r + radius + 0.04 for s, r in self._spots):
-                return xy
-        return None
-
-    def _perturb_layout(self, rng, split, sev, spare):
-        """The named block moves beyond the usual region's edge; 1-2 distractors join the scene."""
-        shift = plus_draw(rng, split, sev) * PLUS_RANGES["layout_shift"]
-        side = rng.integers(3)                      # 0: nearer the robot (x-), 1: farther (x+), 2: right (y-)
-        def beyond():
-            x, y = rng.uniform(*BLOCK_X), rng.uniform(*BLOCK_Y)
-            x = BLOCK_X[0] - shift if side == 0 else BLOCK_X[1] + shift if side == 1 else x
-            return np.array([x, BLOCK_Y[0] - shift if side == 2 else y])
-        a = self._block_q[self.target]
-        self._spots = [(c, r) for c, r in self._spots if not np.allclose(c, self.data.qpos[a:a + 2])]  # not its own
-        xy = self._free_spot(rng, beyond)
-        if xy is not None:
-            self.data.qpos[a:a + 2] = xy
-        self._spots.append((self.data.qpos[a:a + 2].copy(), 0.03))
-        pool = LAYOUT_DISTRACTORS[split]
-        for name in rng.choice(pool, size=rng.integers(1, 3), replace=False):
-            xy = self._free_spot(rng, lambda: np.array([rng.uniform(*BLOCK_X), rng.uniform(*BLOCK_Y)]))
-            if xy is None:
-                continue
-            self._spots.append((xy, 0.03))
-            if name == "spare_block":               # the fourth colour, a block like the others
-                self.active.append(spare)
-                a, z = self._block_q[spare], HALF
-            else:
-                a, z = self._distractor_q[name], DISTRACTORS[name][1]
-            yaw = rng.uniform(-math.pi, math.pi)
-            self.data.qpos[a:a + 7] = [xy[0], xy[1], z, math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)]
-
-    def _perturb_visuals(self, rng, split, p):
-        m, draw = self.model, lambda key, sev, **kw: plus_draw(rng, split, sev, **kw) * PLUS_RANGES[key]
-        if p.get("camera", 0) > 0:                  # the front camera on a sphere around the workspace
-            s, cam = p["camera"], m.camera("front").id
-            look = m.body_pos[self._look].copy()
-            off = m.cam_pos[cam] - look
-            r, az, el = np.linalg.norm(off), math.atan2(off[1], off[0]), math.asin(off[2] / np.linalg.norm(off))
-            az += math.radians(draw("camera_azimuth", s, signed=True))
-            el += math.radians(draw("camera_elevation", s, signed=True))
-            r *= 1 + draw("camera_distance", s, signed=True)
-            m.cam_pos[cam] = look + r * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
-            view = -off / np.linalg.norm(off)       # turn: the camera looks at a point beside the centre
-            u = np.cross(view, [0.0, 0.0, 1.0])
-            u /= np.linalg.norm(u)
-            phi = rng.uniform(0, 2 * math.pi)
-            side = math.cos(phi) * u + math.sin(phi) * np.cross(u, view)
-            m.body_pos[self._look] = look + r * math.tan(math.radians(draw("camera_turn", s))) * side
-        if p.get("lighting", 0) > 0:                # level, direction and colour of the light
-            s = p["lighting"]
-            tint = np.clip(1 + draw("light_colour", s) * random_unit(rng), 0.2, None)
-            gain = 2 ** draw("light_level", s, signed=True) * tint
-            m.light_diffuse[:] *= gain
-            m.vis.headlight.ambient[:] *= gain
-            m.vis.headlight.diffuse[:] *= gain
-            d0 = m.light_dir[0] / np.linalg.norm(m.light_dir[0])
-            w = np.cross(d0, random_unit(rng))
-            t = math.radians(draw("light_direction", s))
-            m.light_dir[0] = math.cos(t) * d0 + math.sin(t) * w / np.linalg.norm(w)
-        if p.get("background", 0) > 0:              # table colour and texture
-            s, g = p["background"], self._table
-            tex = TABLE_TEXTURES[split][rng.integers(len(TABLE_TEXTURES[split]))]
-            m.geom_matid[g] = -1 if tex is None else m.material(tex).id
-            mix = draw("table_colour", s)
-            m.geom_rgba[g, :3] = (1 - mix) * m.geom_rgba[g, :3] + mix * rng.uniform(0.1, 1, 3)
-        self._front_noise = None
-        if p.get("noise", 0) > 0:                   # blur, then pixel noise, on the front image
-            self._front_noise = (draw("blur", p["noise"]), draw("pixel_noise", p["noise"]))
 
     def step(self, action):
         a = np.asarray(action, dtype=np.float64)
@@ -627,9 +433,7 @@ class UR7eEnv:
             imgs.append(self._renderer.render())
         imgs = np.stack(imgs)
         if self._front_noise is not None:           # LIBERO-Plus: the wrist camera is never degraded
-            blur, sigma = self._front_noise
-            front = gaussian_blur(imgs[0], blur) + self._noise_rng.normal(0, sigma, imgs[0].shape)
-            imgs[0] = np.clip(front, 0, 255).astype(np.uint8)
+            imgs[0] = plus.degrade_front(imgs[0], self._front_noise, self._noise_rng)
         return imgs
 
     def _obs(self, safe=False):

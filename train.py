@@ -26,9 +26,10 @@ from torch.nn.parallel import DistributedDataParallel as DDP
 
 import sim_ur7e
 from demos import demo_cache, load_or_make_demos, make_chunks
-from eval import evaluate
+from eval import evaluate, refuse
 from progress import Progress, machine_line
-from expert import CHECKPOINT_FORMAT, VARIANTS, CACPolicy, PolicyConfig, config_from_json, save_atomic
+from checkpoint import FORMAT, config_from_json, git_commit, load_policy, save_atomic
+from expert import VARIANTS, CACPolicy, PolicyConfig
 from oat import OAT, OATConfig
 from vlm import VLMConfig, augment_images
 
@@ -38,15 +39,13 @@ CHUNK = 10                # H_e: the chunk the expert predicts; OAT encodes H_l 
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.error = refuse                                   # a usage error, too, in one line (not the whole usage)
     p.add_argument("--task", default="stack", choices=sim_ur7e.TASKS, help="which sim task to learn")
     p.add_argument("--variant", default="cac", choices=tuple(VARIANTS), help="model variant (paper ablations)")
     p.add_argument("--seed", type=int, default=0, help="seed for demos, init and sampling")
     p.add_argument("--steps", type=int, default=6000, help="policy optimisation steps")
     p.add_argument("--batch-size", type=int, default=64, help="global batch size (split across DDP ranks)")
-    p.add_argument("--flow-samples", type=int, default=PolicyConfig.flow_samples,
-                   help="flow-matching (t, noise) draws per training frame: the expert runs on the VLM's outputs n times")
-    p.add_argument("--lr", type=float, default=2.5e-3,
-                   help="peak AdamW learning rate (warmup + cosine); the plus recipe was chosen at 2.5e-3")
+    p.add_argument("--lr", type=float, default=2.5e-3, help="peak AdamW learning rate (200-step warmup, then cosine)")
     p.add_argument("--demos", type=int, default=1000, help="scripted demonstrations to generate")
     p.add_argument("--oat-steps", type=int, default=1500, help="OAT tokenizer training steps")
     p.add_argument("--eval-episodes", type=int, default=20, help="held-out episodes at the end (0 = skip)")
@@ -73,25 +72,61 @@ def parse_args(argv=None):
                         "LIBERO-Plus's supervised fine-tuning setting; clean: unperturbed scenes (zero-shot rows)")
     p.add_argument("--image-norm", default=VLMConfig.image_norm, choices=("fixed", "channel"),
                    help="VLM input scaling: channel = per-image, per-channel mean and spread (invariant to a light gain), "
-                        "or fixed [-1, 1] (before 2026-12-17)")
-    p.add_argument("--light-aug", type=float, default=0.0,
-                   help="brightness augmentation: gain exp(U(-x, x)) per training image (0 = off; the default "
-                        "--image-norm channel divides a gain out, except where it clips)")
+                        "or fixed grey levels to [-1, 1]")
     p.add_argument("--plus-p", type=float, default=sim_ur7e.PLUS_P,
                    help="plus setting: the chance each perturbation dimension is on in a demo scene")
-    p.add_argument("--openpi-aug", default="off", choices=("on", "off"),
-                   help="openpi's pi0.5 crop/rotate/colour augmentation on top of the shift (off: it cost clean success)")
     p.add_argument("--compile", action="store_true", help="torch.compile the training step (compiles for a minute first)")
     p.add_argument("--save-every", type=int, default=500, help="checkpoint interval in steps")
     p.add_argument("--keep-every", type=int, default=0,
-                   help="also keep the EMA weights every N steps as ckpt_stepN.pt (learning curves; 0 = off)")
+                   help="also keep the EMA weights as ckpt_stepN.pt at every N-th step, a multiple of --save-every "
+                        "(benchmarks/learning_curve.py; 0 = off)")
+    p.add_argument("--forecast", action="store_true",
+                   help="first time one demo and a few steps of each model here, and print the run's expected minutes")
     args = p.parse_args(argv)
-    if args.latent_horizon < 1:
-        p.error(f"--latent-horizon must be >= 1, got {args.latent_horizon}")
+    check_ranges(args, RANGES)
+    if args.keep_every % args.save_every:
+        refuse(f"--keep-every {args.keep_every} must be a multiple of --save-every {args.save_every}")
     return args
 
 
-# ------------------------------------------ 2. the tokenizer (1, the demonstrations: demos.py)
+# Numeric arguments and their ranges (low, high; None = unbounded), checked before any work.
+RANGES = {"seed": (0, None), "steps": (1, None), "batch_size": (1, None), "lr": (1e-8, 1.0), "demos": (1, None),
+          "oat_steps": (1, None), "eval_episodes": (0, None), "width": (8, None), "layers": (1, None),
+          "heads": (1, None), "mem_self_frac": (0.0, 1.0), "ground_weight": (0.0, None), "norm_quantile": (0.0, 0.49),
+          "latent_horizon": (1, None), "plus_p": (0.0, 1.0), "save_every": (1, None), "keep_every": (0, None)}
+
+
+def check_ranges(args, ranges):
+    for name, (lo, hi) in ranges.items():
+        v = getattr(args, name)
+        if (lo is not None and v < lo) or (hi is not None and v > hi):
+            want = f"in [{lo}, {hi}]" if hi is not None else f">= {lo}"
+            refuse(f"--{name.replace('_', '-')} must be {want}, got {v}")
+
+
+# --------------------------------------- 2. the policy and its action normaliser (1: demos.py)
+def build_policy(args, data, device):
+    """The policy, its config and its action normaliser, fitted on relative chunks."""
+    vlm_cfg = VLMConfig(width=args.width, layers=args.layers, heads=args.heads, film=not args.no_film,
+                        image_norm=args.image_norm, vocab=tuple(sim_ur7e.instruction_vocabulary()),
+                        ground_dim=data["objects"].shape[1] if args.ground_weight > 0 else 0)
+    cfg = PolicyConfig(variant=args.variant, vlm=vlm_cfg, action_dim=data["actions"].shape[-1],
+                       mem_self_frac=args.mem_self_frac, ground_weight=args.ground_weight,
+                       norm_quantile=args.norm_quantile, horizon=CHUNK, summary_adaln=not args.no_summary_adaln)
+    torch.manual_seed(args.seed)
+    policy = CACPolicy(cfg).to(device)
+    chunks, masks = relative_chunks(data, policy, CHUNK)
+    policy.normalizer.fit(chunks[masks].to(device))          # stats of what the model predicts: relative chunks
+    return policy, chunks, masks
+
+
+def relative_chunks(data, policy, horizon):
+    """Chunks a[t:t+horizon] relative to the pose at t, and their masks."""
+    chunks, masks = make_chunks(data, horizon)
+    return policy.to_relative(chunks, policy.origin(torch.from_numpy(data["state"]))), masks
+
+
+# ------------------------------------------------------------ 3. the frozen OAT tokenizer
 def train_oat(chunks, masks, normalizer, args, key, device, log):
     """Fit OAT on normalised demo chunks (cached), then freeze it (CAC-VLA Sec. 3.4). It draws
     from its own seeded RNG stream, so a run that trains it and a run that loads it from the
@@ -146,29 +181,7 @@ def fit_oat(oat, x, m, args, log):
     log(f"oat: {args.oat_steps} steps in {time.time() - t0:.0f}s")
 
 
-# ---------------------------------------------------------------------------- 3. policy
-def build_policy(args, data, device):
-    """The policy, its config and its action normaliser, fitted on relative chunks."""
-    vlm_cfg = VLMConfig(width=args.width, layers=args.layers, heads=args.heads, film=not args.no_film,
-                        image_norm=args.image_norm, vocab=tuple(sim_ur7e.instruction_vocabulary()),
-                        ground_dim=data["objects"].shape[1] if args.ground_weight > 0 else 0)
-    cfg = PolicyConfig(variant=args.variant, vlm=vlm_cfg, action_dim=data["actions"].shape[-1],
-                       mem_self_frac=args.mem_self_frac, ground_weight=args.ground_weight,
-                       norm_quantile=args.norm_quantile, horizon=CHUNK, summary_adaln=not args.no_summary_adaln,
-                       flow_samples=args.flow_samples)
-    torch.manual_seed(args.seed)
-    policy = CACPolicy(cfg).to(device)
-    chunks, masks = relative_chunks(data, policy, CHUNK)
-    policy.normalizer.fit(chunks[masks].to(device))          # stats of what the model predicts: relative chunks
-    return policy, chunks, masks
-
-
-def relative_chunks(data, policy, horizon):
-    """Chunks a[t:t+horizon] relative to the pose at t, and their masks."""
-    chunks, masks = make_chunks(data, horizon)
-    return policy.to_relative(chunks, policy.origin(torch.from_numpy(data["state"]))), masks
-
-
+# ----------------------------------------------------------------- 4. policy training
 def training_tensors(data, policy, oat, chunks, masks, z_chunks, device):
     """Everything a training batch is cut from, indexed by frame. z_chunks: what OAT encodes
     (the H_l-step chunks; the expert's own when H_l = H_e)."""
@@ -185,9 +198,9 @@ def training_tensors(data, policy, oat, chunks, masks, z_chunks, device):
 
 
 def get_batch(tensors, i, g, args, device):
-    """Frames i (local batch) -> a training batch; images get the shift (and light, openpi) augmentation."""
+    """Frames i (local batch) -> a training batch; images get the random-shift augmentation."""
     j = i.to(device)
-    images = augment_images(tensors["images"][i], g, light=args.light_aug, openpi=args.openpi_aug == "on")
+    images = augment_images(tensors["images"][i], g)
     return {"images": images.to(device), "text": tensors["text"][i].to(device), "state": tensors["state"][i].to(device),
             **{k: tensors[k][j] for k in ("actions", "action_mask", "z_oat", "objects")}}
 
@@ -201,7 +214,7 @@ def lr_at(step, args):
 
 def run_key(args):
     """The settings a checkpoint must share with the run that resumes it."""
-    skip = {"resume", "save_every", "keep_every", "eval_episodes", "device", "out", "data", "compile"}
+    skip = {"resume", "save_every", "keep_every", "eval_episodes", "device", "out", "data", "compile", "forecast"}
     return {k: v for k, v in sorted(vars(args).items()) if k not in skip}
 
 
@@ -225,12 +238,11 @@ class Trainer:
         self.ema.requires_grad_(False)
         self.opt = make_optimizer(policy, args)
         self.gen = torch.Generator().manual_seed(args.seed * 1000 + rank)
-        self.step = 0
+        self.step, self.commit = 0, git_commit()
 
     def resume(self, log):
         device = self.policy.normalizer.low.device
-        ck = CACPolicy.from_checkpoint(self.path, device, expect_run=run_key(self.args),
-                                       expect_policy=self.policy.cfg)[1]
+        ck = load_policy(self.path, device, expect_run=run_key(self.args), expect_policy=self.policy.cfg)[1]
         self.policy.load_state_dict(ck["train_model"])
         self.ema.load_state_dict(ck["model"])
         self.opt.load_state_dict(ck["optimizer"])
@@ -246,11 +258,11 @@ class Trainer:
         if self.rank == 0:
             save_atomic({"model": self.ema.state_dict(), "train_model": self.policy.state_dict(),
                          "optimizer": self.opt.state_dict(), "step": self.step, "rng": rngs,
-                         "torch_rng": torch.get_rng_state(), "config": self.config_json, "format": CHECKPOINT_FORMAT},
-                        self.path)
+                         "torch_rng": torch.get_rng_state(), "config": self.config_json, "format": FORMAT,
+                         "commit": self.commit}, self.path)
             if self.args.keep_every and self.step % self.args.keep_every == 0:
                 save_atomic({"model": self.ema.state_dict(), "step": self.step, "config": self.config_json,
-                             "format": CHECKPOINT_FORMAT}, self.path.replace("ckpt.pt", f"ckpt_step{self.step}.pt"))
+                             "format": FORMAT, "commit": self.commit}, self.path.replace("ckpt.pt", f"ckpt_step{self.step}.pt"))
 
     def update_ema(self):
         with torch.no_grad():
@@ -286,12 +298,12 @@ def train_loop(trainer, model, tensors, args, log_f, log):
             losses = (f"loss {fmt(rec['loss'])} l_act {fmt(rec['l_act'])} l_align {fmt(rec['l_align'])} "
                       f"l_ground {fmt(rec['l_ground'])} gate {[round(g, 4) for g in rec['gate']]}")
         bar.update(step, losses)
-        if step % args.save_every == 0 or step == args.steps or (args.keep_every and step % args.keep_every == 0):
+        if step % args.save_every == 0 or step == args.steps:
             trainer.save()
     log(f"trained {args.steps} steps in {(time.time() - t0) / 60:.1f} min; checkpoint {trainer.path}")
 
 
-# ---------------------------------------------------------------------------- the pipeline
+# ---------------------------------------------------------- the pipeline (5: eval.evaluate)
 def forecast_minutes(args, device):
     """A rough forecast of the run: one demo episode and a few steps of each model, timed here."""
     def timed(fn, n=2):
@@ -359,20 +371,19 @@ def main(argv=None):
     run_dir = os.path.join(args.out, f"{args.task}_{args.variant}")
     os.makedirs(run_dir, exist_ok=True)
     log = (lambda msg: print(msg, flush=True)) if rank == 0 else (lambda msg: None)
-    if args.flow_samples < 1:
-        raise SystemExit(f"--flow-samples must be at least 1, got {args.flow_samples}")
     if args.batch_size % world:
-        raise SystemExit(f"--batch-size {args.batch_size} must divide by the {world} DDP processes")
+        refuse(f"--batch-size {args.batch_size} must divide by the {world} DDP processes")
     if sim_ur7e.training_seeds(args.seed, args.demos).stop > sim_ur7e.TEST_SEED0:
-        raise SystemExit("training seeds would reach the held-out test seeds (>= 10**6): lower --seed/--demos")
+        refuse(f"training seeds would reach the held-out test seeds (>= {sim_ur7e.TEST_SEED0}): lower --seed or --demos")
     t_start = time.time()
     if rank == 0:
         remove_stale_temp_files(run_dir, args.data, log=log)
         log(f"machine: {machine_line()}")
+    if rank == 0 and args.forecast:
         mins = forecast_minutes(args, device)
         log(f"forecast: {sum(mins.values()):.0f} min (" + ", ".join(f"{k} {v:.1f}" for k, v in mins.items())
             + "), from a few steps of each phase timed here")
-    # 1. Demonstrations, 2. the policy and its action normaliser, 3. the frozen OAT tokenizer.
+    # 1. Demonstrations (demos.py), 2. the policy and its action normaliser, 3. the frozen OAT tokenizer.
     data, key = on_rank0_first(rank, world, lambda: load_or_make_demos(args, log))
     policy, chunks, masks = build_policy(args, data, device)
     z_chunks, z_masks = ((chunks, masks) if args.latent_horizon == CHUNK

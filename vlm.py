@@ -8,7 +8,6 @@ Token blocks: [image | text | state] = prefix (bidirectional), then [K queries] 
 the prefix and, causally, each other. The prefix never reads the queries, and the
 expert reads only the prefix K/V: queries reach actions only through z_hat.
 """
-import math
 import re
 from dataclasses import dataclass
 
@@ -227,10 +226,10 @@ class VLM(nn.Module):
         mask[:, N:, N:] = torch.tril(torch.ones(K, K, dtype=torch.bool, device=valid.device))  # causal queries
         return mask[:, None], valid
 
-    def forward(self, images, text, state, z_target=None, z_mask=None):
-        """images uint8 (B, V, H, W, 3), text long (B, L), state (B, S), z_target (B, K, C).
-        Returns ({z_hat (B, K, C) | None, prefix_kv [(k, v) per layer, each (B, h, N, d)],
-        prefix_valid (B, N), summary (B, 3D), ground (B, ground_dim) | None}, align loss | None)."""
+    def forward(self, images, text, state):
+        """images uint8 (B, V, H, W, 3), text long (B, L), state (B, S) -> {z_hat (B, K, C) | None,
+        prefix_kv [(k, v) per layer, each (B, h, N, d)], prefix_valid (B, N), summary (B, 3D),
+        ground (B, ground_dim) | None}. The losses on z_hat and ground live in CACPolicy.forward."""
         B = images.shape[0]
         img = self.embed_images(images, text)                     # FiLM reads all max_text word slots
         # Pad slots are masked as keys and read by nothing, so the columns that no instruction in
@@ -254,53 +253,22 @@ class VLM(nn.Module):
         words = (x[:, n_img:N - 1] * t_valid).sum(1) / t_valid.sum(1).clamp(min=1)
         image = per_cam[:, :, -1] if self.cfg.global_token else per_cam.mean(2)         # (B, V, D)
         summary = torch.cat([image.mean(1), words, x[:, N - 1]], -1)                    # (B, 3D)
-        loss = align_loss(z_hat, z_target, z_mask) if (z_target is not None and z_hat is not None) else None
         ground = self.ground(summary) if self.ground is not None else None                  # (B, ground_dim)
-        return {"z_hat": z_hat, "prefix_kv": prefix_kv, "prefix_valid": valid, "summary": summary, "ground": ground}, loss
+        return {"z_hat": z_hat, "prefix_kv": prefix_kv, "prefix_valid": valid, "summary": summary, "ground": ground}
 
 
 # ---------------------------------------------------------------------------- training-time augmentation
 # Image augmentation is part of the model's input pipeline, as openpi applies it in its model's
 # preprocess_observation (train=True only); train.py calls it on every batch, eval never does.
-def augment_images(images, g, pad=4, light=0.0, openpi=False):
+def augment_images(images, g, pad=4):
     """Random shift per image (pad by edge replication, crop back): DrQ's cheap augmentation.
-    light > 0 also scales each image's brightness by exp(U(-light, light)), so that a policy
-    does not learn one lighting only; openpi=True adds openpi's pi0.5 recipe (openpi_augment).
     images u8 (B, V, H, W, 3) -> same shape."""
     B, V, H, W, _ = images.shape
     x = images.reshape(B * V, H, W, 3).permute(0, 3, 1, 2).float()                      # (B*V, 3, H, W)
     padded = F.pad(x, (pad,) * 4, mode="replicate")
     dx, dy = torch.randint(0, 2 * pad + 1, (2, B * V), generator=g).tolist()
     out = torch.stack([padded[k, :, dy[k]:dy[k] + H, dx[k]:dx[k] + W] for k in range(B * V)])
-    if light > 0:
-        gain = torch.exp((torch.rand(B * V, 1, 1, 1, generator=g) * 2 - 1) * light)     # (B*V, 1, 1, 1)
-        out = (out * gain).clamp(0, 255).round()
-    if openpi:
-        out = openpi_augment(out.reshape(B, V, 3, H, W), g).reshape(B * V, 3, H, W)
     return out.permute(0, 2, 3, 1).reshape(B, V, H, W, 3).to(torch.uint8)
-
-
-def openpi_augment(x, g, crop=0.95, degrees=5.0):
-    """openpi's pi0.5 training augmentation: the front camera (index 0) gets a random crop of 95%
-    of each side, resized back, and a rotation of up to +-5 deg; every camera gets colour jitter
-    (brightness 0.3, contrast 0.4, saturation 0.5). x float (B, V, 3, H, W) in [0, 255]."""
-    B, V = x.shape[:2]
-    u = lambda *shape: torch.rand(*shape, generator=g)
-    ang = (u(B) * 2 - 1) * math.radians(degrees)
-    shift = (u(B, 2) * 2 - 1) * (1 - crop)                       # the crop window anywhere inside the image
-    cos, sin = torch.cos(ang) * crop, torch.sin(ang) * crop
-    theta = torch.stack([torch.stack([cos, -sin, shift[:, 0]], 1), torch.stack([sin, cos, shift[:, 1]], 1)], 1)
-    grid = F.affine_grid(theta, (B, 3, *x.shape[3:]), align_corners=False)   # (B, H, W, 2)
-    front = F.grid_sample(x[:, 0], grid, padding_mode="border", align_corners=False)
-    x = torch.cat([front[:, None], x[:, 1:]], 1)
-    jitter = lambda width: 1 + (u(B, V, 1, 1, 1) * 2 - 1) * width
-    x = x * jitter(0.3)                                                                       # brightness
-    mean = x.mean((2, 3, 4), keepdim=True)
-    x = mean + (x - mean) * jitter(0.4)                                                      # contrast
-    grey = (x * torch.tensor([0.299, 0.587, 0.114]).view(1, 1, 3, 1, 1)).sum(2, keepdim=True)
-    x = grey + (x - grey) * jitter(0.5)                                                      # saturation
-    return x.clamp(0, 255).round()
-
 
 
 if __name__ == "__main__":
@@ -312,14 +280,15 @@ if __name__ == "__main__":
                           "put the red block in the box", "the blue block"])
     state = torch.rand(4, 1)
     z = torch.rand(4, 8, 4) * 2 - 1                       # a stand-in for OAT latents
-    out, loss = vlm(images, text, state, z)
+    out = vlm(images, text, state)
+    loss = align_loss(out["z_hat"], z)
     print(f"VLM {sum(p.numel() for p in vlm.parameters()) / 1e6:.2f}M params; images {tuple(images.shape)} "
           f"text {tuple(text.shape)} -> z_hat {tuple(out['z_hat'].shape)}, prefix K/V per layer "
           f"{tuple(out['prefix_kv'][0][0].shape)} x {len(out['prefix_kv'])}; unseen word 'box' -> id {text[2, 6].item()}")
     opt = torch.optim.AdamW(vlm.parameters(), 1e-3)
     first = loss.item()
     for _ in range(60):
-        _, loss = vlm(images, text, state, z)
+        loss = align_loss(vlm(images, text, state)["z_hat"], z)
         opt.zero_grad()
         loss.backward()
         opt.step()

@@ -14,8 +14,12 @@ so the matrix can go on over days. One run at a time: two 2-thread torch process
 slow each other down.
 
 The analysis pairs everything it can: a training seed gives the same demos and tokenizer to
-every variant, and every condition runs the same episode seeds. The difference cac - other is
-bootstrapped over training seeds and episodes, both resampled jointly for the two variants.
+every variant, and every condition runs the same episode seeds. The headline of cac - other is
+the mean of the per-seed differences with a Student-t interval over the training seeds; beside
+it, a bootstrap over training seeds and episodes, both resampled jointly for the two variants.
+The number of seeds is fixed before the first result (the matrix: 3 per stack variant, 2 for
+the setting and H_l rows; pick_place's seeds 3-4 were added because its interval straddled
+zero, which the protocol no longer allows).
 """
 import argparse
 import json
@@ -27,6 +31,7 @@ import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
+from checkpoint import git_commit as commit  # noqa: E402
 from eval import DIMENSIONS, SUITE  # noqa: E402
 from progress import machine_line  # noqa: E402
 
@@ -57,14 +62,6 @@ def matrix(seeds=3, extra_seeds=5):
     return sorted(runs, key=lambda r: (not core(r[0]), int(r[0].rsplit("/s", 1)[1])))
 
 
-def commit(code=ROOT):
-    """The short hash of the checkout that trains and evaluates, "-dirty" if its tracked files changed."""
-    r = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=code, capture_output=True, text=True)
-    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=code, capture_output=True,
-                           text=True).stdout.strip()
-    return r.stdout.strip() + ("-dirty" if dirty else "")
-
-
 def run_one(name, flags, args, results):
     """Train and evaluate one run; append its records to `results` (saved atomically)."""
     out = os.path.join(args.runs, name.replace("/", "_"))
@@ -82,7 +79,7 @@ def run_one(name, flags, args, results):
     for cond, c in rec["conditions"].items():
         results.append({"run": name, "task": task, "variant": variant, "kind": kind, "seed": int(seed[1:]),
                         "condition": cond, "episodes": c["episodes"], "successes": round(c["success"] * c["episodes"]),
-                        "outcomes": c["outcomes"], "commit": args.commit, "checkpoint": ckpt,
+                        "outcomes": c["outcomes"], "commit": args.commit, "checkpoint": os.path.relpath(ckpt, args.runs),
                         "train_args": args.train_args, "machine": machine})
     tmp = args.results + ".tmp"
     with open(tmp, "w") as f:
@@ -113,6 +110,33 @@ def paired_difference(a, b, boots=4000, rng=None):
             for _ in range(boots)]
     lo, hi = np.percentile(reps, [2.5, 97.5])
     return float(d.mean()), float(lo), float(hi), len(seeds)
+
+
+# Two-sided 95% quantiles of Student's t by degrees of freedom (n - 1 for n training seeds).
+T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228,
+        11: 2.201, 12: 2.179, 13: 2.160, 14: 2.145, 15: 2.131, 16: 2.120, 17: 2.110, 18: 2.101, 19: 2.093, 20: 2.086}
+
+
+def seed_t_interval(a, b):
+    """The headline interval: the training seed is the unit. a, b: {training seed: outcomes over
+    the same episodes}; per shared seed the mean of a - b, then their mean with a 95% Student-t
+    interval (n - 1 degrees of freedom). With 2-3 seeds a bootstrap over seeds can draw only 3
+    or 10 seed sets and comes out too narrow. Returns (mean, lo, hi, n), lo = hi = nan for one seed."""
+    seeds = sorted(set(a) & set(b))
+    if not seeds:
+        return None
+    d = np.array([(a[s] - b[s]).mean() for s in seeds])                       # (seeds,)
+    if len(d) < 2:
+        return float(d.mean()), float("nan"), float("nan"), 1
+    half = T975.get(len(d) - 1, 1.96) * d.std(ddof=1) / np.sqrt(len(d))
+    return float(d.mean()), float(d.mean() - half), float(d.mean() + half), len(d)
+
+
+def fmt_interval(res, digits=1):
+    """'+1.2% [-0.3%, +2.7%]' from (mean, lo, hi, n); the interval left out where it is nan."""
+    mean, lo, hi = res[:3]
+    f = lambda v: f"{v:+.{digits}%}"
+    return f(mean) + ("" if np.isnan(lo) else f" [{f(lo)}, {f(hi)}]")
 
 
 def compare(path_a, path_b):
@@ -154,7 +178,8 @@ def setting_effects(per, rows):
     summary in adaLN) or zero-shot row minus its plus row, and whether cac - baseline moves
     with the setting ((cac - baseline) in it, minus the same in plus): does the summary path
     hide what the latent path adds? Returns Markdown lines."""
-    lines = ["", "| task | difference | condition | seeds | difference (95% CI) |", "|---|---|---|---|---|"]
+    lines = ["", "| task | difference | condition | seeds | difference [seed-level t 95%] | bootstrap 95% |",
+             "|---|---|---|---|---|---|"]
     for task, variant, kind in rows:
         plus = (task, variant, "plus")
         if kind not in ("pure", "zero-shot") or plus not in rows:
@@ -170,9 +195,10 @@ def setting_effects(per, rows):
                     xb, yb = seed_outcomes(per, sub[kind], c), seed_outcomes(per, sub["plus"], c)
                     x = {s: x[s] - xb[s] for s in set(x) & set(xb)}
                     y = {s: y[s] - yb[s] for s in set(y) & set(yb)}
-                res = paired_difference(x, y)
+                res, boot = seed_t_interval(x, y), paired_difference(x, y)
                 if res:
-                    lines.append(f"| {task} | {label} | {c} | {res[3]} | {res[0]:+.1%} [{res[1]:+.1%}, {res[2]:+.1%}] |")
+                    lines.append(f"| {task} | {label} | {c} | {res[3]} | {fmt_interval(res)} | "
+                                 f"[{boot[1]:+.1%}, {boot[2]:+.1%}] |")
     return lines if len(lines) > 3 else []
 
 
@@ -200,32 +226,35 @@ def analyse(records):
         lines.append(f"| {key[0]} | {key[1]} | {key[2]} | {len(seed_means['Clean'])} | "
                      + " | ".join(cell(c) for c in conds[:8]) + f" | {avg_cell} | "
                      + " | ".join(cell(c) for c in conds[8:]) + " |")
-    lines += ["", "| task | cac vs | setting | condition | seeds | difference (95% CI) | verdict |",
-              "|---|---|---|---|---|---|---|"]
+    lines += ["", "cac minus each other row, paired by training seed: the headline is the seed-level t-interval "
+              "(95%), the bootstrap over training seeds and episodes beside it (too narrow with 2-3 seeds).", "",
+              "| task | cac vs | setting | condition | seeds | difference [seed-level t 95%] | bootstrap 95% | verdict |",
+              "|---|---|---|---|---|---|---|---|"]
     for key in rows:
         task, variant, kind = key
         ref = reference(key)
         if key == ref or ref not in rows:
             continue
         for c in ("Avg.", "Clean"):
-            res = paired_difference(seed_outcomes(per, ref, c), seed_outcomes(per, key, c))
+            a, b = seed_outcomes(per, ref, c), seed_outcomes(per, key, c)
+            res, boot = seed_t_interval(a, b), paired_difference(a, b)
             if res is None:
                 continue
-            mean, lo, hi, n = res
-            verdict = "cac better" if lo > 0 else "cac worse" if hi < 0 else "inside the noise"
-            if n < 2 and verdict != "inside the noise":   # the interval knows no run-to-run spread yet
-                verdict += " (one training seed: episode noise only)"
-            lines.append(f"| {task} | {variant} | {kind} | {c} | {n} | {mean:+.1%} [{lo:+.1%}, {hi:+.1%}] | {verdict} |")
-    # Where the difference lies: the same paired bootstrap per dimension (** where the interval misses 0).
+            lo, hi, n = res[1], res[2], res[3]
+            verdict = (f"{n} training seed(s): too few for a verdict" if n < 3 else   # 2 seeds: 1 degree of freedom
+                       "cac better" if lo > 0 else "cac worse" if hi < 0 else "inside the noise")
+            lines.append(f"| {task} | {variant} | {kind} | {c} | {n} | {fmt_interval(res)} | "
+                         f"[{boot[1]:+.1%}, {boot[2]:+.1%}] | {verdict} |")
+    # Where the difference lies: the seed-level t-interval per dimension (** where it misses 0).
     lines += ["", "| task | cac vs | setting | seeds | " + " | ".join(DIMENSIONS) + " |", "|---" * (4 + len(DIMENSIONS)) + "|"]
     for key in rows:
         ref = reference(key)
         if key == ref or ref not in rows:
             continue
-        res = [paired_difference(seed_outcomes(per, ref, d), seed_outcomes(per, key, d)) for d in DIMENSIONS]
+        res = [seed_t_interval(seed_outcomes(per, ref, d), seed_outcomes(per, key, d)) for d in DIMENSIONS]
         if any(r is None for r in res):
             continue
-        cells = [f"{'**' * (lo > 0 or hi < 0)}{m:+.0%} [{lo:+.0%}, {hi:+.0%}]{'**' * (lo > 0 or hi < 0)}"
+        cells = [f"{'**' * (lo > 0 or hi < 0)}{fmt_interval((m, lo, hi), 0)}{'**' * (lo > 0 or hi < 0)}"
                  for m, lo, hi, _ in res]
         lines.append(f"| {key[0]} | {key[1]} | {key[2]} | {res[0][3]} | " + " | ".join(cells) + " |")
     return "\n".join(lines + setting_effects(per, rows) + ["", failures(records)])

@@ -37,12 +37,12 @@ def timed(fn, reps):
 
 def split_ms(policy, batch, draws=(1, 2, 4)):
     """Forward + backward ms of the VLM alone and of the expert alone on the VLM's (fixed)
-    outputs, with 1, 2, 4 flow draws per frame: what --flow-samples adds to a step."""
+    outputs, with 1, 2, 4 flow draws per frame: what tiling the expert over several draws would add to a step."""
     def vlm_step():
-        out, _ = policy.vlm(batch["images"], batch["text"], batch["state"])
+        out = policy.vlm(batch["images"], batch["text"], batch["state"])
         (sum(k.sum() + v.sum() for k, v in out["prefix_kv"]) + out["summary"].sum() + out["z_hat"].sum()).backward()
     with torch.no_grad():
-        out, _ = policy.vlm(batch["images"], batch["text"], batch["state"])
+        out = policy.vlm(batch["images"], batch["text"], batch["state"])
     res = {"vlm": 1000 * timed(vlm_step, 10)}
     for n in draws:
         tile = lambda x: x.repeat(n, *([1] * (x.dim() - 1)))
@@ -195,7 +195,7 @@ def main():
     mm = 2 * n ** 3 / timed(lambda: a @ b, 10)
     parts = split_ms(policy, batch)
     print(f"forward + backward, batch {B}: " + ", ".join(f"{k} {v:.0f} ms" for k, v in parts.items())
-          + " (expert xN: N flow draws per frame, train.py --flow-samples N)")
+          + " (expert xN: N flow draws per frame)")
     print(f"training step, batch {B}: {1000 * sec:.0f} ms, {flops / 1e9:.1f} GFLOP -> {flops / sec / 1e9:.0f} GFLOP/s; "
           f"fp32 {n}^3 matmul {mm / 1e9:.0f} GFLOP/s; ratio {flops / sec / mm:.0%}")
     if args.compile_train:

@@ -23,7 +23,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 import sim_ur7e  # noqa: E402
-from expert import CACPolicy  # noqa: E402
+from checkpoint import load_policy  # noqa: E402
 from oat import OAT, OATConfig  # noqa: E402
 
 
@@ -63,7 +63,7 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=sim_ur7e.VAL_SEED0, help="episode seed (held out)")
     ap.add_argument("--png", default="results/coarse_to_fine.png", help="output figure")
     args = ap.parse_args(argv)
-    policy, ck = CACPolicy.from_checkpoint(args.checkpoint)
+    policy, ck = load_policy(args.checkpoint)
     if not policy.latent:
         raise SystemExit(f"{args.checkpoint}: variant {policy.cfg.variant} has no latent queries")
     oat, oat_path = find_tokenizer(policy, args.data)
@@ -79,7 +79,7 @@ def main(argv=None):
         demo = policy.normalizer.normalize(policy.to_relative(absolute, origin))                    # (1, H, A)
         z = oat.encode(demo)
         b = policy.obs_to_batch([obs])
-        z_hat = policy.vlm(b["images"], b["text"], b["state"])[0]["z_hat"]                         # (1, K, C)
+        z_hat = policy.vlm(b["images"], b["text"], b["state"])["z_hat"]                         # (1, K, C)
         curves = {"demo": demo, "OAT k=2": oat.decode(z, 2), "OAT k=8": oat.decode(z, 8), "OAT(z_hat)": oat.decode(z_hat)}
         for name, c in curves.items():
             xyz = policy.normalizer.unnormalize(c)[0, :, :3].numpy() * 100                          # (H, 3) cm

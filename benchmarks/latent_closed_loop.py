@@ -29,8 +29,8 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from ablation import paired_difference  # noqa: E402
 import sim_ur7e  # noqa: E402
-from eval import SUITE, TEST_SEED0, groups, refuse_training_seeds, rollout_group, write_tables  # noqa: E402
-from expert import CACPolicy  # noqa: E402
+from eval import SUITE, TEST_SEED0, checkpoint_record, groups, refuse_training_seeds, rollout_group, write_tables  # noqa: E402
+from checkpoint import load_policy  # noqa: E402
 
 VISUAL = ("camera", "lighting", "background", "noise")     # a clean twin can render the same state
 
@@ -43,7 +43,7 @@ def cut_latent_path(policy):
 
 
 class LatentSource:
-    """The latents `policy`'s expert reads instead of its own z_hat (CACPolicy.z_source): another
+    """The latents `policy`'s expert reads instead of its own z_hat (eval.rollout_group's z_source): another
     episode's ("swapped") or those of the clean view ("clean-view": before every chunk each
     environment's physical state is copied into an unperturbed twin, which renders the images
     the VLM's latent queries see)."""
@@ -70,7 +70,7 @@ class LatentSource:
     def __call__(self, obs_list):
         p = self.policy
         b = p.obs_to_batch(self.clean_obs(len(obs_list)) if self.mode == "clean-view" else obs_list)
-        z = p.vlm(b["images"], b["text"], b["state"])[0]["z_hat"]                                # (B, K, C)
+        z = p.vlm(b["images"], b["text"], b["state"])["z_hat"]                                # (B, K, C)
         return z.roll(1, 0) if self.mode == "swapped" else z
 
 
@@ -79,11 +79,8 @@ def rollouts(policy, task, perturb, episodes, seed0, intervention=None, lockstep
     with the policy deployed or under `intervention` ("cut" needs a cut copy: cut_latent_path)."""
     envs = [sim_ur7e.UR7eEnv(task, perturb=perturb) for _ in range(min(lockstep, episodes))]
     source = LatentSource(policy, envs, intervention) if intervention in ("swapped", "clean-view") else None
-    policy.z_source = source
-    try:
-        results = [r for s, n in groups(episodes, seed0, lockstep) for r in rollout_group(policy, envs[:n], s)[0]]
-    finally:
-        policy.z_source = None
+    results = [r for s, n in groups(episodes, seed0, lockstep)
+               for r in rollout_group(policy, envs[:n], s, z_source=source)[0]]
     for e in envs + (source.twins if source else []):
         e.close()
     return [{k: r[k] for k in ("seed", "success", "task_score", "steps", "phase", "goal_cm")} for r in results]
@@ -105,12 +102,12 @@ def main(argv=None):
              "|---|---|---|---|---|---|---|---|"]
     records = []
     for path in args.checkpoint:
-        policy, ck = CACPolicy.from_checkpoint(path)
+        policy, ck = load_policy(path)
         if policy.mode == "none":
             raise SystemExit(f"{path}: variant {policy.cfg.variant} reads no latents; there is no path to intervene on")
         refuse_training_seeds(ck, args.seed, args.episodes, path)
         task, seed = ck["meta"]["task"], ck["meta"]["run"]["seed"]
-        cut = cut_latent_path(CACPolicy.from_checkpoint(path)[0])
+        cut = cut_latent_path(load_policy(path)[0])
         for cond in args.conditions:
             perturb = SUITE[cond] or None
             visual = perturb is not None and set(perturb) <= set(VISUAL)
@@ -121,10 +118,10 @@ def main(argv=None):
             ok = {k: np.array([o["success"] for o in v], float) for k, v in out.items()}
             for i in todo:
                 mean, lo, hi, _ = paired_difference({0: ok[i]}, {0: ok["deployed"]})
-                lines.append(f"| {path} | {policy.cfg.variant} | {seed} | {cond} | {ok['deployed'].mean():.0%} | {i} | "
+                lines.append(f"| {checkpoint_record(path, ck)['checkpoint']} | {policy.cfg.variant} | {seed} | {cond} | {ok['deployed'].mean():.0%} | {i} | "
                              f"{ok[i].mean():.0%} | {mean:+.1%} [{lo:+.1%}, {hi:+.1%}] |")
                 print(lines[-1], flush=True)
-            records.append({"checkpoint": path, "variant": policy.cfg.variant, "seed": seed, "condition": cond, **out})
+            records.append({**checkpoint_record(path, ck), "variant": policy.cfg.variant, "seed": seed, "condition": cond, **out})
     md = "\n".join(lines)
     print(md)
     write_tables(os.path.dirname(args.out) or ".", os.path.basename(args.out),

@@ -25,8 +25,8 @@ import torch.nn.functional as F  # noqa: E402
 
 import sim_ur7e  # noqa: E402
 from coarse_to_fine import episode, find_tokenizer  # noqa: E402
-from eval import DIMENSIONS, SUITE, write_tables  # noqa: E402
-from expert import CACPolicy  # noqa: E402
+from eval import DIMENSIONS, SUITE, checkpoint_record, write_tables  # noqa: E402
+from checkpoint import load_policy  # noqa: E402
 
 STRIDE = 5      # one probe frame per executed chunk of the default n_action_steps
 
@@ -57,7 +57,7 @@ def probe(policy, oat, frames, batch=64, seed=0):
         if policy.latent:
             code = policy.normalizer.normalize(policy.to_relative(demo[:, :oat.cfg.horizon], b["origin"]))
             z_oat = oat.encode(code)                                                        # (B, K, C)
-            z_hat = policy.vlm(b["images"], b["text"], b["state"])[0]["z_hat"]
+            z_hat = policy.vlm(b["images"], b["text"], b["state"])["z_hat"]
             z_err += F.smooth_l1_loss(z_hat, z_oat, reduction="none").mean((1, 2)).tolist()
             if policy.mode != "none":
                 cm_oat += cm(policy.predict_action_chunk(b, noise=noise, z=z_oat)).tolist()
@@ -134,14 +134,14 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=sim_ur7e.TEST_SEED0, help="first episode seed (held out)")
     ap.add_argument("--out", default="results/latent_probe", help="writes <out>.json and <out>.md")
     args = ap.parse_args(argv)
-    loaded = [CACPolicy.from_checkpoint(p) for p in args.checkpoint]
+    loaded = [load_policy(p) for p in args.checkpoint]
     tasks = {ck["meta"]["task"] for _, ck in loaded}
     if len(tasks) != 1:
         raise SystemExit(f"checkpoints of several tasks {sorted(tasks)}: probe one task at a time")
     task = tasks.pop()
     oats = [find_tokenizer(p, args.data)[0] if p.latent else None for p, _ in loaded]
     horizon = max([p.cfg.horizon for p, _ in loaded] + [o.cfg.horizon for o in oats if o is not None])
-    records = [{"checkpoint": path, "variant": p.cfg.variant, "seed": ck["meta"]["run"]["seed"], "conditions": {}}
+    records = [{**checkpoint_record(path, ck), "variant": p.cfg.variant, "seed": ck["meta"]["run"]["seed"], "conditions": {}}
                for path, (p, ck) in zip(args.checkpoint, loaded)]
     for cond in ("Clean", *DIMENSIONS):
         frames = probe_frames(task, SUITE[cond] or None, args.episodes, args.seed, horizon)

@@ -22,7 +22,7 @@ import torch  # noqa: E402
 
 import sim_ur7e  # noqa: E402
 from eval import evaluate, refuse_training_seeds  # noqa: E402
-from expert import CACPolicy  # noqa: E402
+from checkpoint import load_policy  # noqa: E402
 
 
 def commit():
@@ -69,7 +69,7 @@ def main():
     records = json.load(open(args.json)) if os.path.exists(args.json) else []
     for run in args.runs:
         for path in checkpoints(run):
-            policy, ck = CACPolicy.from_checkpoint(path)
+            policy, ck = load_policy(path)
             meta = ck["meta"]["run"]
             refuse_training_seeds(ck, args.seed, args.episodes, path)
             if any(r["run"] == run and r["step"] == ck["step"] and r["episodes"] == args.episodes for r in records):

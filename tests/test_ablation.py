@@ -44,7 +44,7 @@ def test_setting_effects_find_what_the_summary_path_hides():
     records = (_records("cac", 0.9, rng=rng) + _records("cac", 0.5, rng=rng, kind="pure")
                + _records("baseline", 0.6, rng=rng) + _records("baseline", 0.6, rng=rng, kind="pure"))
     rows = {ln.split(" | ")[1] + " " + ln.split(" | ")[2]: ln for ln in A.analyse(records).splitlines()
-            if ln.count(" | ") == 4 and " - plus" in ln}
+            if ln.count(" | ") == 5 and " - plus" in ln}
 
     def interval(label):
         lo, hi = rows[label].split("[")[1].split("]")[0].split(", ")
@@ -53,6 +53,18 @@ def test_setting_effects_find_what_the_summary_path_hides():
     assert interval("cac - baseline: pure - plus Avg.")[1] < 0         # and only cac drops
     lo, hi = interval("baseline: pure - plus Avg.")
     assert lo < 0 < hi                                                  # 60% both: inside the noise
+
+
+def test_seed_level_t_interval_is_the_t_interval_of_the_per_seed_differences():
+    a = {s: np.full(10, p) for s, p in enumerate((0.8, 0.6, 0.9))}
+    b = {s: np.full(10, 0.5) for s in range(4)}                              # seed 3 has no partner
+    mean, lo, hi, n = A.seed_t_interval(a, b)
+    d = np.array([0.3, 0.1, 0.4])
+    half = 4.303 * d.std(ddof=1) / np.sqrt(3)
+    assert n == 3 and np.isclose(mean, d.mean()) and np.isclose(lo, d.mean() - half) and np.isclose(hi, d.mean() + half)
+    boot = A.paired_difference(a, b)                                         # no episode noise here, yet...
+    assert hi - lo > boot[2] - boot[1]                                       # ... the bootstrap over 3 seeds is narrower
+    assert np.isnan(A.seed_t_interval({0: np.ones(5)}, {0: np.zeros(5)})[1])  # one seed: no interval
 
 
 def test_failures_split_by_whether_the_block_was_lifted():
@@ -100,7 +112,12 @@ def test_one_tiny_run_records_every_condition_and_is_skipped_next_time(tmp_path)
     A.main(argv)                                               # finished runs are skipped
     assert os.path.getmtime(res) == mtime and len(json.load(open(res))) == len(recs)
     assert "runs: 1 of the 30 the matrix requires; next: stack/no_gate/plus/s0" in (tmp_path / "ablation.md").read_text()
-    assert (tmp_path / "ablation.md").exists() and (tmp_path / "ablation_dimensions.png").stat().st_size > 1000
+    import matplotlib.pyplot as plt
+    assert (tmp_path / "ablation_dimensions.png").exists()
+    bars = [p.get_height() for p in plt.gcf().axes[0].patches]                 # the chart draws the records
+    won = {r["condition"]: r["successes"] / r["episodes"] for r in recs}
+    ticks = list(A.SUITE)[:8] + ["Avg."] + list(A.SUITE)[8:]
+    assert np.allclose(bars, [np.mean([won[d] for d in A.DIMENSIONS]) if c == "Avg." else won[c] for c in ticks])
 
 
 def test_gate_figure_draws_every_layer_from_an_eval_profile(tmp_path):
@@ -110,7 +127,12 @@ def test_gate_figure_draws_every_layer_from_an_eval_profile(tmp_path):
     json.dump([{"task": "stack", "variant": "cac", "gate_profile": prof},
                {"task": "stack", "variant": "baseline", "gate_profile": {}}], open(path, "w"))
     gate_figure.main([str(path), "--png", str(tmp_path / "g.png")])
-    assert (tmp_path / "g.png").stat().st_size > 1000
+    import matplotlib.pyplot as plt
+    maps = [ax.images[0].get_array() for ax in plt.gcf().axes if ax.images]   # rows: gate, strength; columns: layers
+    assert len(maps) == 6 and (tmp_path / "g.png").exists()                   # the baseline record has none
+    for j, key in enumerate(("gate", "strength")):
+        for layer in range(3):
+            assert np.allclose(maps[3 * j + layer], np.array([prof[p][key] for p in gate_figure.PHASES])[:, :, layer])
 
 
 def test_records_name_the_commit_of_the_checkout_that_runs(tmp_path):

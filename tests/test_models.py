@@ -6,9 +6,10 @@ import torch
 import torch.nn.functional as F
 
 from cac_gate import CACConfig, CACLayer, LatentProjector
-from expert import VARIANTS, CACPolicy, PolicyConfig, config_from_json, euler_sample, sample_time
+from checkpoint import config_from_json
+from expert import VARIANTS, CACPolicy, PolicyConfig, euler_sample, sample_time
 from oat import OAT, Normalizer, OATConfig, fsq_ids, fsq_quantize
-from vlm import MLP, VLM, VLMConfig
+from vlm import MLP, VLM, VLMConfig, align_loss
 
 VOCAB = ("stack", "the", "red", "blue", "block", "on")
 
@@ -38,7 +39,7 @@ def tiny_policy(variant="cac"):
 def test_prefix_never_reads_the_queries():
     vlm = VLM(tiny_vlm())
     b = tiny_batch()
-    out, _ = vlm(b["images"], b["text"], b["state"])
+    out = vlm(b["images"], b["text"], b["state"])
     sum(k.sum() + v.sum() for k, v in out["prefix_kv"]).backward()
     assert vlm.queries.grad is None or vlm.queries.grad.abs().max() == 0
     assert vlm.stem.convs[0].weight.grad.abs().max() > 0                        # the check itself can fail
@@ -53,8 +54,8 @@ def test_unused_pad_columns_are_dropped_without_changing_the_outputs():
     alone = vlm.tokenizer(["stack the red block", "stack the blue block"])
     beside = vlm.tokenizer(["stack the red block", "stack the red block on the blue block"])
     with torch.no_grad():
-        a, _ = vlm(img, alone, state)
-        b, _ = vlm(img, beside, state)
+        a = vlm(img, alone, state)
+        b = vlm(img, beside, state)
     assert a["prefix_valid"].shape[1] + 4 == b["prefix_valid"].shape[1]
     for key in ("z_hat", "summary", "ground"):
         assert torch.allclose(a[key][0], b[key][0], atol=1e-5), key
@@ -97,14 +98,14 @@ def test_channel_image_norm_ignores_a_per_channel_light_gain():
 def test_queries_reach_the_expert_only_through_z_hat():
     p = tiny_policy()
     b = tiny_batch()
-    out, _ = p.vlm(b["images"], b["text"], b["state"])
+    out = p.vlm(b["images"], b["text"], b["state"])
     z = out["z_hat"].detach().requires_grad_(True)                       # cut the z_hat path
     v, _ = p.expert(b["actions"], torch.full((4,), 0.5), out, p.memory(z))
     v.sum().backward()
     assert p.vlm.queries.grad is None or p.vlm.queries.grad.abs().max() == 0
     assert z.grad.abs().max() > 0                                         # ...but z_hat itself does matter
     p.zero_grad()
-    out, _ = p.vlm(b["images"], b["text"], b["state"])
+    out = p.vlm(b["images"], b["text"], b["state"])
     v, _ = p.expert(b["actions"], torch.full((4,), 0.5), out, p.memory(out["z_hat"]))
     v.sum().backward()
     assert p.vlm.queries.grad.abs().max() > 0
@@ -121,24 +122,6 @@ def test_self_memory_feeds_the_expert_z_hat_instead_of_z_oat():
         assert bool(z.grad.abs().max() > 0) == reads_z_oat
 
 
-def test_flow_samples_tile_one_vlm_pass_over_several_noise_draws():
-    torch.manual_seed(0)
-    p = CACPolicy(PolicyConfig(vlm=tiny_vlm(), flow_samples=3))
-    p.normalizer.fit(torch.rand(50, 5) * 2 - 1)
-    seen, vlm_calls = {}, []
-    expert_forward, vlm_forward = p.expert.forward, p.vlm.forward
-    p.expert.forward = lambda x_t, t, prefix, c, cache=None: (seen.update(x_t=x_t, t=t, prefix=prefix, c=c),
-                                                              expert_forward(x_t, t, prefix, c, cache))[1]
-    p.vlm.forward = lambda *a, **kw: (vlm_calls.append(1), vlm_forward(*a, **kw))[1]
-    info, loss = p(tiny_batch(B=4))
-    loss.backward()
-    assert len(vlm_calls) == 1 and seen["x_t"].shape == (12, 10, 5) and seen["c"].shape[0] == 12
-    k = seen["prefix"]["prefix_kv"][0][0]
-    assert torch.equal(k[:4], k[4:8]) and torch.equal(k[:4], k[8:])       # the same frames, tiled
-    assert len(set(seen["t"].tolist())) == 12                             # each tile its own flow time
-    assert torch.isfinite(info["l_act"]) and p.vlm.blocks[0].attn.qkv.weight.grad.abs().max() > 0
-
-
 @pytest.mark.parametrize("variant", ["cac", "no_gate", "no_latent", "baseline"])
 def test_mode_none_ignores_z_inside_the_cac_layers(variant):
     """Hand the expert conditioning tokens c = phi_c(z) directly (policy.memory would give None
@@ -148,7 +131,7 @@ def test_mode_none_ignores_z_inside_the_cac_layers(variant):
         for layer in p.expert.layers:                          # open the gate and the update path
             layer.cac.w_g.bias.fill_(0.0)
     b = tiny_batch()
-    out, _ = p.vlm(b["images"], b["text"], b["state"])
+    out = p.vlm(b["images"], b["text"], b["state"])
     z = torch.rand(4, 8, 4, requires_grad=True)
     t = torch.full((4,), 0.5)
     v, stats = p.expert(b["actions"], t, out, p.phi_c(z))
@@ -157,17 +140,26 @@ def test_mode_none_ignores_z_inside_the_cac_layers(variant):
     assert ignored == (VARIANTS[variant][0] == "none")
     if ignored:
         assert torch.equal(v, p.expert(b["actions"], t, out, None)[0]) and all(s["gate"].max() == 0 for s in stats)
-    assert (p.vlm.cfg.n_queries == 0) == (variant == "baseline")
 
 
-def test_mlp_ratio_sets_every_transformer_mlp_and_old_configs_load_at_4():
+def test_mlp_ratio_sets_every_transformer_mlp():
     p = CACPolicy(PolicyConfig(vlm=tiny_vlm(mlp_ratio=2)))
     hidden = {m[0].out_features for m in p.modules() if isinstance(m, MLP)}
     assert hidden == {2 * 32}                                                     # VLM, ViT and expert blocks
     _, loss = p(tiny_batch())
     assert torch.isfinite(loss)
-    old = {"policy": {"vlm": {"width": 32}}}                                      # a config from before the field
-    assert config_from_json(json.dumps(old)).vlm.mlp_ratio == 4
+
+
+def test_a_config_from_other_code_is_refused_not_filled_with_defaults():
+    from dataclasses import asdict
+    d = {"policy": asdict(PolicyConfig(vlm=tiny_vlm()))}
+    assert config_from_json(json.dumps(d)) == PolicyConfig(vlm=tiny_vlm())       # the round trip
+    del d["policy"]["vlm"]["mlp_ratio"]                                            # a config from before the field
+    with pytest.raises(ValueError, match="missing.*mlp_ratio"):
+        config_from_json(json.dumps(d))
+    d = {"policy": {**asdict(PolicyConfig(vlm=tiny_vlm())), "flow_samples": 1}}    # a field this code dropped
+    with pytest.raises(ValueError, match="unknown.*flow_samples"):
+        config_from_json(json.dumps(d))
 
 
 def test_policy_does_not_change_the_callers_config():
@@ -182,7 +174,7 @@ def test_gate_starts_closed_and_ungated_is_x_plus_independent_cross_attention():
     cfg = CACConfig(width=32, heads=2)
     layer, phi = CACLayer(cfg), LatentProjector(cfg)
     x, c = torch.randn(3, 10, 32), phi(torch.rand(3, 8, 4))
-    _, stats = layer(x, c)
+    _, stats = layer(x, layer.memory_kv(c))
     assert torch.allclose(stats["gate"], torch.sigmoid(torch.tensor(-5.0)).expand(3), atol=1e-6)
     ung = CACLayer(CACConfig(width=32, heads=2, mode="ungated"))
     ung.load_state_dict(layer.state_dict())
@@ -194,11 +186,12 @@ def test_gate_starts_closed_and_ungated_is_x_plus_independent_cross_attention():
         mha.out_proj.weight.copy_(ung.out.weight)
         mha.out_proj.bias.copy_(ung.out.bias)
     xn = F.layer_norm(x, (32,), ung.norm.weight, ung.norm.bias)
-    out, _ = ung(x, c)
+    out, _ = ung(x, ung.memory_kv(c))
     assert torch.allclose(out, x + mha(xn, c, c, need_weights=False)[0], atol=1e-5)
-    gated, _ = layer(x, c)
+    gated, _ = layer(x, layer.memory_kv(c))
     assert not torch.allclose(gated, out, atol=1e-3)                        # the gate does scale it down
-    none, _ = CACLayer(CACConfig(width=32, heads=2, mode="none"))(x, c)
+    off = CACLayer(CACConfig(width=32, heads=2, mode="none"))
+    none, _ = off(x, off.memory_kv(c))
     assert torch.equal(none, x)
     with pytest.raises(ValueError, match="gated"):
         CACLayer(CACConfig(mode="loud"))
@@ -223,7 +216,7 @@ def test_vlm_queries_are_causal_among_themselves():
     torch.manual_seed(0)
     vlm = VLM(tiny_vlm())
     b = tiny_batch()
-    z = vlm(b["images"], b["text"], b["state"])[0]["z_hat"]
+    z = vlm(b["images"], b["text"], b["state"])["z_hat"]
     for i in (0, 4, 7):
         vlm.queries.grad = None
         z[:, i].sum().backward(retain_graph=True)
@@ -244,8 +237,8 @@ def test_relative_actions_round_trip():
 def test_public_shapes():
     p = tiny_policy()
     b = tiny_batch()
-    out, loss = p.vlm(b["images"], b["text"], b["state"], b["z_oat"])
-    assert out["z_hat"].shape == (4, 8, 4) and loss.ndim == 0
+    out = p.vlm(b["images"], b["text"], b["state"])
+    assert out["z_hat"].shape == (4, 8, 4) and align_loss(out["z_hat"], b["z_oat"]).ndim == 0
     assert out["prefix_kv"][0][0].shape == (4, 2, 2 * (16 + 1) + 8 + 1, 16) and len(out["prefix_kv"]) == 2
     info, loss = p(b)
     assert loss.ndim == 0 and len(info["gate"]) == 2
@@ -392,7 +385,7 @@ def test_each_model_overfits_one_batch():
     oat.normalizer.fit(b["actions"].reshape(-1, 5))
     p = tiny_policy()
     losses = {}
-    for name, model, fn in (("vlm", vlm, lambda: vlm(b["images"], b["text"], b["state"], b["z_oat"])[1]),
+    for name, model, fn in (("vlm", vlm, lambda: align_loss(vlm(b["images"], b["text"], b["state"])["z_hat"], b["z_oat"])),
                             ("oat", oat, lambda: oat(b["actions"])[1]), ("policy", p, lambda: p(b)[1])):
         opt = torch.optim.Adam(model.parameters(), 2e-3)
         for i in range(150):
@@ -422,3 +415,49 @@ def test_grounding_loss_only_with_targets_and_weight():
         assert (info["l_ground"] is not None) == expect
         loss.backward()
         assert bool(p.vlm.ground[1].weight.grad is not None and p.vlm.ground[1].weight.grad.abs().max() > 0) == expect
+
+
+def test_align_loss_mask_gives_masked_tokens_no_loss_and_no_gradient():
+    """CAC-VLA Eq. 6: L_align = sum_i m_i SmoothL1(z_hat_i, z_i) / sum_i m_i."""
+    z_hat, z = torch.randn(3, 8, 4, requires_grad=True), torch.randn(3, 8, 4)
+    m = torch.zeros(3, 8)
+    m[:, :4] = 1                                                            # the first 4 tokens count
+    loss = align_loss(z_hat, z, m)
+    loss.backward()
+    assert torch.allclose(loss, F.smooth_l1_loss(z_hat[:, :4], z[:, :4], beta=1.0))
+    assert z_hat.grad[:, 4:].abs().max() == 0 and z_hat.grad[:, :4].abs().min() > 0
+    moved = z_hat.detach().clone()
+    moved[:, 4:] += 10.0                                                    # masked tokens: anything goes
+    assert torch.allclose(align_loss(moved, z, m), loss)
+
+
+def test_gate_is_one_value_per_sample_shared_by_the_action_tokens_and_reads_x():
+    """CAC-VLA Eq. 10: g = sigmoid(W_g tanh(W_x AvgPool(Norm(x)))) has shape (B, 1, D)."""
+    torch.manual_seed(0)
+    layer, phi = CACLayer(CACConfig(width=32, heads=2)), LatentProjector(CACConfig(width=32, heads=2))
+    torch.nn.init.normal_(layer.w_g.weight, std=0.5)                        # a trained, open gate
+    x, kv = torch.randn(2, 10, 32), layer.memory_kv(phi(torch.rand(2, 8, 4)))
+    out, _ = layer(x, kv)
+    xn = layer.norm(x)
+    g, u = layer.gate(xn), layer.cross_attn(xn, kv)
+    assert g.shape == (2, 1, 32)
+    assert torch.allclose(out - x, g * u, atol=1e-6)                        # every token gets the same g
+    assert torch.allclose(layer.gate(layer.norm(x[:, torch.randperm(10)])), g, atol=1e-6)   # pooled: order-free
+    assert (layer.gate(layer.norm(2 * x + 1 + torch.randn(2, 10, 32))) - g).abs().max() > 1e-3  # other x, other g
+    assert (g[0] - g[1]).abs().max() > 1e-3                                 # per sample
+
+
+def test_flow_matching_regresses_eps_minus_a_at_a_known_time(monkeypatch):
+    """openpi's convention: x_t = t * eps + (1 - t) * a, target u = eps - a (t = 1 is noise)."""
+    import expert
+    p, b = tiny_policy(), tiny_batch()
+    monkeypatch.setattr(expert, "sample_time", lambda n, device=None: torch.full((n,), 0.25))
+    seen, forward = {}, p.expert.forward
+    p.expert.forward = lambda x_t, t, *a, **kw: seen.setdefault("v", (seen.update(x_t=x_t, t=t), forward(x_t, t, *a, **kw))[1])
+    info, _ = p(b)
+    a, v = b["actions"], seen["v"][0]
+    assert torch.equal(seen["t"], torch.full((4,), 0.25))
+    eps = (seen["x_t"] - 0.75 * a) / 0.25                                   # the noise the step drew
+    assert 0.7 < eps.std() < 1.3                                            # ... is a standard normal draw
+    assert torch.allclose(info["l_act"], ((v - (eps - a)) ** 2).mean(), atol=1e-5)
+    assert not torch.allclose(info["l_act"], ((v - (a - eps)) ** 2).mean(), atol=1e-3)

@@ -22,4 +22,8 @@ def test_only_rank_zero_prints(capsys, monkeypatch):
 def test_machine_line_measures_the_matmul_rate():
     line = machine_line(0.05)
     rate = float(re.search(r"fp32 matmul (\d+) GFLOP/s", line).group(1))
-    assert "threads" in line and rate > 0
+    import torch
+    assert f", {torch.get_num_threads()} threads, " in line and 1 < rate < 1e6
+    with open("/proc/cpuinfo") as f:                         # the CPU model every timing names
+        model = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), None)
+    assert model is None or line.startswith(model)

@@ -5,6 +5,7 @@ import mujoco
 import numpy as np
 import pytest
 
+import plus
 import sim_ur7e as S
 
 
@@ -159,13 +160,13 @@ def test_every_perturbation_changes_what_it_claims():
 
 def test_plus_train_and_test_ranges_never_meet():
     rng = np.random.default_rng(0)
-    train = np.array([S.plus_draw(rng, "train") for _ in range(2000)])
-    test = np.array([S.plus_draw(rng, "test") for _ in range(2000)])
+    train = np.array([plus.plus_draw(rng, "train") for _ in range(2000)])
+    test = np.array([plus.plus_draw(rng, "test") for _ in range(2000)])
     gap = np.abs(train[:, None] - test[None]).min()
-    assert gap >= 2 * S.SLICE_MARGIN / S.SLICES - 1e-9                    # a margin apart, never touching
+    assert gap >= 2 * plus.SLICE_MARGIN / plus.SLICES - 1e-9                    # a margin apart, never touching
     assert train.max() > 0.75 and test.max() > 0.9 and test.min() < 0.3     # both cover the whole range
-    assert not set(S.TABLE_TEXTURES["train"]) & set(S.TABLE_TEXTURES["test"])
-    assert not set(S.LAYOUT_DISTRACTORS["train"]) & set(S.LAYOUT_DISTRACTORS["test"])
+    assert not set(plus.TABLE_TEXTURES["train"]) & set(plus.TABLE_TEXTURES["test"])
+    assert not set(plus.LAYOUT_DISTRACTORS["train"]) & set(plus.LAYOUT_DISTRACTORS["test"])
     vocab = set(S.instruction_vocabulary())
     for task in S.TASKS:
         tr, te = S.plus_wordings(task, "train"), S.plus_wordings(task, "test")
@@ -173,7 +174,7 @@ def test_plus_train_and_test_ranges_never_meet():
         for w in tr + te:                        # test wordings: new combinations of known words
             words = w.format(a="red", b="blue", c="green").split()
             assert set(words) <= vocab and len(words) <= 16
-        assert not set(S.PARAPHRASES[task]) & set(tr + te)
+        assert not set(plus.PARAPHRASES[task]) & set(tr + te)
 
 
 def test_plus_scenes_draw_a_subset_from_the_training_ranges():

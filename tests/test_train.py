@@ -1,7 +1,6 @@
 """End to end: tiny demos -> OAT -> policy -> checkpoint -> resume -> eval; bad input; DDP."""
 import dataclasses
 import json
-import math
 import os
 import subprocess
 import sys
@@ -13,8 +12,9 @@ import torch
 import demos
 import eval as E
 import train as T
-from expert import CACPolicy, config_from_json
-from vlm import augment_images, openpi_augment
+from checkpoint import load_policy
+from expert import CACPolicy
+from vlm import augment_images
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = ["--task", "stack", "--demos", "2", "--oat-steps", "5", "--batch-size", "4", "--width", "32",
@@ -76,56 +76,28 @@ def test_checkpoint_errors_are_clear(data_dir, tmp_path):
     out = tmp_path / "run"
     T.main(TINY + ["--steps", "3", "--data", str(data_dir), "--out", str(out)])
     ck = out / "stack_cac" / "ckpt.pt"
+    good = torch.load(ck, weights_only=True)
     with pytest.raises(ValueError, match="width"):
         T.main(TINY + ["--steps", "3", "--width", "64", "--data", str(data_dir), "--out", str(out), "--resume"])
-    ck.write_bytes(ck.read_bytes()[:1000])                       # a torn file
-    with pytest.raises(ValueError, match="corrupt"):
-        CACPolicy.from_checkpoint(str(ck))
-    bad = tmp_path / "evil.pt"
-    torch.save({"format": "nanovla-1", "config": "{}", "model": {}, "x": object()}, bad)
-    with pytest.raises(ValueError, match="corrupt"):                # weights_only refuses arbitrary objects
-        CACPolicy.from_checkpoint(str(bad))
-
-
-def old_layout(sd):
-    """A state dict as checkpoints before the stem/patchify split stored it (vlm.patch.* Sequential)."""
-    out = {}
-    for k, v in sd.items():
-        if k.startswith("vlm.stem.convs."):
-            i, rest = k[len("vlm.stem.convs."):].split(".", 1)
-            k = f"vlm.patch.{2 * int(i)}.{rest}"
-        elif k.startswith("vlm.patchify."):
-            k = "vlm.patch.6." + k[len("vlm.patchify."):]
-        elif k.startswith("vlm.stem."):
-            k = "vlm." + k[len("vlm.stem."):]
-        out[k] = v
-    return out
-
-
-def test_checkpoints_from_before_film_grounding_and_the_stem_split_still_load(data_dir, tmp_path):
-    out = tmp_path / "run"
-    T.main(TINY + ["--steps", "1", "--data", str(data_dir), "--out", str(out)])
-    ck = torch.load(out / "stack_cac" / "ckpt.pt", weights_only=True)
-    new_policy = CACPolicy.from_checkpoint(str(out / "stack_cac" / "ckpt.pt"))[0]
-    torch.save({**ck, "model": old_layout(ck["model"])}, tmp_path / "layout.pt")
-    renamed = CACPolicy.from_checkpoint(str(tmp_path / "layout.pt"))[0]          # same weights under old names
-    assert all(torch.equal(a, b) for a, b in zip(new_policy.state_dict().values(), renamed.state_dict().values()))
-    meta = json.loads(ck["config"])
-    for key in ("film", "ground_dim", "gelu"):           # configs written before these switches existed
-        del meta["policy"]["vlm"][key]
-    old = CACPolicy(config_from_json(json.dumps(meta)))
-    assert not old.vlm.cfg.film and old.vlm.ground is None
-    assert old.expert.layers[0].mlp[1].approximate == "tanh"    # the GELU those checkpoints were trained with
-    torch.save({**ck, "config": json.dumps(meta), "model": old_layout(old.state_dict())}, tmp_path / "old.pt")
-    assert CACPolicy.from_checkpoint(str(tmp_path / "old.pt"))[0].vlm.ground is None
-    # Resuming it with today's defaults (same flags, other model) must refuse, not switch the model,
-    # and so must resuming the old module layout (its optimiser state is in the old order).
-    os.replace(tmp_path / "old.pt", out / "stack_cac" / "ckpt.pt")
+    # Resuming with the same flags under other code defaults must refuse, not switch the model.
+    meta = json.loads(good["config"])
+    meta["policy"]["align_weight"] = 0.2
+    torch.save({**good, "config": json.dumps(meta)}, ck)
     with pytest.raises(ValueError, match="another model config"):
-        T.main(TINY + ["--steps", "1", "--data", str(data_dir), "--out", str(out), "--resume"])
-    os.replace(tmp_path / "layout.pt", out / "stack_cac" / "ckpt.pt")
-    with pytest.raises(ValueError, match="cannot be resumed"):
-        T.main(TINY + ["--steps", "1", "--data", str(data_dir), "--out", str(out), "--resume"])
+        T.main(TINY + ["--steps", "3", "--data", str(data_dir), "--out", str(out), "--resume"])
+    torch.save({**good, "format": "nanovla-1"}, ck)                 # what older code wrote
+    with pytest.raises(ValueError, match="its format is nanovla-1: evaluate it at the commit"):
+        load_policy(str(ck))
+    ck.write_bytes(ck.read_bytes()[:1000])                       # a torn file
+    with pytest.raises(ValueError, match="not a torch checkpoint, or it is damaged"):
+        load_policy(str(ck))
+    bad = tmp_path / "evil.pt"
+    torch.save({"format": "nanovla-2", "config": "{}", "model": {}, "x": object()}, bad)
+    with pytest.raises(ValueError, match="not a torch checkpoint"):   # weights_only refuses arbitrary objects
+        load_policy(str(bad))
+    with pytest.raises(FileNotFoundError):
+        load_policy(str(tmp_path / "nothere.pt"))
+    assert good["commit"] is None or good["commit"].split("-")[0].isalnum()   # the commit that trained it
 
 
 def test_same_weights_whether_the_caches_existed_or_not(tmp_path):
@@ -180,21 +152,24 @@ def test_eval_cli_writes_table_and_videos(data_dir, tmp_path, capsys):
     assert "Stacking SR" in (out / "eval_noise0.5.md").read_text()
     assert "failures by the phase they ended in" in capsys.readouterr().out        # an untrained policy fails
     assert list((out / "stack_cac").glob("rollout_*.gif"))
-    with pytest.raises(SystemExit):
-        E.main(["--out", str(out), "--perturb", "gravity=1"])
-    with pytest.raises(SystemExit, match="choose 1..10"):
-        E.main(["--out", str(out), "--n-action-steps", "11"])
-    with pytest.raises(SystemExit, match="overlap"):                # training seeds are 0..N-1 for --seed 0
-        E.main(["--out", str(out), "--seed", "0", "--episodes", "1"])
+    for argv, says in ((["--perturb", "gravity=1"], "unknown perturbation"), (["--n-action-steps", "11"], "choose 1..10"),
+                       (["--seed", "0", "--episodes", "1"], "overlap")):        # training seeds are 0..N-1 for --seed 0
+        capsys.readouterr()
+        with pytest.raises(SystemExit) as e:
+            E.main(["--out", str(out), *argv])
+        assert e.value.code == 2 and says in capsys.readouterr().err
 
 
 def test_outcomes_say_where_the_named_block_ended():
     class Scripted:                                   # the scripted expert behind the policy interface
-        def reset(self):
-            self.new_chunk = False
+        cfg = dataclasses.make_dataclass("Cfg", [("n_action_steps", int, 1)])()
 
-        def select_action(self, obs_list):
-            return [x.act(o) for x, o in zip(self.experts, obs_list)]
+        def obs_to_batch(self, obs_list):
+            return obs_list
+
+        def predict_action_chunk(self, obs_list, return_stats, z):
+            chunk = np.stack([x.act(o) for x, o in zip(self.experts, obs_list)])[:, None]      # (B, 1, A)
+            return torch.from_numpy(chunk), []
     envs = [E.sim_ur7e.UR7eEnv("stack")]
     policy = Scripted()
     policy.experts = [E.sim_ur7e.ScriptedExpert(envs[0])]
@@ -206,7 +181,7 @@ def test_outcomes_say_where_the_named_block_ended():
 def test_sensitivity_catches_a_policy_that_ignores_its_cameras(data_dir, tmp_path):
     out = tmp_path / "s"
     T.main(TINY + ["--steps", "2", "--data", str(data_dir), "--out", str(out)])
-    policy, _ = CACPolicy.from_checkpoint(str(out / "stack_cac" / "ckpt.pt"))
+    policy, _ = load_policy(str(out / "stack_cac" / "ckpt.pt"))
     with torch.no_grad():
         for prm in policy.parameters():          # a policy whose every input path is open
             prm.add_(torch.randn_like(prm) * 0.1)
@@ -223,6 +198,34 @@ def test_cli_rejects_unknown_choices(capsys):
         with pytest.raises(SystemExit):
             T.parse_args(bad)
         assert "choose from" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("flag, value", [("--steps", "-5"), ("--steps", "0"), ("--demos", "0"), ("--batch-size", "0"),
+                                         ("--oat-steps", "-1"), ("--save-every", "0"), ("--lr", "-0.001"), ("--steps", "many"),
+                                         ("--plus-p", "1.5"), ("--mem-self-frac", "2"), ("--latent-horizon", "0"),
+                                         ("--eval-episodes", "-1"), ("--keep-every", "7")])
+def test_train_refuses_out_of_range_numbers_in_one_line_before_any_work(flag, value, capsys, tmp_path):
+    with pytest.raises(SystemExit) as e:
+        T.main(["--out", str(tmp_path / "out"), "--data", str(tmp_path / "data"), flag, value])
+    err = capsys.readouterr().err.strip()
+    assert e.value.code == 2 and err.count("\n") == 0 and flag in err and value in err, err
+    assert not (tmp_path / "out").exists() and not (tmp_path / "data").exists()        # no work started
+
+
+def run_cli(*argv):
+    return subprocess.run([sys.executable, *argv], capture_output=True, text=True, cwd=ROOT, timeout=120)
+
+
+def test_bad_command_lines_end_in_one_plain_line_and_exit_2(tmp_path):
+    (tmp_path / "junk.pt").write_text("not a checkpoint at all")
+    for argv, says in ((["train.py", "--task", "stack", "--steps", "-5", "--out", str(tmp_path / "o")], "--steps must be >= 1"),
+                       (["eval.py", "--checkpoint", str(tmp_path / "nothere.pt")], "no checkpoint at"),
+                       (["eval.py", "--checkpoint", str(tmp_path / "junk.pt")], "is not a torch checkpoint")):
+        r = run_cli(*argv)
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and says in lines[0], r.stderr
+        assert "Traceback" not in r.stderr and "weights_only" not in r.stderr
+    assert not (tmp_path / "o").exists()
 
 
 def test_wilson_interval():
@@ -274,21 +277,10 @@ def test_shift_augmentation_is_an_edge_padded_crop_per_image():
     assert len(shifts) > 4                                               # and the shifts differ
 
 
-def test_light_augmentation_scales_each_image_within_its_range():
-    images = torch.full((16, 2, 12, 12, 3), 100, dtype=torch.uint8)
-    g = torch.Generator().manual_seed(0)
-    assert torch.equal(augment_images(images, g, pad=2), images)              # shifts of a flat image change nothing
-    out = augment_images(images, g, pad=2, light=0.5).float()
-    per_image = out.mean((2, 3, 4))                                      # (16, 2): one gain per image
-    assert torch.equal(out.amax((2, 3, 4)), out.amin((2, 3, 4)))         # uniform within an image
-    assert per_image.min() >= 100 * math.exp(-0.5) - 1 and per_image.max() <= 100 * math.exp(0.5) + 1
-    assert per_image.std() > 10                                          # and the gains differ
-
-
 def test_paper_pure_flags_switch_off_film_and_the_summary_path(data_dir, tmp_path):
     out = tmp_path / "pure"
     T.main(TINY + ["--steps", "1", "--no-film", "--no-summary-adaln", "--data", str(data_dir), "--out", str(out)])
-    policy, _ = CACPolicy.from_checkpoint(str(out / "stack_cac" / "ckpt.pt"))
+    policy, _ = load_policy(str(out / "stack_cac" / "ckpt.pt"))
     assert not policy.vlm.cfg.film and not hasattr(policy.vlm.stem, "film")
     assert not policy.cfg.summary_adaln and policy.expert.obs_in is None
     with_summary = CACPolicy(dataclasses.replace(policy.cfg, summary_adaln=True))
@@ -298,35 +290,6 @@ def test_paper_pure_flags_switch_off_film_and_the_summary_path(data_dir, tmp_pat
             p.expert.layers[0].ada.weight.normal_()            # zero-initialised: open it
         a, b = p.expert.modulation(t, summary)[0][0], p.expert.modulation(t, 0 * summary)[0][0]
         assert torch.equal(a, b) != reads
-
-
-def test_openpi_augmentation_crops_and_turns_the_front_camera_and_jitters_colour():
-    g = torch.Generator().manual_seed(0)
-    ramp = torch.arange(64.0).view(1, 64).expand(64, 64) * 3                   # a horizontal grey ramp
-    x = ramp.expand(6, 2, 3, 64, 64).clone()
-    a = openpi_augment(x, g)
-    assert a.shape == x.shape and a.min() >= 0 and a.max() <= 255
-    grey = lambda y: y.mean(2)                                                   # (B, V, H, W)
-    # Colour jitter moves every camera; only the front camera's geometry changes: its rows are
-    # no longer identical copies of the ramp (rotation), the wrist camera's still are.
-    assert (grey(a)[:, 1].std(1).amax() < 1e-3) and (grey(a)[:, 0].std(1).amax() > 1.0)
-    assert (a[:, 1].mean((1, 2, 3)) - x[:, 1].mean((1, 2, 3))).abs().max() > 1.0
-    same = openpi_augment(x, torch.Generator().manual_seed(5))
-    again = openpi_augment(x, torch.Generator().manual_seed(5))
-    assert torch.equal(same, again)                                              # seeded: reproducible
-
-
-def test_openpi_augmentation_is_on_only_when_asked_for():
-    img = (torch.arange(64.0).view(1, 64).expand(64, 64) * 3).to(torch.uint8)      # a horizontal ramp
-    tensors = {"images": img[None, None, :, :, None].expand(4, 2, 64, 64, 3).clone(), "text": torch.zeros(4, 3),
-               "state": torch.zeros(4, 1), **{k: torch.zeros(4, 1) for k in ("actions", "action_mask", "z_oat", "objects")}}
-
-    def rotated(*flags):             # the front image's rows differ only if it was turned
-        args = T.parse_args(list(flags))
-        x = T.get_batch(tensors, torch.arange(4), torch.Generator().manual_seed(0), args, torch.device("cpu"))
-        return x["images"][:, 0].float().mean(-1).std(1).amax().item() > 1.0
-    assert not rotated("--setting", "plus") and not rotated("--setting", "clean")
-    assert rotated("--setting", "plus", "--openpi-aug", "on") and rotated("--openpi-aug", "on")
 
 
 def test_plus_setting_trains_on_perturbed_scenes_and_the_suite_reports_every_condition(tmp_path, capsys):
@@ -347,8 +310,9 @@ def test_plus_setting_trains_on_perturbed_scenes_and_the_suite_reports_every_con
     table = (out / "eval_suite_plus.md").read_text()
     assert all(col in table for col in ("Camera", "Robot", "Language", "Light", "Background", "Noise", "Layout",
                                         "Avg.", "Unseen words", "Combined", "Grounding"))
-    with pytest.raises(SystemExit, match="drop --perturb"):
+    with pytest.raises(SystemExit):
         E.main(["--out", str(out), "--suite", "plus", "--perturb", "noise=1"])
+    assert "drop --perturb" in capsys.readouterr().err
 
 
 def test_coarse_to_fine_figure_finds_the_runs_tokenizer(data_dir, tmp_path):
@@ -358,7 +322,12 @@ def test_coarse_to_fine_figure_finds_the_runs_tokenizer(data_dir, tmp_path):
     T.main(TINY + ["--steps", "1", "--data", str(data_dir), "--out", str(out)])
     ckpt = str(out / "stack_cac" / "ckpt.pt")
     coarse_to_fine.main(["--checkpoint", ckpt, "--data", str(data_dir), "--png", str(tmp_path / "c.png")])
-    assert (tmp_path / "c.png").stat().st_size > 1000
+    import matplotlib.pyplot as plt
+    for ax in plt.gcf().axes:                          # per frame: the demo and three decodes of 10 actions
+        assert [ln.get_label() for ln in ax.lines] == ["demo", "OAT k=2", "OAT k=8", "OAT(z_hat)"]
+        assert all(len(ln.get_xdata()) == 10 for ln in ax.lines)
+        assert not np.allclose(ax.lines[0].get_ydata(), ax.lines[3].get_ydata())   # an untrained z_hat is off
+    assert (tmp_path / "c.png").exists()
     with pytest.raises(SystemExit, match="no tokenizer"):
         coarse_to_fine.main(["--checkpoint", ckpt, "--data", str(tmp_path), "--png", str(tmp_path / "d.png")])
 
@@ -370,7 +339,7 @@ def test_latent_probe_reads_the_oracle_code_only_where_the_variant_reads_latents
     for variant in ("cac", "baseline"):
         T.main(TINY + ["--steps", "1", "--variant", variant, "--data", str(data_dir), "--out", str(tmp_path)])
         paths[variant] = str(tmp_path / f"stack_{variant}" / "ckpt.pt")
-    policy, _ = CACPolicy.from_checkpoint(paths["cac"])
+    policy, _ = load_policy(paths["cac"])
     frames = latent_probe.probe_frames("stack", None, 1, E.TEST_SEED0, 10)
     b = policy.obs_to_batch([f[0] for f in frames[:3]])
     noise, z = torch.randn(3, 10, 5), torch.rand(3, 8, 4) * 2 - 1

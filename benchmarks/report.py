@@ -1,0 +1,154 @@
+"""Render README's result tables from results/*.json, so that no figure there is typed by hand.
+
+    python benchmarks/report.py           # rewrite every block between its markers in README.md
+    python benchmarks/report.py --check   # exit 1 if README differs from the rendering (a test runs this)
+
+A block sits between `<!-- report:NAME -->` and `<!-- /report:NAME -->`; NAME is a key of
+BLOCKS below. Each block names the results file and the command behind it.
+"""
+import argparse
+import json
+import os
+import re
+import sys
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+from ablation import paired_difference, reference, seed_outcomes, seed_t_interval, table  # noqa: E402
+from eval import DIMENSIONS, SUITE  # noqa: E402
+
+README = os.path.join(ROOT, "README.md")
+METRIC = {"stack": "Stacking SR", "pick_place": "Full SR"}
+
+
+def load(name):
+    with open(os.path.join(ROOT, "results", name)) as f:
+        return json.load(f)
+
+
+def clean_table():
+    """The default runs on 200 held-out test episodes each (results/eval_test_default.json)."""
+    lines = ["| task | variant | trained at | episodes | success (95% Wilson CI) | task score | mean length |",
+             "|---|---|---|---|---|---|---|"]
+    for r in sorted(load("eval_test_default.json"), key=lambda r: r["task"]):
+        k = round(r["success"] * r["episodes"])
+        lines.append(f"| {r['task']} | {r['variant']} | {r['commit']} | {r['episodes']} | {METRIC[r['task']]} "
+                     f"{r['success']:.1%} [{r['ci95'][0]:.1%}, {r['ci95'][1]:.1%}] ({k}/{r['episodes']}) | "
+                     f"{r['task_score']:.2f} | {r['mean_length']:.1f} |")
+    return "\n".join(lines) + "\n\n*`results/eval_test_default.json`: `python eval.py --episodes 200` on the two runs.*"
+
+
+def matrix():
+    records = load("ablation.json")
+    per = {c: table(records, c) for c in SUITE}
+    return per, sorted({k for t in per.values() for k in t})
+
+
+def plus_table():
+    """cac and baseline, plus-trained: the mean over training seeds (results/ablation.json)."""
+    per, rows = matrix()
+    cols = ["Clean", *DIMENSIONS]
+    lines = ["| task | variant | seeds | " + " | ".join(cols) + " | Avg. |", "|---" * (len(cols) + 4) + "|"]
+    for key in rows:
+        if key[1] not in ("cac", "baseline") or key[2] != "plus":
+            continue
+        cell = lambda c: f"{np.mean([v.mean() for v in per[c][key].values()]):.0%}"
+        avg = np.mean([v.mean() for v in seed_outcomes(per, key, "Avg.").values()])
+        lines.append(f"| {key[0]} | {key[1]} | {len(per['Clean'][key])} | " + " | ".join(cell(c) for c in cols)
+                     + f" | **{avg:.1%}** |")
+    return "\n".join(lines) + ("\n\n*`results/ablation.json` (test seeds, 100 episodes per condition and training "
+                               "seed): `python benchmarks/ablation.py --analyse-only`.*")
+
+
+def comparison_table():
+    """cac minus every other row of the matrix, paired by training seed."""
+    per, rows = matrix()
+    lines = ["| task | cac minus | setting | seeds | Avg. [seed-level t 95%] | bootstrap 95% | Clean [t 95%] | "
+             "dimensions whose t-interval misses zero |", "|---|---|---|---|---|---|---|---|"]
+    name = {"plus": "plus", "pure": "paper-pure", "zero-shot": "zero-shot", "hl20": "plus", "hl30": "plus"}
+    for key in rows:
+        ref = reference(key)
+        if key == ref or ref not in rows:
+            continue
+        pair = lambda c: (seed_outcomes(per, ref, c), seed_outcomes(per, key, c))
+        avg, boot, clean = seed_t_interval(*pair("Avg.")), paired_difference(*pair("Avg.")), seed_t_interval(*pair("Clean"))
+        dims = [(d, seed_t_interval(*pair(d))) for d in DIMENSIONS]
+        miss = ", ".join(f"{d.lower()} {m:+.0%} [{lo:+.0%}, {hi:+.0%}]" for d, (m, lo, hi, _) in dims if lo > 0 or hi < 0)
+        if avg[3] < 3:                      # one degree of freedom: an interval, but no verdict to mark
+            miss = "- (too few seeds)"
+        strong = "**" if (avg[1] > 0 or avg[2] < 0) and avg[3] >= 3 else ""
+        row = f"`{key[1]}`" + (f", H_l = {key[2][2:]}" if key[2].startswith("hl") else "")
+        lines.append(f"| {key[0]} | {row} | {name[key[2]]} | {avg[3]} | {strong}{avg[0]:+.1%} [{avg[1]:+.1%}, "
+                     f"{avg[2]:+.1%}]{strong} | [{boot[1]:+.1%}, {boot[2]:+.1%}] | {clean[0]:+.1%} [{clean[1]:+.1%}, "
+                     f"{clean[2]:+.1%}] | {miss or 'none'} |")
+    return "\n".join(lines)
+
+
+def gate_table():
+    """The gate by task phase and expert layer, and the conditioning strength over the flow steps
+    (results/eval_test_default.json, the default runs' 200 test episodes)."""
+    lines = ["| task | phase | chunks | gate g, layers 1 / 2 / 3 (mean over flow steps) | "
+             "\\|\\|g*u\\|\\|/\\|\\|x\\|\\|, first -> last flow step |", "|---|---|---|---|---|"]
+    for r in sorted(load("eval_test_default.json"), key=lambda r: r["task"]):
+        for ph in ("approach", "grasp", "move", "drop"):
+            p = r["gate_profile"][ph]
+            gate, st = np.array(p["gate"]), np.array(p["strength"]).mean(1)          # (steps, layers), (steps,)
+            lines.append(f"| {r['task']} | {ph} | {p['chunks']} | " + " / ".join(f"{g:.3f}" for g in gate.mean(0))
+                         + f" | {st[0]:.2f} -> {st[-1]:.2f} |")
+    return "\n".join(lines)
+
+
+def params_line():
+    """Parameter counts of the default model, built here (no results file: the code is the source)."""
+    import torch
+    import sim_ur7e
+    from expert import CACPolicy, PolicyConfig
+    from oat import OAT, OATConfig
+    from vlm import VLMConfig
+    torch.manual_seed(0)
+    p = CACPolicy(PolicyConfig(vlm=VLMConfig(vocab=tuple(sim_ur7e.instruction_vocabulary()))))
+    n = lambda m: sum(x.numel() for x in m.parameters())
+    cac = sum(n(layer.cac) for layer in p.expert.layers)
+    return (f"Parameters of the default model (width {p.cfg.vlm.width}, {p.cfg.vlm.layers} layers; rendered by "
+            f"`python benchmarks/report.py` from the code): policy {n(p) / 1e6:.2f}M = VLM {n(p.vlm) / 1e6:.2f}M + "
+            f"expert {n(p.expert) / 1e6:.2f}M (CAC modules {cac / 1e6:.2f}M) + phi_c {n(p.phi_c) / 1e3:.1f}k; "
+            f"OAT tokenizer {n(OAT(OATConfig())) / 1e6:.2f}M.")
+
+
+BLOCKS = {"clean": clean_table, "plus": plus_table, "comparison": comparison_table, "gate": gate_table,
+          "params": params_line}
+
+
+def render(text):
+    """README text with every block re-rendered; KeyError for a block that BLOCKS lacks."""
+    def fill(m):
+        return f"<!-- report:{m.group(1)} -->\n{BLOCKS[m.group(1)]()}\n<!-- /report:{m.group(1)} -->"
+    return re.sub(r"<!-- report:(\w+) -->\n(?:.*?\n)?<!-- /report:\1 -->", fill, text, flags=re.S)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--check", action="store_true", help="do not write; exit 1 if README.md differs from the rendering")
+    ap.add_argument("--readme", default=README, help="the Markdown file whose blocks are rendered")
+    args = ap.parse_args(argv)
+    text = open(args.readme).read()
+    out = render(text)
+    missing = set(BLOCKS) - set(re.findall(r"<!-- report:(\w+) -->", text))
+    if missing:
+        raise SystemExit(f"{args.readme} lacks the block(s) {sorted(missing)}")
+    if args.check:
+        if out != text:
+            print(f"{args.readme}: a rendered block differs from results/; run python benchmarks/report.py")
+            return 1
+        return 0
+    with open(args.readme, "w") as f:
+        f.write(out)
+    print(f"rendered {len(BLOCKS)} blocks into {args.readme}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

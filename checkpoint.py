@@ -1,0 +1,87 @@
+"""Checkpoints: what train.py writes and everything else loads.
+
+A checkpoint is a dict saved with torch.save: the EMA weights ("model"), the training state
+(weights, optimiser, RNG streams, step) for --resume, and the resolved config as JSON. It is
+loaded with weights_only=True, so a checkpoint cannot run code; a file that is not one, a
+config from another code version, or weights that do not fit their config get a clear error.
+"""
+import json
+import os
+import subprocess
+from dataclasses import asdict
+
+import torch
+
+from expert import CACPolicy, PolicyConfig, resolved
+from vlm import VLMConfig
+
+FORMAT = "nanovla-2"      # 2: the flow-draw tiling left the config (nanovla-1: before 2026-12-18)
+
+
+def save_atomic(obj, path):
+    """torch.save to a temp file, then rename: an interrupted save never leaves a torn file
+    (train.py removes the temp files a killed save leaves behind)."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = f"{path}.tmp{os.getpid()}"
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def git_commit(code=os.path.dirname(os.path.abspath(__file__))):
+    """The short hash of the checkout at `code`, "-dirty" if its tracked files changed; None
+    outside git. Checkpoints and results records carry it, so a reader can rebuild them."""
+    run = lambda *a: subprocess.run(["git", *a], cwd=code, capture_output=True, text=True)
+    try:
+        head, dirty = run("rev-parse", "--short", "HEAD"), run("status", "--porcelain", "--untracked-files=no")
+    except OSError:
+        return None
+    return head.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "") if head.returncode == 0 else None
+
+
+def config_from_json(text):
+    """A checkpoint's stored config -> PolicyConfig. Every field must be there, and no other:
+    a config from other code would otherwise load under today's defaults, silently changed."""
+    d = json.loads(text)["policy"]
+    tup = lambda x: {k: tuple(v) if isinstance(v, list) else v for k, v in x.items()}
+    for cls, got in ((PolicyConfig, d), (VLMConfig, d.get("vlm", {}))):
+        want = set(cls.__dataclass_fields__)
+        if set(got) != want:
+            raise ValueError(f"its {cls.__name__} differs from this code's (missing {sorted(want - set(got))}, "
+                             f"unknown {sorted(set(got) - want)})")
+    return PolicyConfig(**{**tup(d), "vlm": VLMConfig(**tup(d["vlm"]))})
+
+
+def load_policy(path, device="cpu", expect_run=None, expect_policy=None):
+    """-> (EMA policy in eval mode, raw checkpoint dict with its parsed config as "meta").
+    expect_run (train.py's settings) and expect_policy (a PolicyConfig) guard a resumed run:
+    the same flags under other code defaults must not silently switch the model."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    try:
+        ck = torch.load(path, map_location=device, weights_only=True)
+    except Exception:            # torch's own message advises weights_only=False: wrong for an unknown file
+        raise ValueError(f"{path} is not a torch checkpoint, or it is damaged") from None
+    if not isinstance(ck, dict) or ck.get("format") != FORMAT:
+        got = ck.get("format") if isinstance(ck, dict) else None
+        raise ValueError(f"{path} is not a {FORMAT} checkpoint" + (f" (its format is {got}: evaluate it at the "
+                         "commit that trained it)" if got else ""))
+    meta = ck["meta"] = json.loads(ck["config"])
+    if expect_run is not None and meta["run"] != json.loads(json.dumps(expect_run)):
+        diff = sorted(k for k in set(meta["run"]) | set(expect_run) if meta["run"].get(k) != expect_run.get(k))
+        raise ValueError(f"checkpoint {path} was made with other settings ({', '.join(diff)}): "
+                         f"{ {k: meta['run'].get(k) for k in diff} } vs { {k: expect_run.get(k) for k in diff} }")
+    try:
+        policy = CACPolicy(config_from_json(ck["config"])).to(device)
+    except (ValueError, TypeError) as e:
+        raise ValueError(f"checkpoint {path}: {e}; evaluate it at the commit that trained it") from None
+    if expect_policy is not None:
+        theirs, ours = (json.loads(json.dumps(asdict(c))) for c in (policy.cfg, resolved(expect_policy)))
+        if theirs != ours:
+            diff = sorted(k for k in ours if theirs.get(k) != ours[k])
+            raise ValueError(f"checkpoint {path} has another model config ({', '.join(diff)}); "
+                             "use another --out or delete it")
+    try:
+        policy.load_state_dict(ck["model"])
+    except RuntimeError as e:
+        raise ValueError(f"checkpoint {path} does not match its own config: {e}") from None
+    return policy.eval(), ck
