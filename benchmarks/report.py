@@ -31,14 +31,19 @@ def load(name):
 
 def clean_table():
     """The default runs on 200 held-out test episodes each (results/eval_test_default.json)."""
-    lines = ["| task | variant | trained at | episodes | success (95% Wilson CI) | task score | mean length |",
-             "|---|---|---|---|---|---|---|"]
+    # The same checkpoints' clean rows of the suite on validation seeds, where the recipe was chosen.
+    val = {r["checkpoint"]: r["conditions"]["Clean"] for f in ("stack", "pick_place")
+           for r in load(f"suite_plus_val_{f}_channel.json")}
+    lines = ["| task | variant | trained at | test episodes | success (95% Wilson CI) | task score | mean length | "
+             "validation |", "|---|---|---|---|---|---|---|---|"]
     for r in sorted(load("eval_test_default.json"), key=lambda r: r["task"]):
-        k = round(r["success"] * r["episodes"])
+        k, v = round(r["success"] * r["episodes"]), val[r["checkpoint"]]
         lines.append(f"| {r['task']} | {r['variant']} | {r['commit']} | {r['episodes']} | {METRIC[r['task']]} "
                      f"{r['success']:.1%} [{r['ci95'][0]:.1%}, {r['ci95'][1]:.1%}] ({k}/{r['episodes']}) | "
-                     f"{r['task_score']:.2f} | {r['mean_length']:.1f} |")
-    return "\n".join(lines) + "\n\n*`results/eval_test_default.json`: `python eval.py --episodes 200` on the two runs.*"
+                     f"{r['task_score']:.2f} | {r['mean_length']:.1f} | {v['success']:.0%} of {v['episodes']} |")
+    return "\n".join(lines) + ("\n\n*`results/eval_test_default.json` (`python eval.py --episodes 200` on the two "
+                               "runs) and, for validation (seeds from 500000), the Clean rows of "
+                               "`results/suite_plus_val_*_channel.json`.*")
 
 
 def matrix():
