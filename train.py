@@ -45,7 +45,16 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=0, help="seed for demos, init and sampling")
     p.add_argument("--steps", type=int, default=6000, help="policy optimisation steps")
     p.add_argument("--batch-size", type=int, default=64, help="global batch size (split across DDP ranks)")
-    p.add_argument("--lr", type=float, default=2.5e-3, help="peak AdamW learning rate (200-step warmup, then cosine)")
+    p.add_argument("--lr", type=float, default=2.5e-3, help="peak learning rate (a 200-step warmup, then --schedule)")
+    p.add_argument("--schedule", default="cosine", choices=("cosine", "wsd"),
+                   help="LR after the warmup: cosine decay to 0, or warmup-stable-decay (flat, linear to 0 in the last 20%%)")
+    p.add_argument("--optimizer", default="adamw", choices=("adamw", "muon"),
+                   help="muon: torch.optim.Muon for the transformer blocks' 2-D weights, AdamW for the rest")
+    p.add_argument("--ema", type=float, default=0.999,
+                   help="the EMA decay's cap (it ramps up as (1 + step) / (10 + step)); 0.999 averages ~1000 steps")
+    p.add_argument("--minutes", type=float, default=0.0,
+                   help="a time budget for the whole run: --steps then follow from a training step timed here, after "
+                        "the demos and the tokenizer (0 = off: the fixed --steps, the same on every machine)")
     p.add_argument("--demos", type=int, default=1000, help="scripted demonstrations to generate")
     p.add_argument("--oat-steps", type=int, default=1500, help="OAT tokenizer training steps")
     p.add_argument("--eval-episodes", type=int, default=20, help="held-out episodes at the end (0 = skip)")
@@ -93,7 +102,8 @@ def parse_args(argv=None):
 RANGES = {"seed": (0, None), "steps": (1, None), "batch_size": (1, None), "lr": (1e-8, 1.0), "demos": (1, None),
           "oat_steps": (1, None), "eval_episodes": (0, None), "width": (8, None), "layers": (1, None),
           "heads": (1, None), "mem_self_frac": (0.0, 1.0), "ground_weight": (0.0, None), "norm_quantile": (0.0, 0.49),
-          "latent_horizon": (1, None), "plus_p": (0.0, 1.0), "save_every": (1, None), "keep_every": (0, None)}
+          "latent_horizon": (1, None), "plus_p": (0.0, 1.0), "save_every": (1, None), "keep_every": (0, None),
+          "ema": (0.0, 0.99999), "minutes": (0.0, None)}
 
 
 def check_ranges(args, ranges):
@@ -206,9 +216,13 @@ def get_batch(tensors, i, g, args, device):
 
 
 def lr_at(step, args):
-    warm = 200
+    """The peak LR times the schedule: a linear warmup, then cosine decay to 0, or (wsd:
+    warmup-stable-decay, arXiv 2404.06395) flat until the last fifth and linear to 0 there."""
+    warm = 200 if args.schedule == "cosine" else min(200, args.steps // 10)
     if step < warm:
         return args.lr * (step + 1) / warm
+    if args.schedule == "wsd":
+        return args.lr * min(1.0, (args.steps - step) / max(1, 0.2 * args.steps))
     return args.lr * 0.5 * (1 + math.cos(math.pi * (step - warm) / max(1, args.steps - warm)))
 
 
@@ -219,12 +233,44 @@ def run_key(args):
 
 
 def make_optimizer(policy, args):
-    """AdamW; no weight decay on norms, biases, position tables, queries and slot embeddings."""
+    """AdamW; no weight decay on norms, biases, position tables, queries and slot embeddings.
+    --optimizer muon: Muon (torch.optim.Muon, as in the NanoGPT speedrun) for the 2-D weights
+    of the transformer blocks (VLM, ViT, expert), AdamW for the rest (stem, embeddings, heads)."""
+    hidden = lambda n, p: p.ndim == 2 and n.startswith(("vlm.blocks.", "vlm.vit.", "expert.layers."))
+    muon = [p for n, p in policy.named_parameters() if args.optimizer == "muon" and hidden(n, p)]
     decay, no_decay = [], []
     for n, p in policy.named_parameters():
-        (no_decay if p.ndim < 2 or "pos" in n or "queries" in n or "slot" in n else decay).append(p)
-    return torch.optim.AdamW([{"params": decay, "weight_decay": 0.01}, {"params": no_decay, "weight_decay": 0.0}],
-                             lr=args.lr, betas=(0.9, 0.95), fused=True)  # fused: the optimiser step ~5x faster
+        if not any(p is q for q in muon):
+            (no_decay if p.ndim < 2 or "pos" in n or "queries" in n or "slot" in n else decay).append(p)
+    adamw = torch.optim.AdamW([{"params": decay, "weight_decay": 0.01}, {"params": no_decay, "weight_decay": 0.0}],
+                              lr=args.lr, betas=(0.9, 0.95), fused=True)  # fused: the optimiser step ~5x faster
+    if not muon:
+        return adamw
+    # match_rms_adamw scales each update to AdamW's RMS, so the one schedule of --lr drives both.
+    return Optimizers(adamw, torch.optim.Muon(muon, lr=args.lr, weight_decay=0.01, adjust_lr_fn="match_rms_adamw"))
+
+
+class Optimizers:
+    """Several optimisers stepped as one (Muon for the hidden matrices, AdamW for the rest)."""
+
+    def __init__(self, *opts):
+        self.opts = opts
+        self.param_groups = [g for o in opts for g in o.param_groups]
+
+    def zero_grad(self, set_to_none=True):
+        for o in self.opts:
+            o.zero_grad(set_to_none=set_to_none)
+
+    def step(self):
+        for o in self.opts:
+            o.step()
+
+    def state_dict(self):
+        return {"optimizers": [o.state_dict() for o in self.opts]}
+
+    def load_state_dict(self, sd):
+        for o, s in zip(self.opts, sd["optimizers"]):
+            o.load_state_dict(s)
 
 
 class Trainer:
@@ -266,7 +312,7 @@ class Trainer:
 
     def update_ema(self):
         with torch.no_grad():
-            d = min(0.999, (1 + self.step) / (10 + self.step))
+            d = min(self.args.ema, (1 + self.step) / (10 + self.step))
             torch._foreach_lerp_(list(self.ema.parameters()), list(self.policy.parameters()), 1 - d)
 
 
@@ -333,6 +379,35 @@ def forecast_minutes(args, device):
             "eval": args.eval_episodes * 2 * episode / 60}
 
 
+def budget_steps(policy, tensors, args, elapsed_s, ckpt_path, device):
+    """--minutes: the steps that fill what the budget leaves after the demos, the tokenizer and the
+    final check, from a few training steps timed here on a throwaway copy (the run's RNG streams
+    untouched). A resumed run keeps the steps its checkpoint was started with."""
+    if args.resume and os.path.exists(ckpt_path):
+        return json.loads(torch.load(ckpt_path, map_location="cpu", weights_only=True)["config"])["run"]["steps"], 0.0
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+        copy = CACPolicy(policy.cfg).to(device)
+        copy.load_state_dict(policy.state_dict())
+        opt, g = make_optimizer(copy, args), torch.Generator().manual_seed(1)
+
+        def step():
+            i = torch.randint(len(tensors["images"]), (args.batch_size,), generator=g)
+            loss = copy(get_batch(tensors, i, g, args, device))[1]
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        step()                                                         # the first step pays for allocation
+        t0 = time.perf_counter()
+        for _ in range(3):
+            step()
+        step_s = (time.perf_counter() - t0) / 3 * 1.05                 # + clipping, the EMA and checkpoints
+    left = args.minutes * 60 - elapsed_s - 1.5 * args.eval_episodes     # ~1.5 s an episode for the final check
+    if left < 10 * step_s:
+        refuse(f"--minutes {args.minutes} leaves no time to train: the demos and the tokenizer took "
+               f"{elapsed_s / 60:.1f} min and a step takes {step_s:.2f} s here")
+    return int(left / step_s), step_s
+
+
 def setup_device(args):
     """(device, rank, world). torchrun sets WORLD_SIZE; gloo on CPU, nccl on CUDA."""
     want_cuda = args.device == "cuda" or (args.device == "auto" and torch.cuda.is_available())
@@ -391,6 +466,13 @@ def main(argv=None):
     oat = on_rank0_first(rank, world, lambda: train_oat(z_chunks, z_masks, policy.normalizer, args, key, device, log))
     tensors = training_tensors(data, policy, oat, chunks, masks, z_chunks, device)
     del oat, data
+    if args.minutes > 0:
+        steps = [budget_steps(policy, tensors, args, time.time() - t_start, os.path.join(run_dir, "ckpt.pt"), device)]
+        if world > 1:
+            dist.broadcast_object_list(steps, src=0)                  # every rank trains as many steps
+        args.steps, step_s = steps[0]
+        log(f"budget: {args.minutes:g} min in all: {args.steps} policy steps" +
+            (f" at {1000 * step_s:.0f} ms a step (timed here)" if step_s else " (the checkpoint's)"))
     # 4. Train the policy (resumable), 5. a short held-out evaluation of the EMA weights.
     trainer = Trainer(policy, args, args.task, rank, world, os.path.join(run_dir, "ckpt.pt"))
     if args.resume and os.path.exists(trainer.path):

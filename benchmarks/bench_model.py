@@ -3,6 +3,7 @@ and without it), training step ms at the default batch, and the achieved FLOP ra
 against a plain fp32 matmul measured in the same run (--levers: cheaper shapes; --bf16: CPU
 bf16 autocast).  Run: python benchmarks/bench_model.py"""
 import argparse
+import json
 import os
 import sys
 import time
@@ -82,16 +83,17 @@ def train_step_fn(policy, batch, bf16=False):
 
 
 def levers(args, rounds=4):
-    """Training-step ms of each LEVERS shape and its ratio to the default, round by round."""
+    """Training-step ms of each shape (LEVERS, or --shapes) and its ratio to the default, round by round."""
+    shapes = [{}] + json.loads(args.shapes) if args.shapes else LEVERS
     steps = []
-    for kw in LEVERS:
+    for kw in shapes:
         torch.manual_seed(0)
         vlm = VLMConfig(vocab=tuple(sim_ur7e.instruction_vocabulary()), **kw)
         policy = CACPolicy(PolicyConfig(variant=args.variant, vlm=vlm))
         policy.normalizer.fit(torch.rand(100, 5))
         n_params = sum(p.numel() for p in policy.parameters())
         steps.append((kw, n_params, train_step_fn(policy, make_batch(policy, args.batch_size))))
-    ms = [[] for _ in LEVERS]
+    ms = [[] for _ in shapes]
     for r in range(rounds):
         for i, (_, _, step) in enumerate(steps):
             ms[i].append(1000 * timed(step, 5))
@@ -143,6 +145,8 @@ def main():
                     "VLM shapes (MLP ratio, ViT block, depth, width), in turns with the default")
     ap.add_argument("--bf16", action="store_true", help="only time the training step in fp32 against CPU bf16 "
                     "autocast, in turns (fast where the CPU has AMX)")
+    ap.add_argument("--shapes", help='with --levers: a JSON list of VLMConfig overrides to time against the default '
+                    'instead of the built-in ones, e.g. \'[{"width": 96, "layers": 2}, {"patch": 32}]\'')
     args = ap.parse_args()
     if args.levers:
         return levers(args)

@@ -368,3 +368,44 @@ def test_latent_probe_reads_the_oracle_code_only_where_the_variant_reads_latents
     assert np.array_equal(twin.clean_obs(1)[0]["images"], clean["images"]) and not np.array_equal(obs["images"], clean["images"])
     with pytest.raises(SystemExit, match="no path to intervene"):
         C.main(["--checkpoint", paths["baseline"], "--episodes", "1", "--out", out + "_c"])
+
+
+def test_wsd_schedule_warms_up_stays_flat_then_decays_linearly_to_zero():
+    args = T.parse_args(["--schedule", "wsd", "--steps", "1000", "--lr", "1e-3"])
+    lr = [T.lr_at(s, args) for s in range(1000)]
+    assert lr[0] == 1e-3 / 100 and lr[99] == 1e-3                         # warmup: a tenth of a short run
+    assert all(v == 1e-3 for v in lr[100:800])                             # stable
+    assert np.allclose(np.diff(lr[800:]), -1e-3 / 200) and 0 < lr[-1] <= 1e-3 / 200   # linear to 0
+    cosine = T.parse_args(["--steps", "1000", "--lr", "1e-3"])
+    assert T.lr_at(199, cosine) == 1e-3 and np.isclose(T.lr_at(600, cosine), 1e-3 / 2)   # the default: cosine
+
+
+def test_muon_takes_the_hidden_matrices_and_its_state_resumes(data_dir, tmp_path):
+    args = T.parse_args(["--optimizer", "muon"])
+    torch.manual_seed(0)
+    policy = CACPolicy(T.PolicyConfig(vlm=T.VLMConfig(width=32, heads=2, layers=1, vocab=("stack",))))
+    opt = T.make_optimizer(policy, args)
+    muon, adamw = opt.opts[1].param_groups[0]["params"], [p for g in opt.opts[0].param_groups for p in g["params"]]
+    names = {id(p): n for n, p in policy.named_parameters()}
+    assert all(p.ndim == 2 and names[id(p)].startswith(("vlm.blocks.", "vlm.vit.", "expert.layers.")) for p in muon)
+    assert len(muon) > 10 and len(muon) + len(adamw) == len(list(policy.parameters()))   # each parameter once
+    assert any(names[id(p)] == "vlm.word_emb.weight" for p in adamw)                     # embeddings stay AdamW
+    common = TINY + ["--optimizer", "muon", "--schedule", "wsd", "--data", str(data_dir)]
+    T.main(common + ["--steps", "6", "--out", str(tmp_path / "a")])
+    T.main(common + ["--steps", "3", "--out", str(tmp_path / "b")])
+    ck = torch.load(tmp_path / "b" / "stack_cac" / "ckpt.pt", weights_only=True)
+    assert len(ck["optimizer"]["optimizers"]) == 2
+
+
+def test_minutes_budget_sets_the_steps_and_a_resumed_run_keeps_them(data_dir, tmp_path, capsys):
+    out = tmp_path / "m"
+    T.main(TINY + ["--minutes", "0.25", "--data", str(data_dir), "--out", str(out)])
+    printed = capsys.readouterr().out
+    steps = int(printed.split("budget: 0.25 min in all: ")[1].split(" policy steps")[0])
+    ck = torch.load(out / "stack_cac" / "ckpt.pt", weights_only=True)
+    assert steps >= 10 and ck["step"] == steps and json.loads(ck["config"])["run"]["steps"] == steps
+    T.main(TINY + ["--minutes", "0.25", "--data", str(data_dir), "--out", str(out), "--resume"])
+    assert "(the checkpoint's)" in capsys.readouterr().out               # resumed: the same steps, none left
+    with pytest.raises(SystemExit):
+        T.main(TINY + ["--minutes", "0.0001", "--data", str(data_dir), "--out", str(tmp_path / "n")])
+    assert "leaves no time to train" in capsys.readouterr().err
