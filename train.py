@@ -65,6 +65,11 @@ def parse_args(argv=None):
     p.add_argument("--width", type=int, default=VLMConfig.width, help="transformer width D")
     p.add_argument("--layers", type=int, default=VLMConfig.layers, help="VLM transformer depth (the expert matches it)")
     p.add_argument("--heads", type=int, default=VLMConfig.heads, help="attention heads (VLM, expert and CAC)")
+    p.add_argument("--mlp-ratio", type=int, default=VLMConfig.mlp_ratio, help="every transformer MLP is D -> ratio*D -> D")
+    p.add_argument("--patch", type=int, default=VLMConfig.patch,
+                   help="pixels per image patch side: (64 / patch)^2 tokens per camera, plus its global token")
+    p.add_argument("--stem", type=int, nargs="+", default=list(VLMConfig.stem),
+                   help="channels of the stride-2 stem convs (patch must be 2^len(stem) times a whole number)")
     p.add_argument("--mem-self-frac", type=float, default=PolicyConfig.mem_self_frac,
                    help="fraction of samples trained with the VLM's own z_hat (not z_oat) as the expert's memory")
     p.add_argument("--ground-weight", type=float, default=PolicyConfig.ground_weight,
@@ -103,7 +108,7 @@ RANGES = {"seed": (0, None), "steps": (1, None), "batch_size": (1, None), "lr": 
           "oat_steps": (1, None), "eval_episodes": (0, None), "width": (8, None), "layers": (1, None),
           "heads": (1, None), "mem_self_frac": (0.0, 1.0), "ground_weight": (0.0, None), "norm_quantile": (0.0, 0.49),
           "latent_horizon": (1, None), "plus_p": (0.0, 1.0), "save_every": (1, None), "keep_every": (0, None),
-          "ema": (0.0, 0.99999), "minutes": (0.0, None)}
+          "ema": (0.0, 0.99999), "minutes": (0.0, None), "mlp_ratio": (1, None), "patch": (1, 64)}
 
 
 def check_ranges(args, ranges):
@@ -118,6 +123,7 @@ def check_ranges(args, ranges):
 def build_policy(args, data, device):
     """The policy, its config and its action normaliser, fitted on relative chunks."""
     vlm_cfg = VLMConfig(width=args.width, layers=args.layers, heads=args.heads, film=not args.no_film,
+                        mlp_ratio=args.mlp_ratio, patch=args.patch, stem=tuple(args.stem),
                         image_norm=args.image_norm, vocab=tuple(sim_ur7e.instruction_vocabulary()),
                         ground_dim=data["objects"].shape[1] if args.ground_weight > 0 else 0)
     cfg = PolicyConfig(variant=args.variant, vlm=vlm_cfg, action_dim=data["actions"].shape[-1],
