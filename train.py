@@ -28,6 +28,8 @@ import sim_ur7e
 from demos import demo_cache, load_or_make_demos, make_chunks
 from eval import evaluate, refuse
 from progress import Progress, machine_line
+from runtime import (Optimizers, check_ranges, forecast_minutes, on_rank0_first, remove_stale_temp_files,
+                     setup_device, timed)
 from checkpoint import FORMAT, config_from_json, git_commit, load_policy, save_atomic
 from expert import VARIANTS, CACPolicy, PolicyConfig
 from oat import OAT, OATConfig
@@ -109,14 +111,6 @@ RANGES = {"seed": (0, None), "steps": (1, None), "batch_size": (1, None), "lr": 
           "heads": (1, None), "mem_self_frac": (0.0, 1.0), "ground_weight": (0.0, None), "norm_quantile": (0.0, 0.49),
           "latent_horizon": (1, None), "plus_p": (0.0, 1.0), "save_every": (1, None), "keep_every": (0, None),
           "ema": (0.0, 0.99999), "minutes": (0.0, None), "mlp_ratio": (1, None), "patch": (1, 64)}
-
-
-def check_ranges(args, ranges):
-    for name, (lo, hi) in ranges.items():
-        v = getattr(args, name)
-        if (lo is not None and v < lo) or (hi is not None and v > hi):
-            want = f"in [{lo}, {hi}]" if hi is not None else f">= {lo}"
-            refuse(f"--{name.replace('_', '-')} must be {want}, got {v}")
 
 
 # --------------------------------------- 2. the policy and its action normaliser (1: demos.py)
@@ -256,29 +250,6 @@ def make_optimizer(policy, args):
     return Optimizers(adamw, torch.optim.Muon(muon, lr=args.lr, weight_decay=0.01, adjust_lr_fn="match_rms_adamw"))
 
 
-class Optimizers:
-    """Several optimisers stepped as one (Muon for the hidden matrices, AdamW for the rest)."""
-
-    def __init__(self, *opts):
-        self.opts = opts
-        self.param_groups = [g for o in opts for g in o.param_groups]
-
-    def zero_grad(self, set_to_none=True):
-        for o in self.opts:
-            o.zero_grad(set_to_none=set_to_none)
-
-    def step(self):
-        for o in self.opts:
-            o.step()
-
-    def state_dict(self):
-        return {"optimizers": [o.state_dict() for o in self.opts]}
-
-    def load_state_dict(self, sd):
-        for o, s in zip(self.opts, sd["optimizers"]):
-            o.load_state_dict(s)
-
-
 class Trainer:
     """The policy, its EMA copy, the optimiser and the batch RNG, and the checkpoint that holds them."""
 
@@ -356,35 +327,6 @@ def train_loop(trainer, model, tensors, args, log_f, log):
 
 
 # ---------------------------------------------------------- the pipeline (5: eval.evaluate)
-def forecast_minutes(args, device):
-    """A rough forecast of the run: one demo episode and a few steps of each model, timed here."""
-    def timed(fn, n=2):
-        fn()
-        t0 = time.perf_counter()
-        for _ in range(n):
-            fn()
-        return (time.perf_counter() - t0) / n
-    path, key = demo_cache(args)
-    env = sim_ur7e.UR7eEnv(args.task)
-    episode = timed(lambda: sim_ur7e.run_episode(env, sim_ur7e.ScriptedExpert(env).act, 0), 1)
-    env.close()
-    B, dev = args.batch_size, {"device": device}
-    with torch.random.fork_rng(devices=[]):                  # the run's own RNG stream stays untouched
-        batch = {"images": torch.randint(0, 256, (B, 2, 64, 64, 3), dtype=torch.uint8, **dev),
-                 "state": torch.rand(B, 1, **dev), "text": torch.ones(B, VLMConfig.max_text, dtype=torch.long, **dev),
-                 "actions": torch.rand(B, CHUNK, 5, **dev), "action_mask": torch.ones(B, CHUNK, **dev),
-                 "z_oat": torch.rand(B, 8, 4, **dev)}
-        oat = OAT(OATConfig()).to(device)
-        oat_step = timed(lambda: oat(batch["actions"][:1].expand(128, -1, -1))[1].backward())
-        vlm = VLMConfig(width=args.width, layers=args.layers, heads=args.heads, vocab=sim_ur7e.instruction_vocabulary())
-        policy = CACPolicy(PolicyConfig(variant=args.variant, vlm=vlm)).to(device)
-        step = timed(lambda: policy(batch)[1].backward()) * 1.1       # + the optimiser and the EMA
-    cached = glob.glob(os.path.join(args.data, f"oat_{key}_*_{args.oat_steps}_v{OAT_VERSION}.pt"))
-    return {"demos": 0 if os.path.exists(path) else args.demos * episode / 2 / 60,      # two worker processes
-            "oat": 0 if cached else args.oat_steps * oat_step / 60, "policy": args.steps * step / 60,
-            "eval": args.eval_episodes * 2 * episode / 60}
-
-
 def budget_steps(policy, tensors, args, elapsed_s, ckpt_path, device):
     """--minutes: the steps that fill what the budget leaves after the demos, the tokenizer and the
     final check, from a few training steps timed here on a throwaway copy (the run's RNG streams
@@ -402,48 +344,12 @@ def budget_steps(policy, tensors, args, elapsed_s, ckpt_path, device):
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-        step()                                                         # the first step pays for allocation
-        t0 = time.perf_counter()
-        for _ in range(3):
-            step()
-        step_s = (time.perf_counter() - t0) / 3 * 1.05                 # + clipping, the EMA and checkpoints
+        step_s = timed(step, 3) * 1.05                                # + clipping, the EMA and checkpoints
     left = args.minutes * 60 - elapsed_s - 1.5 * args.eval_episodes     # ~1.5 s an episode for the final check
     if left < 10 * step_s:
         refuse(f"--minutes {args.minutes} leaves no time to train: the demos and the tokenizer took "
                f"{elapsed_s / 60:.1f} min and a step takes {step_s:.2f} s here")
     return int(left / step_s), step_s
-
-
-def setup_device(args):
-    """(device, rank, world). torchrun sets WORLD_SIZE; gloo on CPU, nccl on CUDA."""
-    want_cuda = args.device == "cuda" or (args.device == "auto" and torch.cuda.is_available())
-    if args.device == "cuda" and not torch.cuda.is_available():
-        raise SystemExit("--device cuda requested but torch.cuda.is_available() is False")
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    rank = int(os.environ.get("RANK", "0"))
-    if world > 1:
-        dist.init_process_group("nccl" if want_cuda else "gloo")
-        torch.set_num_threads(max(1, (os.cpu_count() or 2) // world))
-    if want_cuda:
-        return torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0"))), rank, world
-    return torch.device("cpu"), rank, world
-
-
-def on_rank0_first(rank, world, fn):
-    """Rank 0 builds a cache (demos, tokenizer); the other ranks wait, then read it."""
-    out = fn() if rank == 0 else None
-    if world > 1:
-        dist.barrier()
-        out = fn() if rank else out
-    return out
-
-
-def remove_stale_temp_files(*folders, log):
-    """A save killed midway leaves its temp file (save_atomic, np.savez): remove them."""
-    for folder in folders:
-        for path in glob.glob(os.path.join(folder, "*.tmp*")):
-            os.remove(path)
-            log(f"removed {path}, left by an interrupted save")
 
 
 def main(argv=None):
@@ -461,7 +367,9 @@ def main(argv=None):
         remove_stale_temp_files(run_dir, args.data, log=log)
         log(f"machine: {machine_line()}")
     if rank == 0 and args.forecast:
-        mins = forecast_minutes(args, device)
+        path, key = demo_cache(args)
+        oat_cached = glob.glob(os.path.join(args.data, f"oat_{key}_*_{args.oat_steps}_v{OAT_VERSION}.pt"))
+        mins = forecast_minutes(args, device, os.path.exists(path), bool(oat_cached), CHUNK)
         log(f"forecast: {sum(mins.values()):.0f} min (" + ", ".join(f"{k} {v:.1f}" for k, v in mins.items())
             + "), from a few steps of each phase timed here")
     # 1. Demonstrations (demos.py), 2. the policy and its action normaliser, 3. the frozen OAT tokenizer.

@@ -1,0 +1,112 @@
+"""The machine side of a training run, kept out of train.py's pipeline: the device and DDP,
+caches built by one rank, temp files an interrupted save left, several optimisers stepped as
+one, timing a step, and command-line ranges.
+"""
+import glob
+import os
+import time
+
+import torch
+import torch.distributed as dist
+
+import sim_ur7e
+from eval import refuse
+from expert import CACPolicy, PolicyConfig
+from oat import OAT, OATConfig
+from vlm import VLMConfig
+
+
+def setup_device(args):
+    """(device, rank, world). torchrun sets WORLD_SIZE; gloo on CPU, nccl on CUDA."""
+    want_cuda = args.device == "cuda" or (args.device == "auto" and torch.cuda.is_available())
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("--device cuda requested but torch.cuda.is_available() is False")
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    if world > 1:
+        dist.init_process_group("nccl" if want_cuda else "gloo")
+        torch.set_num_threads(max(1, (os.cpu_count() or 2) // world))
+    if want_cuda:
+        return torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0"))), rank, world
+    return torch.device("cpu"), rank, world
+
+
+def on_rank0_first(rank, world, fn):
+    """Rank 0 builds a cache (demos, tokenizer); the other ranks wait, then read it."""
+    out = fn() if rank == 0 else None
+    if world > 1:
+        dist.barrier()
+        out = fn() if rank else out
+    return out
+
+
+def remove_stale_temp_files(*folders, log):
+    """A save killed midway leaves its temp file (save_atomic, np.savez): remove them."""
+    for folder in folders:
+        for path in glob.glob(os.path.join(folder, "*.tmp*")):
+            os.remove(path)
+            log(f"removed {path}, left by an interrupted save")
+
+
+class Optimizers:
+    """Several optimisers stepped as one (Muon for the hidden matrices, AdamW for the rest)."""
+
+    def __init__(self, *opts):
+        self.opts = opts
+        self.param_groups = [g for o in opts for g in o.param_groups]
+
+    def zero_grad(self, set_to_none=True):
+        for o in self.opts:
+            o.zero_grad(set_to_none=set_to_none)
+
+    def step(self):
+        for o in self.opts:
+            o.step()
+
+    def state_dict(self):
+        return {"optimizers": [o.state_dict() for o in self.opts]}
+
+    def load_state_dict(self, sd):
+        for o, s in zip(self.opts, sd["optimizers"]):
+            o.load_state_dict(s)
+
+
+def timed(fn, n=2):
+    """Seconds per call of fn, after one call that pays for allocation and caches."""
+    fn()
+    t0 = time.perf_counter()
+    for _ in range(n):
+        fn()
+    return (time.perf_counter() - t0) / n
+
+
+def check_ranges(args, ranges):
+    """Refuse, in one line, any argument outside its (low, high) range (None: unbounded)."""
+    for name, (lo, hi) in ranges.items():
+        v = getattr(args, name)
+        if (lo is not None and v < lo) or (hi is not None and v > hi):
+            want = f"in [{lo}, {hi}]" if hi is not None else f">= {lo}"
+            refuse(f"--{name.replace('_', '-')} must be {want}, got {v}")
+
+
+def forecast_minutes(args, device, demos_cached, oat_cached, chunk):
+    """A rough forecast of train.py's phases in minutes: one demo episode and a few steps of each
+    model, timed here (a cached phase costs nothing)."""
+    env = sim_ur7e.UR7eEnv(args.task)
+    episode = timed(lambda: sim_ur7e.run_episode(env, sim_ur7e.ScriptedExpert(env).act, 0), 1)
+    env.close()
+    B, dev = args.batch_size, {"device": device}
+    with torch.random.fork_rng(devices=[]):                  # the run's own RNG stream stays untouched
+        batch = {"images": torch.randint(0, 256, (B, 2, 64, 64, 3), dtype=torch.uint8, **dev),
+                 "state": torch.rand(B, 1, **dev), "text": torch.ones(B, VLMConfig.max_text, dtype=torch.long, **dev),
+                 "actions": torch.rand(B, chunk, 5, **dev), "action_mask": torch.ones(B, chunk, **dev),
+                 "z_oat": torch.rand(B, 8, 4, **dev)}
+        oat = OAT(OATConfig()).to(device)
+        oat_step = timed(lambda: oat(batch["actions"][:1].expand(128, -1, -1))[1].backward())
+        vlm = VLMConfig(width=args.width, layers=args.layers, heads=args.heads, mlp_ratio=args.mlp_ratio, patch=args.patch,
+                        stem=tuple(args.stem), vocab=sim_ur7e.instruction_vocabulary())
+        policy = CACPolicy(PolicyConfig(variant=args.variant, vlm=vlm)).to(device)
+        step = timed(lambda: policy(batch)[1].backward()) * 1.1       # + the optimiser and the EMA
+    return {"demos": 0 if demos_cached else args.demos * episode / 2 / 60,      # two worker processes
+            "oat": 0 if oat_cached else args.oat_steps * oat_step / 60, "policy": args.steps * step / 60,
+            "eval": args.eval_episodes * 2 * episode / 60}
