@@ -283,10 +283,11 @@ def open_checkpoint(path):
 
 
 def checkpoint_record(path, ck):
-    """How a results file names a checkpoint: its run folder and file (no machine's absolute
-    path) and the commit that trained it, so a reader can rebuild it."""
-    return {"checkpoint": os.path.join(os.path.basename(os.path.dirname(os.path.abspath(path))), os.path.basename(path)),
-            "commit": ck.get("commit")}
+    """How a results file names a checkpoint: its output folder, run folder and file (train.py's
+    --out/<task>_<variant>/ckpt.pt; no machine's absolute path) and the commit that trained it,
+    so a reader can rebuild it."""
+    parts = os.path.abspath(path).split(os.sep)[-3:]
+    return {"checkpoint": "/".join(parts), "commit": ck.get("commit")}
 
 
 def load_for_eval(path, args):
