@@ -404,18 +404,16 @@ def main(argv=None):
     paths = args.checkpoint or sorted(glob.glob(os.path.join(args.out, "*", "ckpt.pt")))
     if not paths:
         refuse(f"no checkpoints found under {args.out}/*/ckpt.pt; run python train.py first")
-    for path in paths:                       # every file checked before the first rollout
-        open_checkpoint(path)
+    loaded = [load_for_eval(path, args) for path in paths]     # every file checked before the first rollout
     print(f"machine: {machine_line()}", flush=True)
     if args.suite:
-        records = [run_suite(*load_for_eval(path, args), path, args) for path in paths]
+        records = [run_suite(policy, ck, path, args) for path, (policy, ck) in zip(paths, loaded)]
         for path, rec in zip(paths, records):
             save_beside(path, f"eval_suite_{args.suite}_seed{args.seed}.json", rec)
         write_tables(args.out, f"eval_suite_{args.suite}", records, print_suite(records))
         return
     rows = []
-    for path in paths:
-        policy, ck = load_for_eval(path, args)
+    for path, (policy, ck) in zip(paths, loaded):
         task = ck["meta"]["task"]
         res = evaluate_conditions(policy, task, path, args, {"run": perturb}, keep_frames=args.video)["run"]
         res["ms_per_chunk"] = chunk_ms(policy, task)

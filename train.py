@@ -238,9 +238,9 @@ def make_optimizer(policy, args):
     of the transformer blocks (VLM, ViT, expert), AdamW for the rest (stem, embeddings, heads)."""
     hidden = lambda n, p: p.ndim == 2 and n.startswith(("vlm.blocks.", "vlm.vit.", "expert.layers."))
     muon = [p for n, p in policy.named_parameters() if args.optimizer == "muon" and hidden(n, p)]
-    decay, no_decay = [], []
+    decay, no_decay, in_muon = [], [], {id(p) for p in muon}
     for n, p in policy.named_parameters():
-        if not any(p is q for q in muon):
+        if id(p) not in in_muon:
             (no_decay if p.ndim < 2 or "pos" in n or "queries" in n or "slot" in n else decay).append(p)
     adamw = torch.optim.AdamW([{"params": decay, "weight_decay": 0.01}, {"params": no_decay, "weight_decay": 0.0}],
                               lr=args.lr, betas=(0.9, 0.95), fused=True)  # fused: the optimiser step ~5x faster
