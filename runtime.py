@@ -110,3 +110,29 @@ def forecast_minutes(args, device, demos_cached, oat_cached, chunk):
     return {"demos": 0 if demos_cached else args.demos * episode / 2 / 60,      # two worker processes
             "oat": 0 if oat_cached else args.oat_steps * oat_step / 60, "policy": args.steps * step / 60,
             "eval": args.eval_episodes * 2 * episode / 60}
+
+
+def recipe_of(run):
+    """A run's settings less those a time budget changes (its steps) and those that name one
+    run among many of the same recipe (task, seed): what a success-against-minutes curve holds fixed."""
+    return {k: v for k, v in sorted(run.items()) if k not in ("seed", "steps", "minutes", "task")}
+
+
+def expected_success(task, steps, run, path=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
+                                                         "minutes.json")):
+    """What `steps` policy steps should give: the validation success of this task and recipe in
+    the measured budget curve (benchmarks/minutes.py; seeds averaged per budget), interpolated by
+    steps, which carry over between machines where minutes do not. Returns (success, the curve's
+    machine), or None without a curve or outside its range of steps."""
+    if not os.path.exists(path):
+        return None
+    import json
+    recipe = json.loads(json.dumps(recipe_of(run)))
+    rows = [r for r in json.load(open(path)) if r["task"] == task and r["recipe"] == recipe]
+    budgets = sorted({r["budget_min"] for r in rows})
+    pts = [(sum(r["steps"] for r in rs) / len(rs), sum(r["success"] for r in rs) / len(rs))
+           for rs in ([r for r in rows if r["budget_min"] == b] for b in budgets)]
+    for (s0, y0), (s1, y1) in zip(pts, pts[1:]):
+        if s0 <= steps <= s1:
+            return y0 + (y1 - y0) * (steps - s0) / max(1.0, s1 - s0), rows[0]["machine"]
+    return None

@@ -57,14 +57,22 @@ HOME_TCP = np.array([0.45, 0.0, 0.25])
 BLOCK_X, BLOCK_Y = (0.35, 0.58), (-0.2, 0.12)      # training range of block centres
 PARK = np.array([-2.0, 2.0, HALF])                   # unused blocks wait out of view
 # Episode seeds (one seed, one scene and one expert trajectory) in three disjoint ranges:
-# training demos of `--seed s` use s * 10^5 + i, choices are made on validation seeds from
-# 5 * 10^5, results are reported on test seeds from 10^6, which no training seed may reach.
+# training demos below 5 * 10^5 (training_seeds), choices made on validation seeds from
+# 5 * 10^5, results reported on test seeds from 10^6.
 TRAIN_SEED_STRIDE, VAL_SEED0, TEST_SEED0 = 100_000, 500_000, 1_000_000
+TRAIN_SEEDS, MAX_DEMOS = range(10), TRAIN_SEED_STRIDE // 2
 
 
 def training_seeds(seed, demos):
-    """The scene seeds of `demos` training demonstrations for training seed `seed`."""
-    return range(seed * TRAIN_SEED_STRIDE, seed * TRAIN_SEED_STRIDE + demos)
+    """The scene seeds of `demos` training demonstrations for training seed `seed`. Seeds 0-4
+    start at seed * 10^5 and seeds 5-9 halfway between, at (seed - 5) * 10^5 + 5 * 10^4, so
+    ten training seeds of up to 5 * 10^4 demos each stay disjoint and below the validation
+    seeds (an 8-seed comparison needs seeds 5-7). Anything else is a ValueError."""
+    if seed not in TRAIN_SEEDS or not 1 <= demos <= MAX_DEMOS:
+        raise ValueError(f"training seed must be in 0..{TRAIN_SEEDS[-1]} and demos in 1..{MAX_DEMOS}, "
+                         f"got seed {seed} and {demos} demos")
+    start = (seed % 5) * TRAIN_SEED_STRIDE + (seed // 5) * MAX_DEMOS
+    return range(start, start + demos)
 
 
 def instruction_vocabulary():

@@ -28,8 +28,8 @@ import sim_ur7e
 from demos import demo_cache, load_or_make_demos, make_chunks
 from eval import evaluate, refuse
 from progress import Progress, machine_line
-from runtime import (Optimizers, check_ranges, forecast_minutes, on_rank0_first, remove_stale_temp_files,
-                     setup_device, timed)
+from runtime import (Optimizers, check_ranges, expected_success, forecast_minutes, on_rank0_first,
+                     remove_stale_temp_files, setup_device, timed)
 from checkpoint import FORMAT, config_from_json, git_commit, load_policy, save_atomic
 from expert import VARIANTS, CACPolicy, PolicyConfig
 from oat import OAT, OATConfig
@@ -352,6 +352,14 @@ def budget_steps(policy, tensors, args, elapsed_s, ckpt_path, device):
     return int(left / step_s), step_s
 
 
+def say_expected_success(args, log):
+    """The success this many steps gave in the measured budget curve, if it covers this recipe."""
+    got = expected_success(args.task, args.steps, run_key(args))
+    if got:
+        log(f"expected: ~{got[0]:.0%} validation success at {args.steps} steps, from the budget curve in "
+            f"results/minutes.json (measured on {got[1].split(',')[0]})")
+
+
 def main(argv=None):
     args = parse_args(argv)
     device, rank, world = setup_device(args)
@@ -360,8 +368,10 @@ def main(argv=None):
     log = (lambda msg: print(msg, flush=True)) if rank == 0 else (lambda msg: None)
     if args.batch_size % world:
         refuse(f"--batch-size {args.batch_size} must divide by the {world} DDP processes")
-    if sim_ur7e.training_seeds(args.seed, args.demos).stop > sim_ur7e.TEST_SEED0:
-        refuse(f"training seeds would reach the held-out test seeds (>= {sim_ur7e.TEST_SEED0}): lower --seed or --demos")
+    try:
+        sim_ur7e.training_seeds(args.seed, args.demos)           # disjoint from validation and test seeds
+    except ValueError as e:
+        refuse(f"--seed/--demos: {e}")
     t_start = time.time()
     if rank == 0:
         remove_stale_temp_files(run_dir, args.data, log=log)
@@ -372,6 +382,7 @@ def main(argv=None):
         mins = forecast_minutes(args, device, os.path.exists(path), bool(oat_cached), CHUNK)
         log(f"forecast: {sum(mins.values()):.0f} min (" + ", ".join(f"{k} {v:.1f}" for k, v in mins.items())
             + "), from a few steps of each phase timed here")
+        say_expected_success(args, log)
     # 1. Demonstrations (demos.py), 2. the policy and its action normaliser, 3. the frozen OAT tokenizer.
     data, key = on_rank0_first(rank, world, lambda: load_or_make_demos(args, log))
     policy, chunks, masks = build_policy(args, data, device)
@@ -387,6 +398,7 @@ def main(argv=None):
         args.steps, step_s = steps[0]
         log(f"budget: {args.minutes:g} min in all: {args.steps} policy steps" +
             (f" at {1000 * step_s:.0f} ms a step (timed here)" if step_s else " (the checkpoint's)"))
+        say_expected_success(args, log)
     # 4. Train the policy (resumable), 5. a short held-out evaluation of the EMA weights.
     trainer = Trainer(policy, args, args.task, rank, world, os.path.join(run_dir, "ckpt.pt"))
     if args.resume and os.path.exists(trainer.path):

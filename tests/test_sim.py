@@ -177,6 +177,16 @@ def test_plus_train_and_test_ranges_never_meet():
         assert not set(plus.PARAPHRASES[task]) & set(tr + te)
 
 
+def test_training_seeds_of_ten_runs_are_disjoint_and_below_the_validation_seeds():
+    runs = [set(S.training_seeds(s, S.MAX_DEMOS)) for s in S.TRAIN_SEEDS]
+    assert sum(map(len, runs)) == len(set().union(*runs))                       # disjoint
+    assert max(max(r) for r in runs) < S.VAL_SEED0
+    assert S.training_seeds(3, 1000) == range(300_000, 301_000)       # seeds 0-4 as before
+    for seed, demos in ((10, 5), (-1, 5), (0, 0), (0, S.MAX_DEMOS + 1)):
+        with pytest.raises(ValueError, match="training seed must be"):
+            S.training_seeds(seed, demos)
+
+
 def test_plus_scenes_draw_a_subset_from_the_training_ranges():
     env = S.UR7eEnv("stack", perturb="plus", render=False)
     assert env.cfg.split == "train"

@@ -409,3 +409,19 @@ def test_minutes_budget_sets_the_steps_and_a_resumed_run_keeps_them(data_dir, tm
     with pytest.raises(SystemExit):
         T.main(TINY + ["--minutes", "0.0001", "--data", str(data_dir), "--out", str(tmp_path / "n")])
     assert "leaves no time to train" in capsys.readouterr().err
+
+
+def test_expected_success_interpolates_the_budget_curve_of_the_same_recipe(tmp_path):
+    import runtime
+    run = vars(T.parse_args(TINY))
+    rec = {"task": "stack", "recipe": json.loads(json.dumps(runtime.recipe_of(run))), "machine": "CPU X, 2 threads"}
+    curve = [dict(rec, budget_min=5, steps=1000, success=0.5), dict(rec, budget_min=10, steps=2000, success=0.9),
+             dict(rec, budget_min=10, steps=2200, success=0.7), dict(rec, task="pick_place", budget_min=5, steps=1500,
+                                                                     success=0.1)]
+    path = tmp_path / "minutes.json"
+    path.write_text(json.dumps(curve))
+    y, machine = runtime.expected_success("stack", 1550, dict(run, seed=3, steps=9), str(path))   # seeds averaged
+    assert abs(y - 0.65) < 1e-9 and machine.startswith("CPU X")
+    assert runtime.expected_success("stack", 900, run, str(path)) is None                     # outside the curve
+    assert runtime.expected_success("stack", 1550, dict(run, width=64), str(path)) is None    # another recipe
+    assert runtime.expected_success("pick_place", 1550, run, str(path)) is None               # one point only
