@@ -13,6 +13,7 @@ once, and a finished (task, seed, budget, recipe) is skipped when the script run
 Choices are made on validation seeds (from 5 * 10^5); test seeds are never used here.
 """
 import argparse
+import hashlib
 import json
 import os
 import re
@@ -33,9 +34,10 @@ from runtime import recipe_of  # noqa: E402
 
 def train(task, seed, minutes, extra, runs, data):
     """One train.py run; returns (checkpoint path, train.py's log)."""
-    out = os.path.join(runs, f"{task}_s{seed}_{minutes:g}min")
-    cmd = [sys.executable, "train.py", "--task", task, "--seed", str(seed), "--eval-episodes", "0",
-           "--data", data, "--out", out, "--resume"] + (["--minutes", f"{minutes:g}"] if minutes else ["--steps", "1"])
+    recipe = hashlib.sha1(shlex.join(extra).encode()).hexdigest()[:6]       # one folder per recipe and budget
+    out = os.path.join(runs, f"{task}_s{seed}_{recipe}_{minutes:g}min")
+    cmd = [sys.executable, "train.py", "--task", task, "--seed", str(seed), "--eval-episodes", "0", "--data", data,
+           "--out", out] + (["--minutes", f"{minutes:g}", "--resume"] if minutes else ["--steps", "1"])
     os.makedirs(out, exist_ok=True)
     with open(out + ".log", "w") as log:
         if subprocess.run(cmd + extra, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT).returncode:

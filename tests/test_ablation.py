@@ -145,3 +145,18 @@ def test_records_name_the_commit_of_the_checkout_that_runs(tmp_path):
     assert A.commit(str(tmp_path)) == head != A.commit()
     (tmp_path / "train.py").write_text("print(1)\n")             # a changed tracked file marks the record
     assert A.commit(str(tmp_path)) == head + "-dirty"
+
+
+def test_minutes_figure_draws_one_line_per_task_and_seed_by_policy_minutes(tmp_path):
+    import minutes
+    rec = {"recipe": {"width": 96}, "episodes": 100, "machine": "CPU X, 2 threads"}
+    records = [dict(rec, task=t, seed=0, budget_min=m, steps=100 * m, policy_min=m - 0.5, success=y, ci95=[y - .1, y])
+               for t, pts in (("stack", ((4, .5), (8, .9))), ("pick_place", ((8, .7), (4, .2), (12, .95))))
+               for m, y in pts]
+    minutes.plot(records, str(tmp_path / "m.png"))
+    import matplotlib.pyplot as plt
+    lines = {c.get_label(): c.lines[0].get_xydata() for c in plt.gcf().axes[0].containers}
+    assert sorted(lines) == ["pick_place, training seed 0", "stack, training seed 0"]
+    assert np.allclose(lines["stack, training seed 0"], [[3.5, 50], [7.5, 90]])
+    assert np.allclose(lines["pick_place, training seed 0"], [[3.5, 20], [7.5, 70], [11.5, 95]])   # sorted by minutes
+    assert (tmp_path / "m.png").exists()
