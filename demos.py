@@ -25,20 +25,27 @@ from progress import Progress
 DATA_VERSION = 8          # bump when the demo format changes
 
 
-def generate_demos(task, seeds, setting="clean", plus_p=sim_ur7e.PLUS_P, image_size=64, noise=0.005, counter=None):
+def generate_demos(task, seeds, setting="clean", plus_p=sim_ur7e.PLUS_P, image_size=64, noise=0.005, counter=None,
+                   twins=False):
     """Run the scripted expert on each seed; keep successes. Returns a dict of arrays. The plus
-    setting perturbs a random subset of dimensions per scene, from the training ranges."""
+    setting perturbs a random subset of dimensions per scene, from the training ranges.
+    twins: also the clean twin (sim_ur7e.UR7eEnv.clean_twin) of every frame of a scene with a
+    camera, light, background or noise perturbation: twin_images (M, V, S, S, 3) and twin_of
+    (N,), the row of a frame's twin or -1 where the frame is its own; and every episode's
+    instruction in its clean wording, canonical (E,). The demos themselves do not change."""
     env = sim_ur7e.UR7eEnv(task, image_size=image_size, perturb="plus" if setting == "plus" else None, plus_p=plus_p)
-    cols = {k: [] for k in ("images", "state", "actions", "episode", "phase", "objects")}
-    instructions, perturbed = [], []
+    cols = {k: [] for k in ("images", "state", "actions", "episode", "phase", "objects", "twin_of")}
+    instructions, perturbed, canonical, twin_images = [], [], [], []
     for seed in seeds:
         expert = sim_ur7e.ScriptedExpert(env, noise=noise, seed=seed)
         obs, info = env.reset(seed=seed)
+        visual = twins and any(env.perturbed.get(k, 0) > 0 for k in plus.VISUAL)
         rows = []
         for _ in range(env.cfg.max_steps):
             act = expert.act(obs)
             where = grounding_targets(env)
-            rows.append((obs["images"], obs["state"], expert.clean_action.astype(np.float32), expert.phase, where))
+            twin = env.clean_twin()["images"] if visual else None
+            rows.append((obs["images"], obs["state"], expert.clean_action.astype(np.float32), expert.phase, where, twin))
             obs, _, term, trunc, info = env.step(act)
             if term or trunc:
                 break
@@ -47,14 +54,24 @@ def generate_demos(task, seeds, setting="clean", plus_p=sim_ur7e.PLUS_P, image_s
                 counter.value += 1
         if not info["success"]:
             continue
-        for img, st, a, ph, where in rows:
-            for k, v in zip(cols, (img, st, a, len(instructions), ("approach", "grasp", "move", "drop").index(ph), where)):
+        for img, st, a, ph, where, twin in rows:
+            twin_of = -1 if twin is None else len(twin_images)
+            twin_images += [] if twin is None else [twin]
+            for k, v in zip(cols, (img, st, a, len(instructions), ("approach", "grasp", "move", "drop").index(ph), where,
+                                   twin_of)):
                 cols[k].append(v)
         instructions.append(env.instruction)
         perturbed.append(",".join(env.perturbed))
+        canonical.append(env.canonical_instruction)
     env.close()
     out = {k: np.stack(v) for k, v in cols.items()}
     out["instructions"], out["perturbed"] = np.array(instructions), np.array(perturbed)
+    if not twins:
+        del out["twin_of"]
+        return out
+    out["twin_of"] = out["twin_of"].astype(np.int32)
+    out["twin_images"] = np.stack(twin_images) if twin_images else np.zeros((0,) + out["images"].shape[1:], np.uint8)
+    out["canonical"] = np.array(canonical)
     return out
 
 
@@ -75,7 +92,8 @@ def _init_worker(counter):
 
 
 def _demo_worker(job):
-    return generate_demos(*job, counter=_COUNTER)
+    task, seeds, setting, plus_p, twins = job
+    return generate_demos(task, seeds, setting, plus_p, counter=_COUNTER, twins=twins)
 
 
 def demo_cache(args):
@@ -88,7 +106,15 @@ def demo_cache(args):
     sim_src = sim_src.hexdigest()
     key = hashlib.sha1(json.dumps([DATA_VERSION, args.task, args.demos, args.seed, sim_src]
                                   + ([args.setting, args.plus_p] if args.setting != "clean" else [])).encode()).hexdigest()[:10]
-    return os.path.join(args.data, f"demos_{args.task}_{args.setting}_{args.demos}_{key}.npz"), key
+    # The twins are extra arrays beside the same demos: their own file, and the same key, so the
+    # tokenizer cached for these demos serves both.
+    twins = "_twins" if wants_twins(args) else ""
+    return os.path.join(args.data, f"demos_{args.task}_{args.setting}_{args.demos}_{key}{twins}.npz"), key
+
+
+def wants_twins(args):
+    """Whether a run's losses read the clean twins (the consistency loss, L_align on both views)."""
+    return getattr(args, "consistency", 0) > 0 or getattr(args, "align_twin", False)
 
 
 def load_or_make_demos(args, log):
@@ -107,7 +133,8 @@ def load_or_make_demos(args, log):
     t0, ctx = time.time(), torch.multiprocessing.get_context("spawn")
     counter, bar = ctx.Value("i", 0), Progress("demos", args.demos)
     with ctx.Pool(2, initializer=_init_worker, initargs=(counter,)) as pool:       # one worker per core
-        job = pool.map_async(_demo_worker, [(args.task, seeds[i::2], args.setting, args.plus_p) for i in range(2)])
+        job = pool.map_async(_demo_worker, [(args.task, seeds[i::2], args.setting, args.plus_p, wants_twins(args))
+                                            for i in range(2)])
         while not job.ready():
             job.wait(1.0)
             bar.update(min(counter.value, args.demos - 1))
@@ -115,6 +142,9 @@ def load_or_make_demos(args, log):
     bar.update(args.demos)
     data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     data["episode"] = np.concatenate([parts[0]["episode"], parts[1]["episode"] + len(parts[0]["instructions"])])
+    if "twin_of" in data:                        # rows of the second worker's twins follow the first's
+        second = parts[1]["twin_of"]
+        data["twin_of"] = np.concatenate([parts[0]["twin_of"], np.where(second < 0, -1, second + len(parts[0]["twin_images"]))])
     os.makedirs(args.data, exist_ok=True)
     tmp = path + ".tmp.npz"
     np.savez(tmp, **data)

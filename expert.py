@@ -20,7 +20,7 @@ import torch.nn.functional as F
 
 from cac_gate import CACConfig, CACLayer, LatentProjector
 from oat import Normalizer
-from vlm import MLP, VLM, Attention, VLMConfig, align_loss
+from vlm import MLP, VLM, Attention, VLMConfig, align_loss, consistency_loss
 
 VARIANTS = {  # variant -> (CAC mode, latent queries + alignment loss)
     "cac": ("gated", True), "no_gate": ("ungated", True), "no_latent": ("none", True), "baseline": ("none", False)}
@@ -40,6 +40,11 @@ class PolicyConfig:
     # z_oat (the paper: z_oat always). Trained from scratch, z_hat is a worse guess of z_oat
     # than a pretrained VLM's, and an expert that only ever saw z_oat leant on it.
     mem_self_frac: float = 0.5
+    # Invariance of z_hat to what the clean twin of a frame undoes (camera, light, background,
+    # noise, the wording): a consistency loss to the twin's latents (weight; 0 = off), and
+    # L_align on the twin's view as well. Training only; both need demos with twins.
+    consistency_weight: float = 0.0
+    align_twin: bool = False
     n_action_steps: int = 2      # actions executed per chunk before replanning
     summary_adaln: bool = True   # the VLM summary joins the flow time in adaLN (False: the paper's expert)
     state_indices: tuple = (4,)  # which sim state entries the policy sees: the gripper opening only
@@ -199,10 +204,24 @@ class CACPolicy(nn.Module):
         l_ground = F.smooth_l1_loss(out["ground"], batch["objects"]) if use_ground else None
         loss = l_act if l_align is None else l_act + self.cfg.align_weight * l_align
         loss = loss if l_ground is None else loss + self.cfg.ground_weight * l_ground
+        l_cons, l_align_twin = self.twin_losses(batch, out["z_hat"], z_oat)
+        loss = loss if l_cons is None else loss + self.cfg.consistency_weight * l_cons
+        loss = loss if l_align_twin is None else loss + self.cfg.align_weight * l_align_twin
         detach = lambda x: None if x is None else x.detach()
         info = {"l_act": l_act.detach(), "l_align": detach(l_align), "l_ground": detach(l_ground),
-                "gate": torch.stack([s["gate"].mean() for s in stats]).detach()}      # (layers,), no host sync
+                "l_cons": detach(l_cons), "gate": torch.stack([s["gate"].mean() for s in stats]).detach()}  # (layers,)
         return info, loss
+
+    def twin_losses(self, batch, z_hat, z_oat):
+        """(consistency, L_align on the twin's view) over the samples whose frame has a clean twin
+        (batch["twin_mask"] (B,), with twin_images and twin_text); None where off or none has one."""
+        cons, both = self.cfg.consistency_weight > 0, self.cfg.align_twin
+        if not (cons or both) or z_oat is None or "twin_mask" not in batch or not batch["twin_mask"].any():
+            return None, None
+        m = batch["twin_mask"]
+        with torch.set_grad_enabled(both and torch.is_grad_enabled()):   # a target only, unless L_align reads it
+            z_twin = self.vlm(batch["twin_images"][m], batch["twin_text"][m], batch["state"][m])["z_hat"]
+        return (consistency_loss(z_hat[m], z_twin) if cons else None), (align_loss(z_twin, z_oat[m]) if both else None)
 
     # ------------------------------------------------------------------ action frames
     def origin(self, state):

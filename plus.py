@@ -148,6 +148,35 @@ def restore_defaults(m, defaults):
     m.vis.headlight.ambient[:], m.vis.headlight.diffuse[:] = ambient, diffuse
 
 
+VISUAL = ("camera", "lighting", "background", "noise")      # what a clean twin undoes (layout, robot init: physical)
+
+
+class visual_defaults:
+    """`with visual_defaults(m, defaults, look, table):` the model's camera, lights, headlight,
+    table look and camera target as built, restored to the perturbed values on exit. The
+    basket's body_pos is physical and stays as it is."""
+
+    def __init__(self, m, defaults, look, table):
+        self.m, (self.fields, self.head), self.look, self.table = m, defaults, look, table
+
+    def __enter__(self):
+        m, f = self.m, self.fields
+        self.saved = ([m.cam_pos.copy(), m.light_diffuse.copy(), m.light_dir.copy(), m.body_pos[self.look].copy(),
+                       m.geom_rgba[self.table].copy(), m.geom_matid[self.table].copy()],
+                      m.vis.headlight.ambient.copy(), m.vis.headlight.diffuse.copy())
+        m.cam_pos[:], m.light_diffuse[:], m.light_dir[:] = f["cam_pos"], f["light_diffuse"], f["light_dir"]
+        m.body_pos[self.look], m.geom_rgba[self.table] = f["body_pos"][self.look], f["geom_rgba"][self.table]
+        m.geom_matid[self.table] = f["geom_matid"][self.table]
+        m.vis.headlight.ambient[:], m.vis.headlight.diffuse[:] = self.head
+        return self
+
+    def __exit__(self, *exc):
+        m, (cam, diffuse, light_dir, look, rgba, matid), ambient, head = self.m, *self.saved
+        m.cam_pos[:], m.light_diffuse[:], m.light_dir[:], m.body_pos[self.look] = cam, diffuse, light_dir, look
+        m.geom_rgba[self.table], m.geom_matid[self.table] = rgba, matid
+        m.vis.headlight.ambient[:], m.vis.headlight.diffuse[:] = ambient, head
+
+
 def free_spot(rng, sample, spots, radius=0.03):
     """A sampled xy that keeps clear of every (centre, radius) in spots (None if none is found)."""
     for _ in range(200):

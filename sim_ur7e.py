@@ -21,6 +21,7 @@ Each action is held for 1/10 s (10 Hz control); damped-least-squares IK turns th
 TCP target into joint targets for the position servos, rate-limited to pi rad/s.
 """
 import atexit
+import copy
 import math
 import os
 import weakref
@@ -223,7 +224,7 @@ class UR7eEnv:
         self._distractor_q = {n: m.joint(m.body(n).jntadr[0]).qposadr[0] for n in plus.DISTRACTORS}
         self._look, self._table = m.body("look_at").id, m.geom("table").id
         self._defaults = plus.model_defaults(m)            # what the visual perturbations edit
-        self._renderer, self._front_noise = None, None
+        self._renderer, self._front_noise, self._twin = None, None, None
         self.home_q = self._solve_ik(np.array([0.0, -1.2, 1.9, -2.27, -1.57, 0.0]), HOME_TCP, 0.0, iters=200)
 
     # ---------------------------------------------------------------- kinematics
@@ -299,9 +300,11 @@ class UR7eEnv:
         self._front_noise = plus.perturb_visuals(m, prng, split, p, self._look, self._table)
         if p.get("grounding", 0) > 0:               # same scene, the instruction names another block
             self.target = self.active[2]
+        canonical = wording
         wording = plus.perturb_wording(prng, self.task, split, p, wording, TEMPLATES[self.task])
         other = [c for c in self.active if c not in (self.target, self.base_block)]
         self.instruction = wording.format(a=self.target, b=self.base_block, c=other[0])
+        self.canonical_instruction = canonical.format(a=self.target, b=self.base_block, c=other[0])
         mujoco.mj_forward(m, d)
         self.steps, self._stable, self.lifted, self.phase = 0, 0, False, "approach"
         self._q_cmd = q0.copy()
@@ -426,8 +429,9 @@ class UR7eEnv:
                 "lifted": self.lifted, "physics_error": False, "instruction": self.instruction}
 
     # ---------------------------------------------------------------- observations
-    def render(self):
-        """Both cameras as uint8 (2, H, W, 3); shadows and reflections off (they cost ~40x on CPU)."""
+    def render(self, data=None):
+        """Both cameras as uint8 (2, H, W, 3) of `data` (default: the episode's); shadows and
+        reflections off (they cost ~40x on CPU)."""
         if self._renderer is None:
             s = self.cfg.image_size
             self._renderer = mujoco.Renderer(self.model, s, s)
@@ -437,21 +441,45 @@ class UR7eEnv:
             atexit.register(lambda: ref() is not None and ref().close())
         imgs = []
         for cam in ("front", "wrist"):
-            self._renderer.update_scene(self.data, camera=cam)
+            self._renderer.update_scene(self.data if data is None else data, camera=cam)
             imgs.append(self._renderer.render())
         imgs = np.stack(imgs)
         if self._front_noise is not None:           # LIBERO-Plus: the wrist camera is never degraded
             imgs[0] = plus.degrade_front(imgs[0], self._front_noise, self._noise_rng)
         return imgs
 
+    def clean_twin(self):
+        """The observation of this very physical state without the episode's camera, light,
+        background and noise perturbations, and with its instruction in the clean wording it
+        was drawn from: the clean twin of a perturbed frame (consistency training, after SODA,
+        arXiv 2011.13389). It renders a scratch copy of the state, so the episode, its RNG
+        streams and what render() returns next are untouched. Layout and robot init are
+        physical and stay."""
+        m, look = self.model, self._look
+        t = self._twin = copy.copy(self.data)     # the poses render() draws (those from before the last substep)
+        front_noise, self._front_noise = self._front_noise, None
+        try:
+            with plus.visual_defaults(m, self._defaults, look, self._table):
+                # the camera's target is a bare child of the world: its pose is its body_pos
+                t.xipos[look] += m.body_pos[look] - t.xpos[look]
+                t.xpos[look] = m.body_pos[look]
+                mujoco.mj_camlight(m, t)
+                size = self.cfg.image_size
+                imgs = self.render(t) if self.render_images else np.zeros((2, size, size, 3), np.uint8)
+        finally:
+            self._front_noise = front_noise
+        return {"images": imgs, "state": self._state(), "instruction": self.canonical_instruction}
+
     def _obs(self, safe=False):
         """safe=True (after a physics blow-up): blank images and a zero state, never NaNs."""
         s = self.cfg.image_size
         imgs = np.zeros((2, s, s, 3), np.uint8) if safe or not self.render_images else self.render()
+        state = np.zeros(self.state_dim, np.float32) if safe else self._state()
+        return {"images": imgs, "state": state, "instruction": self.instruction}
+
+    def _state(self):
         tcp, yaw = self.tcp_pose()
-        state = np.concatenate([tcp, [yaw, self.gripper_opening()], self.data.qpos[self._arm_q]])
-        state = np.zeros(self.state_dim) if safe else state
-        return {"images": imgs, "state": state.astype(np.float32), "instruction": self.instruction}
+        return np.concatenate([tcp, [yaw, self.gripper_opening()], self.data.qpos[self._arm_q]]).astype(np.float32)
 
     def close(self):
         if self._renderer is not None:

@@ -91,6 +91,10 @@ def parse_args(argv=None):
                         "or fixed grey levels to [-1, 1]")
     p.add_argument("--plus-p", type=float, default=sim_ur7e.PLUS_P,
                    help="plus setting: the chance each perturbation dimension is on in a demo scene")
+    p.add_argument("--consistency", type=float, default=PolicyConfig.consistency_weight,
+                   help="weight of a loss pulling z_hat on a perturbed frame to a stop-gradient copy of its clean "
+                        "twin's (SODA, arXiv 2011.13389; plus setting; demos gain twins; 0 = off)")
+    p.add_argument("--align-twin", action="store_true", help="L_align on each frame's clean twin too (plus setting)")
     p.add_argument("--compile", action="store_true", help="torch.compile the training step (compiles for a minute first)")
     p.add_argument("--save-every", type=int, default=500, help="checkpoint interval in steps")
     p.add_argument("--keep-every", type=int, default=0,
@@ -100,6 +104,9 @@ def parse_args(argv=None):
                    help="first time one demo and a few steps of each model here, and print the run's expected minutes")
     args = p.parse_args(argv)
     check_ranges(args, RANGES)
+    if (args.consistency > 0 or args.align_twin) and (args.setting != "plus" or not VARIANTS[args.variant][1]):
+        refuse("--consistency and --align-twin act on z_hat in the plus setting: they need --setting plus and a "
+               "variant with latent queries (cac, no_gate, no_latent)")
     if args.keep_every % args.save_every:
         refuse(f"--keep-every {args.keep_every} must be a multiple of --save-every {args.save_every}")
     return args
@@ -110,7 +117,8 @@ RANGES = {"seed": (0, None), "steps": (1, None), "batch_size": (1, None), "lr": 
           "oat_steps": (1, None), "eval_episodes": (0, None), "width": (8, None), "layers": (1, None),
           "heads": (1, None), "mem_self_frac": (0.0, 1.0), "ground_weight": (0.0, None), "norm_quantile": (0.0, 0.49),
           "latent_horizon": (1, None), "plus_p": (0.0, 1.0), "save_every": (1, None), "keep_every": (0, None),
-          "ema": (0.0, 0.99999), "minutes": (0.0, None), "mlp_ratio": (1, None), "patch": (1, 64)}
+          "ema": (0.0, 0.99999), "minutes": (0.0, None), "mlp_ratio": (1, None), "patch": (1, 64),
+          "consistency": (0.0, None)}
 
 
 # --------------------------------------- 2. the policy and its action normaliser (1: demos.py)
@@ -122,7 +130,8 @@ def build_policy(args, data, device):
                         ground_dim=data["objects"].shape[1] if args.ground_weight > 0 else 0)
     cfg = PolicyConfig(variant=args.variant, vlm=vlm_cfg, action_dim=data["actions"].shape[-1],
                        mem_self_frac=args.mem_self_frac, ground_weight=args.ground_weight,
-                       norm_quantile=args.norm_quantile, horizon=CHUNK, summary_adaln=not args.no_summary_adaln)
+                       norm_quantile=args.norm_quantile, horizon=CHUNK, summary_adaln=not args.no_summary_adaln,
+                       consistency_weight=args.consistency, align_twin=args.align_twin)
     torch.manual_seed(args.seed)
     policy = CACPolicy(cfg).to(device)
     chunks, masks = relative_chunks(data, policy, CHUNK)
@@ -204,15 +213,37 @@ def training_tensors(data, policy, oat, chunks, masks, z_chunks, device):
             "text": policy.vlm.tokenizer(list(data["instructions"]))[torch.from_numpy(data["episode"])],
             "state": torch.from_numpy(data["state"][:, list(policy.cfg.state_indices)]),
             "actions": norm_chunks, "action_mask": masks.to(device), "z_oat": z_oat,
-            "objects": ((objects - objects.mean(0)) / objects.std(0).clamp(min=1e-3)).to(device)}
+            "objects": ((objects - objects.mean(0)) / objects.std(0).clamp(min=1e-3)).to(device), **twins(data, policy)}
+
+
+def twins(data, policy):
+    """The clean twins, where the demos have them: per frame, the row of its twin image (-1: its
+    own), the canonical instruction, and whether the twin differs at all."""
+    if "twin_of" not in data:
+        return {}
+    text = policy.vlm.tokenizer(list(data["instructions"]))
+    canonical = policy.vlm.tokenizer(list(data["canonical"]))
+    ep, twin_of = torch.from_numpy(data["episode"]), torch.from_numpy(data["twin_of"]).long()
+    return {"twin_of": twin_of, "twin_images": torch.from_numpy(data["twin_images"]), "twin_text": canonical[ep],
+            "twin_mask": (twin_of >= 0) | (canonical != text).any(-1)[ep]}
 
 
 def get_batch(tensors, i, g, args, device):
-    """Frames i (local batch) -> a training batch; images get the random-shift augmentation."""
+    """Frames i (local batch) -> a training batch; images get the random-shift augmentation,
+    and clean twins (if any) the very same shifts, so a pair differs only by its perturbation."""
     j = i.to(device)
+    g_twin = torch.Generator().set_state(g.get_state()) if "twin_of" in tensors else None
     images = augment_images(tensors["images"][i], g)
-    return {"images": images.to(device), "text": tensors["text"][i].to(device), "state": tensors["state"][i].to(device),
-            **{k: tensors[k][j] for k in ("actions", "action_mask", "z_oat", "objects")}}
+    batch = {"images": images.to(device), "text": tensors["text"][i].to(device), "state": tensors["state"][i].to(device),
+             **{k: tensors[k][j] for k in ("actions", "action_mask", "z_oat", "objects")}}
+    if g_twin is not None:
+        row = tensors["twin_of"][i]
+        raw = tensors["images"][i]
+        if len(tensors["twin_images"]):
+            raw = torch.where((row >= 0)[:, None, None, None, None], tensors["twin_images"][row.clamp(min=0)], raw)
+        batch.update(twin_images=augment_images(raw, g_twin).to(device), twin_text=tensors["twin_text"][i].to(device),
+                     twin_mask=tensors["twin_mask"][i].to(device))
+    return batch
 
 
 def lr_at(step, args):
@@ -313,7 +344,7 @@ def train_loop(trainer, model, tensors, args, log_f, log):
         if log_f is not None and (step % 50 == 0 or step == args.steps):
             num = lambda v: None if v is None else v.item()
             rec = {"step": step, "loss": loss.item(), "l_act": num(info["l_act"]), "l_align": num(info["l_align"]),
-                   "l_ground": num(info["l_ground"]), "lr": lr_at(step - 1, args), "gate": info["gate"].tolist(),
+                   "l_ground": num(info["l_ground"]), "l_cons": num(info["l_cons"]), "lr": lr_at(step - 1, args), "gate": info["gate"].tolist(),
                    "step_ms": 1000 * (time.time() - t0) / max(1, step - step0)}
             log_f.write(json.dumps(rec) + "\n")
             log_f.flush()

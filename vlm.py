@@ -122,6 +122,13 @@ def align_loss(z_hat, z_target, mask=None):
     return (per_token * mask).sum() / mask.sum().clamp(min=1)
 
 
+def consistency_loss(z_hat, z_clean):
+    """SODA's consistency (arXiv 2011.13389), with exact pairs: the perturbed view's latents
+    regress to a stop-gradient copy of its clean twin's, so the twin is only ever a target
+    and the gradient moves the perturbed view alone. z (B, K, C)."""
+    return F.smooth_l1_loss(z_hat, z_clean.detach(), beta=1.0)
+
+
 class ConvStem(nn.Module):
     """Stride-2 3x3 convs over the image plus two coordinate channels, each conv FiLM-ed by
     the instruction. The patchify that turns the map into tokens is the VLM's own module."""

@@ -9,7 +9,7 @@ from cac_gate import CACConfig, CACLayer, LatentProjector
 from checkpoint import config_from_json
 from expert import VARIANTS, CACPolicy, PolicyConfig, euler_sample, sample_time
 from oat import OAT, Normalizer, OATConfig, fsq_ids, fsq_quantize
-from vlm import MLP, VLM, VLMConfig, align_loss
+from vlm import MLP, VLM, VLMConfig, align_loss, consistency_loss
 
 VOCAB = ("stack", "the", "red", "blue", "block", "on")
 
@@ -461,3 +461,26 @@ def test_flow_matching_regresses_eps_minus_a_at_a_known_time(monkeypatch):
     assert 0.7 < eps.std() < 1.3                                            # ... is a standard normal draw
     assert torch.allclose(info["l_act"], ((v - (eps - a)) ** 2).mean(), atol=1e-5)
     assert not torch.allclose(info["l_act"], ((v - (a - eps)) ** 2).mean(), atol=1e-3)
+
+
+def test_consistency_loss_sends_no_gradient_into_the_twin_and_pulls_the_perturbed_view():
+    z, z_twin = torch.randn(3, 8, 4, requires_grad=True), torch.randn(3, 8, 4, requires_grad=True)
+    consistency_loss(z, z_twin).backward()
+    assert z_twin.grad is None and z.grad.abs().min() > 0
+    # In the policy: the twin's VLM pass is a target only (no graph), unless L_align reads it too.
+    b = tiny_batch()
+    twin = {"twin_images": torch.flip(b["images"], [3]), "twin_text": b["text"].flip(0),
+            "twin_mask": torch.tensor([True, False, True, False])}
+    for weight, both, graph in ((1.0, False, False), (0.0, True, True), (1.0, True, True)):
+        torch.manual_seed(0)
+        p = CACPolicy(PolicyConfig(vlm=tiny_vlm(), consistency_weight=weight, align_twin=both))
+        p.normalizer.fit(torch.rand(50, 5) * 2 - 1)
+        l_cons, l_twin = p.twin_losses({**b, **twin}, p.vlm(b["images"], b["text"], b["state"])["z_hat"], b["z_oat"])
+        assert (l_cons is not None) == (weight > 0) and (l_twin is not None) == both
+        assert (l_twin is not None and l_twin.requires_grad) == graph
+        info, loss = p({**b, **twin})
+        assert (info["l_cons"] is not None) == (weight > 0)
+    off = tiny_policy()                                                    # off by default: no twin pass at all
+    assert off.twin_losses({**b, **twin}, torch.zeros(4, 8, 4), b["z_oat"]) == (None, None)
+    assert p.twin_losses({**b, **twin, "twin_mask": torch.zeros(4, dtype=torch.bool)}, torch.zeros(4, 8, 4),
+                         b["z_oat"]) == (None, None)

@@ -158,6 +158,41 @@ def test_every_perturbation_changes_what_it_claims():
     ref.close()
 
 
+def test_a_clean_twin_is_the_same_physical_state_rendered_without_the_visual_perturbations():
+    # Visual dimensions leave the clean scene of a seed as it is, so the twin of a perturbed
+    # frame must be the clean env's frame exactly, pixel for pixel, after the same actions;
+    # layout is physical, so the twin keeps its moved block and distractors.
+    act = np.array([0.45, 0.05, 0.2, 0.3, 1.0])
+    for task in S.TASKS:
+        ref = S.UR7eEnv(task)
+        ref.reset(seed=5)
+        clean = ref.step(act)[0]
+        for dims in ({"camera": 1.0}, {"lighting": 1.0}, {"background": 1.0}, {"noise": 1.0},
+                     {"camera": 1.0, "lighting": 1.0, "background": 1.0, "noise": 1.0, "language": 1.0}):
+            env = S.UR7eEnv(task, perturb=dims)
+            env.reset(seed=5)
+            o = env.step(act)[0]
+            twin = env.clean_twin()
+            assert not np.array_equal(o["images"], clean["images"])
+            assert np.array_equal(twin["images"], clean["images"]) and np.array_equal(twin["state"], o["state"])
+            assert twin["instruction"] == clean["instruction"]
+            assert np.array_equal(env.render(), o["images"]) or "noise" in dims   # the episode's own view is back
+            env.close()
+        ref.close()
+    env = S.UR7eEnv("pick_place", perturb={"layout": 1.0, "lighting": 1.0})
+    env.reset(seed=5)
+    env.step(act)
+    env.clean_twin()
+    for k in ("qpos", "qvel", "xpos", "xquat", "geom_xpos"):
+        assert np.array_equal(getattr(env._twin, k), getattr(env.data, k)), k             # every physical quantity
+    nxt, *_ = env.step(act)
+    again = S.UR7eEnv("pick_place", perturb={"layout": 1.0, "lighting": 1.0})
+    again.reset(seed=5)
+    again.step(act)
+    assert np.array_equal(again.step(act)[0]["images"], nxt["images"])                 # the episode is untouched
+    env.close(), again.close()
+
+
 def test_plus_train_and_test_ranges_never_meet():
     rng = np.random.default_rng(0)
     train = np.array([plus.plus_draw(rng, "train") for _ in range(2000)])

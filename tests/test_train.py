@@ -425,3 +425,29 @@ def test_expected_success_interpolates_the_budget_curve_of_the_same_recipe(tmp_p
     assert runtime.expected_success("stack", 900, run, str(path)) is None                     # outside the curve
     assert runtime.expected_success("stack", 1550, dict(run, width=64), str(path)) is None    # another recipe
     assert runtime.expected_success("pick_place", 1550, run, str(path)) is None               # one point only
+
+
+def test_twin_losses_train_on_demos_with_twins_and_pairs_share_their_shifts(tmp_path):
+    args = TINY + ["--plus-p", "1.0", "--consistency", "1.0", "--align-twin", "--steps", "2", "--data", str(tmp_path)]
+    T.main(args + ["--out", str(tmp_path / "o")])
+    recs = [json.loads(ln) for ln in open(tmp_path / "o" / "stack_cac" / "log.jsonl")]
+    assert recs[-1]["l_cons"] is not None and recs[-1]["l_cons"] >= 0
+    a = T.parse_args(args)
+    data, _ = demos.load_or_make_demos(a, print)
+    assert demos.demo_cache(a)[0].endswith("_twins.npz") and len(data["twin_images"]) > 0
+    policy, chunks, masks = T.build_policy(a, data, torch.device("cpu"))
+    tw = T.twins(data, policy)                         # plus_p 1: every frame has a twin image
+    assert (tw["twin_of"] >= 0).all() and tw["twin_mask"].all()
+    tw["twin_of"][:2] = -1                             # as a frame of an unperturbed scene would have
+    i = torch.tensor([0, 1, 5, 6])
+    tensors = {k: torch.zeros(len(data["images"]), 1) for k in ("actions", "action_mask", "z_oat", "objects")}
+    tensors.update(images=torch.from_numpy(data["images"]), text=tw["twin_text"], state=torch.zeros(len(data["images"]), 1),
+                   **tw)
+    b = T.get_batch(tensors, i, torch.Generator().manual_seed(3), a, torch.device("cpu"))
+    assert torch.equal(b["twin_images"][:2], b["images"][:2])                      # its own twin: the same shift
+    assert not torch.equal(b["twin_images"][2:], b["images"][2:])
+    plain = T.get_batch({k: v for k, v in tensors.items() if not k.startswith("twin")}, i,
+                        torch.Generator().manual_seed(3), a, torch.device("cpu"))
+    assert torch.equal(plain["images"], b["images"])                               # the batch RNG stream is unchanged
+    with pytest.raises(SystemExit):
+        T.parse_args(TINY + ["--consistency", "1.0", "--variant", "baseline"])
