@@ -22,7 +22,7 @@ import plus
 import sim_ur7e
 from progress import Progress
 
-DATA_VERSION = 8          # bump when the demo format changes
+DATA_VERSION = 9          # bump when the demo format changes (9: slots)
 
 
 def generate_demos(task, seeds, setting="clean", plus_p=sim_ur7e.PLUS_P, image_size=64, noise=0.005, counter=None,
@@ -32,10 +32,11 @@ def generate_demos(task, seeds, setting="clean", plus_p=sim_ur7e.PLUS_P, image_s
     twins: also the clean twin (sim_ur7e.UR7eEnv.clean_twin) of every frame of a scene with a
     camera, light, background or noise perturbation: twin_images (M, V, S, S, 3) and twin_of
     (N,), the row of a frame's twin or -1 where the frame is its own; and every episode's
-    instruction in its clean wording, canonical (E,). The demos themselves do not change."""
+    instruction in its clean wording, canonical (E,). The demos themselves do not change.
+    slots (E, 3): the blocks an instruction's {a} {b} {c} name ("" for none), for rewording."""
     env = sim_ur7e.UR7eEnv(task, image_size=image_size, perturb="plus" if setting == "plus" else None, plus_p=plus_p)
     cols = {k: [] for k in ("images", "state", "actions", "episode", "phase", "objects", "twin_of")}
-    instructions, perturbed, canonical, twin_images = [], [], [], []
+    instructions, perturbed, canonical, twin_images, slots = [], [], [], [], []
     for seed in seeds:
         expert = sim_ur7e.ScriptedExpert(env, noise=noise, seed=seed)
         obs, info = env.reset(seed=seed)
@@ -63,9 +64,11 @@ def generate_demos(task, seeds, setting="clean", plus_p=sim_ur7e.PLUS_P, image_s
         instructions.append(env.instruction)
         perturbed.append(",".join(env.perturbed))
         canonical.append(env.canonical_instruction)
+        slots.append([env.slots[k] or "" for k in "abc"])
     env.close()
     out = {k: np.stack(v) for k, v in cols.items()}
     out["instructions"], out["perturbed"] = np.array(instructions), np.array(perturbed)
+    out["slots"] = np.array(slots).reshape(-1, 3)                # (E, 3): the blocks {a} {b} {c} of its wording
     if not twins:
         del out["twin_of"]
         return out

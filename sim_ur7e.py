@@ -83,6 +83,12 @@ def instruction_vocabulary():
     return sorted(words | set(COLOURS))
 
 
+def training_wordings(task):
+    """Every wording a training instruction of `task` may take: the clean templates and the plus
+    grammar's training split (never a test wording)."""
+    return sorted(set(TEMPLATES[task]) | set(plus_wordings(task, "train")))
+
+
 def plus_wordings(task, split):
     """The plus grammar's `split` instructions for `task` (plus.plus_wordings)."""
     return plus.plus_wordings(task, split, TEMPLATES[task])
@@ -305,6 +311,7 @@ class UR7eEnv:
         other = [c for c in self.active if c not in (self.target, self.base_block)]
         self.instruction = wording.format(a=self.target, b=self.base_block, c=other[0])
         self.canonical_instruction = canonical.format(a=self.target, b=self.base_block, c=other[0])
+        self.slots = {"a": self.target, "b": self.base_block, "c": other[0]}     # what the wording's {a} {b} {c} name
         mujoco.mj_forward(m, d)
         self.steps, self._stable, self.lifted, self.phase = 0, 0, False, "approach"
         self._q_cmd = q0.copy()

@@ -95,6 +95,9 @@ def parse_args(argv=None):
                    help="weight of a loss pulling z_hat on a perturbed frame to a stop-gradient copy of its clean "
                         "twin's (SODA, arXiv 2011.13389; plus setting; demos gain twins; 0 = off)")
     p.add_argument("--align-twin", action="store_true", help="L_align on each frame's clean twin too (plus setting)")
+    p.add_argument("--reword", type=float, default=0.0,
+                   help="chance that a training sample's instruction is swapped for another training wording of the "
+                        "same blocks (sim_ur7e.training_wordings; never a test wording; 0 = off)")
     p.add_argument("--compile", action="store_true", help="torch.compile the training step (compiles for a minute first)")
     p.add_argument("--save-every", type=int, default=500, help="checkpoint interval in steps")
     p.add_argument("--keep-every", type=int, default=0,
@@ -118,7 +121,7 @@ RANGES = {"seed": (0, None), "steps": (1, None), "batch_size": (1, None), "lr": 
           "heads": (1, None), "mem_self_frac": (0.0, 1.0), "ground_weight": (0.0, None), "norm_quantile": (0.0, 0.49),
           "latent_horizon": (1, None), "plus_p": (0.0, 1.0), "save_every": (1, None), "keep_every": (0, None),
           "ema": (0.0, 0.99999), "minutes": (0.0, None), "mlp_ratio": (1, None), "patch": (1, 64),
-          "consistency": (0.0, None)}
+          "consistency": (0.0, None), "reword": (0.0, 1.0)}
 
 
 # --------------------------------------- 2. the policy and its action normaliser (1: demos.py)
@@ -216,6 +219,16 @@ def training_tensors(data, policy, oat, chunks, masks, z_chunks, device):
             "objects": ((objects - objects.mean(0)) / objects.std(0).clamp(min=1e-3)).to(device), **twins(data, policy)}
 
 
+def rewordings(data, tokenizer, args):
+    """--reword: every episode's instruction in each training wording of its task, (E, W, L)."""
+    if args.reword == 0:
+        return {}
+    wordings = sim_ur7e.training_wordings(args.task)
+    texts = [w.format(a=a, b=b or None, c=c) for a, b, c in data["slots"] for w in wordings]
+    return {"episode": torch.from_numpy(data["episode"]).long(),
+            "rewordings": tokenizer(texts).reshape(len(data["slots"]), len(wordings), -1)}
+
+
 def twins(data, policy):
     """The clean twins, where the demos have them: per frame, the row of its twin image (-1: its
     own), the canonical instruction, and whether the twin differs at all."""
@@ -243,6 +256,11 @@ def get_batch(tensors, i, g, args, device):
             raw = torch.where((row >= 0)[:, None, None, None, None], tensors["twin_images"][row.clamp(min=0)], raw)
         batch.update(twin_images=augment_images(raw, g_twin).to(device), twin_text=tensors["twin_text"][i].to(device),
                      twin_mask=tensors["twin_mask"][i].to(device))
+    if "rewordings" in tensors:                     # drawn last: the images' shifts stay those of a plain run
+        swap = torch.rand(len(i), generator=g) < args.reword
+        w = torch.randint(tensors["rewordings"].shape[1], (len(i),), generator=g)
+        text = torch.where(swap[:, None], tensors["rewordings"][tensors["episode"][i], w], tensors["text"][i])
+        batch["text"] = text.to(device)
     return batch
 
 
@@ -421,6 +439,7 @@ def main(argv=None):
                          else relative_chunks(data, policy, args.latent_horizon))
     oat = on_rank0_first(rank, world, lambda: train_oat(z_chunks, z_masks, policy.normalizer, args, key, device, log))
     tensors = training_tensors(data, policy, oat, chunks, masks, z_chunks, device)
+    tensors.update(rewordings(data, policy.vlm.tokenizer, args))
     del oat, data
     if args.minutes > 0:
         steps = [budget_steps(policy, tensors, args, time.time() - t_start, os.path.join(run_dir, "ckpt.pt"), device)]

@@ -451,3 +451,29 @@ def test_twin_losses_train_on_demos_with_twins_and_pairs_share_their_shifts(tmp_
     assert torch.equal(plain["images"], b["images"])                               # the batch RNG stream is unchanged
     with pytest.raises(SystemExit):
         T.parse_args(TINY + ["--consistency", "1.0", "--variant", "baseline"])
+
+
+def test_reword_swaps_instructions_for_training_wordings_of_the_same_blocks(data_dir):
+    import sim_ur7e
+    a = T.parse_args(TINY + ["--reword", "1.0", "--data", str(data_dir)])
+    data, _ = demos.load_or_make_demos(a, print)
+    policy, _, _ = T.build_policy(a, data, torch.device("cpu"))
+    tok = policy.vlm.tokenizer
+    rw = T.rewordings(data, tok, a)
+    E, W, L = rw["rewordings"].shape
+    assert E == len(data["instructions"]) and W == len(sim_ur7e.training_wordings("stack"))
+    n = len(data["images"])
+    tensors = {k: torch.zeros(n, 1) for k in ("actions", "action_mask", "z_oat", "objects")}
+    tensors.update(images=torch.from_numpy(data["images"]), state=torch.zeros(n, 1),
+                   text=tok(list(data["instructions"]))[torch.from_numpy(data["episode"])])
+    i = torch.arange(min(n, 16))
+    plain = T.get_batch(tensors, i, torch.Generator().manual_seed(0), a, torch.device("cpu"))
+    b = T.get_batch({**tensors, **rw}, i, torch.Generator().manual_seed(0), a, torch.device("cpu"))
+    assert torch.equal(b["images"], plain["images"])                      # the shifts are those of a plain run
+    test = set(sim_ur7e.plus_wordings("stack", "test"))
+    for k, row in zip(i.tolist(), b["text"]):
+        slots = dict(zip("abc", data["slots"][data["episode"][k]]))
+        allowed = tok([w.format(**slots) for w in sim_ur7e.training_wordings("stack")])
+        assert (allowed == row).all(-1).any()                              # a training wording, its own blocks
+        assert not (tok([w.format(**slots) for w in test]) == row).all(-1).any()
+    assert not torch.equal(b["text"], plain["text"])
