@@ -18,9 +18,9 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from cac_gate import CACConfig, CACLayer, LatentProjector
+from cac_gate import EXACT_LOG_VAR, CACConfig, CACLayer, LatentProjector
 from oat import Normalizer
-from vlm import MLP, VLM, Attention, VLMConfig, align_loss, consistency_loss
+from vlm import MLP, VLM, Attention, VLMConfig, align_loss, consistency_loss, spread_loss
 
 VARIANTS = {  # variant -> (CAC mode, latent queries + alignment loss)
     "cac": ("gated", True), "no_gate": ("ungated", True), "no_latent": ("none", True), "baseline": ("none", False)}
@@ -96,11 +96,12 @@ class ExpertLayer(nn.Module):
         nn.init.zeros_(self.ada.bias)
         self.attn, self.cac, self.mlp = Attention(D, heads), CACLayer(cac), MLP(D, gelu, mlp_ratio)
 
-    def forward(self, x, mod, prefix_kv, mask, mem_kv):
-        """mod: this layer's (s1, b1, s2, b2), each (B, 1, D); mem_kv: the CAC K/V of c or None."""
+    def forward(self, x, mod, prefix_kv, mask, mem_kv, spread=None):
+        """mod: this layer's (s1, b1, s2, b2), each (B, 1, D); mem_kv: the CAC K/V of c or None;
+        spread (B, K): the memory's log error variance, for a trust gate."""
         s1, b1, s2, b2 = mod
         a, _ = self.attn(self.ln1(x) * (1 + s1) + b1, mask, prefix_kv)
-        x, stats = self.cac(x + a, mem_kv)
+        x, stats = self.cac(x + a, mem_kv, spread)
         return x + self.mlp(self.ln2(x) * (1 + s2) + b2), stats
 
 
@@ -109,7 +110,8 @@ class ActionExpert(nn.Module):
         super().__init__()
         v = cfg.vlm
         D, mode = v.width, VARIANTS[cfg.variant][0]
-        cac = CACConfig(width=D, latent_dim=v.latent_dim, n_tokens=max(v.n_queries, 1), heads=v.heads, mode=mode)
+        cac = CACConfig(width=D, latent_dim=v.latent_dim, n_tokens=max(v.n_queries, 1), heads=v.heads, mode=mode,
+                        trust=v.spread)
         self.act_in = nn.Linear(cfg.action_dim, D)
         self.act_pos = nn.Parameter(torch.randn(cfg.horizon, D) * 0.02)
         self.time_mlp = nn.Sequential(nn.Linear(D, D), nn.SiLU(), nn.Linear(D, D))
@@ -135,8 +137,9 @@ class ActionExpert(nn.Module):
 
     def forward(self, x_t, t, prefix, c, cache=None):
         """x_t (B, H, A), t (B,), prefix: the VLM's output {prefix_kv [(k, v) (B, h, N, d)] per layer,
-        prefix_valid (B, N), summary (B, 3D)}, c (B, K, D) or None -> velocity (B, H, A), per-layer
-        gate stats. cache: precomputed (modulation, memory_kv(c)) for sampling; t and c unread."""
+        prefix_valid (B, N), summary (B, 3D), optional mem_spread (B, K): the log error variance of
+        the latents behind c}, c (B, K, D) or None -> velocity (B, H, A), per-layer gate stats.
+        cache: precomputed (modulation, memory_kv(c)) for sampling; t and c unread."""
         B, H, _ = x_t.shape
         prefix_kv, prefix_valid = prefix["prefix_kv"], prefix["prefix_valid"]
         mods, mem = cache if cache is not None else (self.modulation(t, prefix["summary"]), self.memory_kv(c))
@@ -144,7 +147,7 @@ class ActionExpert(nn.Module):
         mask = torch.cat([prefix_valid, prefix_valid.new_ones(B, H)], 1)[:, None, None, :]  # (B, 1, 1, N+H)
         stats = []
         for layer, kv, mod, m in zip(self.layers, prefix_kv, mods, mem):
-            x, s = layer(x, mod, kv, mask, m)
+            x, s = layer(x, mod, kv, mask, m, prefix.get("mem_spread"))
             stats.append(s)
         return self.out(x), stats
 
@@ -169,20 +172,27 @@ class CACPolicy(nn.Module):
         """c = phi_c(z) (CAC-VLA Eq. 7): latent actions (B, K, C) -> conditioning tokens (B, K, D)."""
         return None if (self.mode == "none" or z is None) else self.phi_c(z)
 
-    def training_memory(self, z_oat, z_hat):
+    def training_memory(self, z_oat, z_hat, z_spread=None):
         """Which latents the expert reads in training (Eq. 7's training branch, and ours): z_oat,
         plus small noise on mem_noise_frac of the samples (the authors' code), and on
-        mem_self_frac of them the VLM's own detached z_hat, as at inference. (B, K, C) each."""
+        mem_self_frac of them the VLM's own detached z_hat, as at inference. (B, K, C) each.
+        Returns (z, its log error variance (B, K) for a trust gate: exact for z_oat, the noise's
+        for noisy z_oat, the VLM's detached prediction z_spread for z_hat; None without z_spread)."""
         if z_oat is None or not self.training:
-            return z_oat
+            return z_oat, z_spread
         B, z = z_oat.shape[0], z_oat
+        spread = None if z_spread is None else torch.full_like(z_spread, EXACT_LOG_VAR)
         if self.cfg.mem_noise_std > 0:
             noisy = (torch.rand(B, 1, 1, device=z.device) < self.cfg.mem_noise_frac).float()
             z = z + noisy * self.cfg.mem_noise_std * torch.randn_like(z)
+            if spread is not None:
+                spread = torch.where(noisy[:, :, 0] > 0, math.log(self.cfg.mem_noise_std ** 2), spread)
         if self.cfg.mem_self_frac > 0:
             own = (torch.rand(B, 1, 1, device=z.device) < self.cfg.mem_self_frac).float()
             z = own * z_hat.detach() + (1 - own) * z
-        return z
+            if spread is not None:
+                spread = torch.where(own[:, :, 0] > 0, z_spread.detach(), spread)
+        return z, spread
 
     def forward(self, batch):
         """batch: images u8 (B, V, H, W, 3), text (B, L), state (B, S'), actions (B, H, A) normalised,
@@ -191,7 +201,8 @@ class CACPolicy(nn.Module):
         a, mask = batch["actions"], batch["action_mask"].float()
         z_oat = batch.get("z_oat") if self.latent else None
         out = self.vlm(batch["images"], batch["text"], batch["state"])
-        c = self.memory(self.training_memory(z_oat, out["z_hat"]))
+        z_mem, out["mem_spread"] = self.training_memory(z_oat, out["z_hat"], out["z_spread"])
+        c = self.memory(z_mem)
         # Flow matching: the expert regresses the velocity u = eps - a at x_t = t*eps + (1-t)*a.
         t = sample_time(a.shape[0], a.device)
         eps = torch.randn_like(a)
@@ -204,12 +215,15 @@ class CACPolicy(nn.Module):
         l_ground = F.smooth_l1_loss(out["ground"], batch["objects"]) if use_ground else None
         loss = l_act if l_align is None else l_act + self.cfg.align_weight * l_align
         loss = loss if l_ground is None else loss + self.cfg.ground_weight * l_ground
+        use_spread = out["z_spread"] is not None and z_oat is not None    # the trust gate's input learns z_hat's error
+        l_spread = spread_loss(out["z_spread"], out["z_hat"], z_oat) if use_spread else None
+        loss = loss if l_spread is None else loss + self.cfg.align_weight * l_spread
         l_cons, l_align_twin = self.twin_losses(batch, out["z_hat"], z_oat)
         loss = loss if l_cons is None else loss + self.cfg.consistency_weight * l_cons
         loss = loss if l_align_twin is None else loss + self.cfg.align_weight * l_align_twin
         detach = lambda x: None if x is None else x.detach()
         info = {"l_act": l_act.detach(), "l_align": detach(l_align), "l_ground": detach(l_ground),
-                "l_cons": detach(l_cons), "gate": torch.stack([s["gate"].mean() for s in stats]).detach()}  # (layers,)
+                "l_cons": detach(l_cons), "l_spread": detach(l_spread), "gate": torch.stack([s["gate"].mean() for s in stats]).detach()}  # (layers,)
         return info, loss
 
     def twin_losses(self, batch, z_hat, z_oat):
@@ -255,6 +269,7 @@ class CACPolicy(nn.Module):
         are computed once for all 10 steps.
         noise (B, H, A), z None or (B, K, C) -> (x_0 (B, H, A), per step the per-layer gate stats)."""
         out = self.vlm(images, text, state)
+        out["mem_spread"] = out["z_spread"] if z is None else None            # stand-in latents count as exact
         B, S = noise.shape[0], self.cfg.flow_steps
         times = 1.0 - torch.arange(S, device=noise.device).repeat_interleave(B) / S            # (S*B,)
         mods = self.expert.modulation(times, out["summary"].repeat(S, 1))    # per layer 4 x (S*B, 1, D)
@@ -290,6 +305,7 @@ class CACPolicy(nn.Module):
 
             def velocity(x, t):
                 o = self.vlm(batch["images"], batch["text"], batch["state"])
+                o["mem_spread"] = o["z_spread"] if z is None else None
                 v, stats = self.expert(x, t, o, self.memory(o["z_hat"] if z is None else z))
                 trace.append(stats)
                 return v

@@ -95,6 +95,9 @@ def parse_args(argv=None):
                    help="weight of a loss pulling z_hat on a perturbed frame to a stop-gradient copy of its clean "
                         "twin's (SODA, arXiv 2011.13389; plus setting; demos gain twins; 0 = off)")
     p.add_argument("--align-twin", action="store_true", help="L_align on each frame's clean twin too (plus setting)")
+    p.add_argument("--trust-gate", action="store_true",
+                   help="the VLM also predicts z_hat's log error variance, and the CAC gate reads it besides x "
+                        "(cac variant only; the paper's gate reads x alone)")
     p.add_argument("--reword", type=float, default=0.0,
                    help="chance that a training sample's instruction is swapped for another training wording of the "
                         "same blocks (sim_ur7e.training_wordings; never a test wording; 0 = off)")
@@ -110,6 +113,8 @@ def parse_args(argv=None):
     if (args.consistency > 0 or args.align_twin) and (args.setting != "plus" or not VARIANTS[args.variant][1]):
         refuse("--consistency and --align-twin act on z_hat in the plus setting: they need --setting plus and a "
                "variant with latent queries (cac, no_gate, no_latent)")
+    if args.trust_gate and args.variant != "cac":
+        refuse(f"--trust-gate changes the CAC gate, which only --variant cac has (got {args.variant})")
     if args.keep_every % args.save_every:
         refuse(f"--keep-every {args.keep_every} must be a multiple of --save-every {args.save_every}")
     return args
@@ -129,7 +134,7 @@ def build_policy(args, data, device):
     """The policy, its config and its action normaliser, fitted on relative chunks."""
     vlm_cfg = VLMConfig(width=args.width, layers=args.layers, heads=args.heads, film=not args.no_film,
                         mlp_ratio=args.mlp_ratio, patch=args.patch, stem=tuple(args.stem),
-                        image_norm=args.image_norm, vocab=tuple(sim_ur7e.instruction_vocabulary()),
+                        image_norm=args.image_norm, vocab=tuple(sim_ur7e.instruction_vocabulary()), spread=args.trust_gate,
                         ground_dim=data["objects"].shape[1] if args.ground_weight > 0 else 0)
     cfg = PolicyConfig(variant=args.variant, vlm=vlm_cfg, action_dim=data["actions"].shape[-1],
                        mem_self_frac=args.mem_self_frac, ground_weight=args.ground_weight,
@@ -362,7 +367,8 @@ def train_loop(trainer, model, tensors, args, log_f, log):
         if log_f is not None and (step % 50 == 0 or step == args.steps):
             num = lambda v: None if v is None else v.item()
             rec = {"step": step, "loss": loss.item(), "l_act": num(info["l_act"]), "l_align": num(info["l_align"]),
-                   "l_ground": num(info["l_ground"]), "l_cons": num(info["l_cons"]), "lr": lr_at(step - 1, args), "gate": info["gate"].tolist(),
+                   "l_ground": num(info["l_ground"]), "l_cons": num(info["l_cons"]),
+                   "l_spread": num(info["l_spread"]), "lr": lr_at(step - 1, args), "gate": info["gate"].tolist(),
                    "step_ms": 1000 * (time.time() - t0) / max(1, step - step0)}
             log_f.write(json.dumps(rec) + "\n")
             log_f.flush()

@@ -58,6 +58,9 @@ class VLMConfig:
     # gain per colour channel -- reaches the stem unchanged: plus-trained stack success under
     # the light test range 26% -> 55% (docs/EXPERIMENTS.md). "fixed": grey levels to [-1, 1].
     image_norm: str = "channel"
+    # A head that predicts each latent token's log error variance, log |z_hat - z_oat|^2, for a
+    # gate that reads how far z_hat can be trusted (cac_gate.CACConfig.trust). Off: the paper's.
+    spread: bool = False
 
 
 class WordTokenizer:
@@ -120,6 +123,15 @@ def align_loss(z_hat, z_target, mask=None):
     per_token = F.smooth_l1_loss(z_hat, z_target, beta=1.0, reduction="none").mean(-1)   # (B, K)
     mask = torch.ones_like(per_token) if mask is None else mask.float()
     return (per_token * mask).sum() / mask.sum().clamp(min=1)
+
+
+def spread_loss(log_var, z_hat, z_target):
+    """The Gaussian negative log-likelihood of z_target under N(z_hat, exp(log_var)) per token,
+    with z_hat detached: the head learns how wrong z_hat is, and z_hat is not pulled towards
+    being easy to predict. Its minimum is log_var = log of the mean squared error.
+    log_var (B, K), z (B, K, C)."""
+    err = ((z_hat.detach() - z_target) ** 2).mean(-1)                                  # (B, K)
+    return 0.5 * (err * torch.exp(-log_var) + log_var).mean()
 
 
 def consistency_loss(z_hat, z_clean):
@@ -201,6 +213,7 @@ class VLM(nn.Module):
         self.queries = nn.Parameter(torch.randn(cfg.n_queries, D) * 0.02)
         self.blocks = nn.ModuleList([Block(D, cfg.heads, cfg.gelu, cfg.mlp_ratio) for _ in range(cfg.layers)])
         self.z_head = nn.Sequential(nn.LayerNorm(D), nn.Linear(D, cfg.latent_dim))       # W_z LN(h_q)
+        self.spread_head = nn.Sequential(nn.LayerNorm(D), nn.Linear(D, 1)) if cfg.spread and cfg.n_queries else None
         self.ground = nn.Sequential(nn.LayerNorm(3 * D), nn.Linear(3 * D, cfg.ground_dim)) if cfg.ground_dim else None
 
     def embed_images(self, images, text):
@@ -235,7 +248,7 @@ class VLM(nn.Module):
 
     def forward(self, images, text, state):
         """images uint8 (B, V, H, W, 3), text long (B, L), state (B, S) -> {z_hat (B, K, C) | None,
-        prefix_kv [(k, v) per layer, each (B, h, N, d)], prefix_valid (B, N), summary (B, 3D),
+        z_spread (B, K) | None, prefix_kv [(k, v) per layer, each (B, h, N, d)], prefix_valid (B, N), summary (B, 3D),
         ground (B, ground_dim) | None}. The losses on z_hat and ground live in CACPolicy.forward."""
         B = images.shape[0]
         img = self.embed_images(images, text)                     # FiLM reads all max_text word slots
@@ -252,6 +265,7 @@ class VLM(nn.Module):
             x, (k, v) = blk(x, mask)
             prefix_kv.append((k[:, :, :N], v[:, :, :N]))                    # the expert never sees query K/V
         z_hat = self.z_head(x[:, N:]) if self.cfg.n_queries else None
+        spread = self.spread_head(x[:, N:])[..., 0] if self.spread_head is not None else None     # (B, K)
         # A pooled summary of the prefix (never the queries) for the expert's adaptive norm:
         # [mean of the per-camera global tokens (or of all image tokens without them) |
         #  mean of the valid words | state token].
@@ -261,7 +275,8 @@ class VLM(nn.Module):
         image = per_cam[:, :, -1] if self.cfg.global_token else per_cam.mean(2)         # (B, V, D)
         summary = torch.cat([image.mean(1), words, x[:, N - 1]], -1)                    # (B, 3D)
         ground = self.ground(summary) if self.ground is not None else None                  # (B, ground_dim)
-        return {"z_hat": z_hat, "prefix_kv": prefix_kv, "prefix_valid": valid, "summary": summary, "ground": ground}
+        return {"z_hat": z_hat, "z_spread": spread, "prefix_kv": prefix_kv, "prefix_valid": valid, "summary": summary,
+                "ground": ground}
 
 
 # ---------------------------------------------------------------------------- training-time augmentation

@@ -1,4 +1,5 @@
 """Model components: masks (by gradients), gate, FSQ, nested dropout, flow matching, learning."""
+import dataclasses
 import json
 
 import pytest
@@ -9,7 +10,7 @@ from cac_gate import CACConfig, CACLayer, LatentProjector
 from checkpoint import config_from_json
 from expert import VARIANTS, CACPolicy, PolicyConfig, euler_sample, sample_time
 from oat import OAT, Normalizer, OATConfig, fsq_ids, fsq_quantize
-from vlm import MLP, VLM, VLMConfig, align_loss, consistency_loss
+from vlm import MLP, VLM, VLMConfig, align_loss, consistency_loss, spread_loss
 
 VOCAB = ("stack", "the", "red", "blue", "block", "on")
 
@@ -484,3 +485,44 @@ def test_consistency_loss_sends_no_gradient_into_the_twin_and_pulls_the_perturbe
     assert off.twin_losses({**b, **twin}, torch.zeros(4, 8, 4), b["z_oat"]) == (None, None)
     assert p.twin_losses({**b, **twin, "twin_mask": torch.zeros(4, dtype=torch.bool)}, torch.zeros(4, 8, 4),
                          b["z_oat"]) == (None, None)
+
+
+def test_spread_loss_is_least_at_the_log_squared_error_and_leaves_z_hat_alone():
+    z_hat, z = torch.randn(2, 8, 4, requires_grad=True), torch.randn(2, 8, 4)
+    mse = ((z_hat.detach() - z) ** 2).mean(-1)
+    best = torch.log(mse).requires_grad_(True)
+    spread_loss(best, z_hat, z).backward()
+    assert best.grad.abs().max() < 1e-6 and z_hat.grad is None
+    assert spread_loss(torch.log(mse) + 0.5, z_hat, z) > spread_loss(torch.log(mse), z_hat, z)
+
+
+def test_trust_gate_reads_the_memorys_spread_and_treats_a_missing_one_as_exact():
+    from cac_gate import EXACT_LOG_VAR
+    cfg = CACConfig(width=32, heads=2, trust=True)
+    layer, phi = CACLayer(cfg), LatentProjector(cfg)
+    nn_init = torch.nn.init
+    nn_init.normal_(layer.w_g.weight)                                  # an opened gate, as after training
+    x, kv = torch.randn(3, 10, 32), layer.memory_kv(phi(torch.rand(3, 8, 4)))
+    exact = torch.full((3, 8), EXACT_LOG_VAR)
+    g_none, g_exact = layer.gate(layer.norm(x)), layer.gate(layer.norm(x), exact)
+    g_wide = layer.gate(layer.norm(x), torch.zeros(3, 8))
+    assert torch.equal(g_none, g_exact) and not torch.allclose(g_exact, g_wide)
+    assert CACLayer(CACConfig(width=32, heads=2)).w_t is None                 # the paper's gate: x alone
+    # In the policy: the expert's memory carries its spread (exact z_oat, noisy z_oat, own z_hat).
+    torch.manual_seed(0)
+    p = CACPolicy(PolicyConfig(vlm=tiny_vlm(spread=True), mem_self_frac=1.0))
+    p.normalizer.fit(torch.rand(50, 5) * 2 - 1)
+    b = tiny_batch()
+    out = p.vlm(b["images"], b["text"], b["state"])
+    z, spread = p.training_memory(b["z_oat"], out["z_hat"], out["z_spread"])
+    assert torch.equal(z, out["z_hat"].detach()) and torch.equal(spread, out["z_spread"].detach())
+    p.cfg = dataclasses.replace(p.cfg, mem_self_frac=0.0, mem_noise_frac=0.0)
+    assert (p.training_memory(b["z_oat"], out["z_hat"], out["z_spread"])[1] == EXACT_LOG_VAR).all()
+    info, loss = p(b)
+    loss.backward()
+    assert info["l_spread"] is not None and p.vlm.spread_head[1].weight.grad.abs().max() > 0
+    assert p.expert.layers[0].cac.w_t.weight.grad is not None
+    p.eval()
+    a1 = p.predict_action_chunk(b, noise=torch.zeros(4, 10, 5))
+    a2 = p.predict_action_chunk(b, use_cache=False, noise=torch.zeros(4, 10, 5))
+    assert torch.allclose(a1, a2, atol=1e-5)
