@@ -46,7 +46,8 @@ def generate_demos(task, seeds, setting="clean", plus_p=sim_ur7e.PLUS_P, image_s
             act = expert.act(obs)
             where = grounding_targets(env)
             twin = env.clean_twin()["images"] if visual else None
-            rows.append((obs["images"], obs["state"], expert.clean_action.astype(np.float32), expert.phase, where, twin))
+            rows.append((obs["images"], obs["state"], expert.clean_action.astype(np.float32), expert.phase, where,
+                         twin))
             obs, _, term, trunc, info = env.step(act)
             if term or trunc:
                 break
@@ -58,8 +59,8 @@ def generate_demos(task, seeds, setting="clean", plus_p=sim_ur7e.PLUS_P, image_s
         for img, st, a, ph, where, twin in rows:
             twin_of = -1 if twin is None else len(twin_images)
             twin_images += [] if twin is None else [twin]
-            for k, v in zip(cols, (img, st, a, len(instructions), ("approach", "grasp", "move", "drop").index(ph), where,
-                                   twin_of)):
+            phase = ("approach", "grasp", "move", "drop").index(ph)
+            for k, v in zip(cols, (img, st, a, len(instructions), phase, where, twin_of)):
                 cols[k].append(v)
         instructions.append(env.instruction)
         perturbed.append(",".join(env.perturbed))
@@ -147,7 +148,8 @@ def load_or_make_demos(args, log):
     data["episode"] = np.concatenate([parts[0]["episode"], parts[1]["episode"] + len(parts[0]["instructions"])])
     if "twin_of" in data:                        # rows of the second worker's twins follow the first's
         second = parts[1]["twin_of"]
-        data["twin_of"] = np.concatenate([parts[0]["twin_of"], np.where(second < 0, -1, second + len(parts[0]["twin_images"]))])
+        second = np.where(second < 0, -1, second + len(parts[0]["twin_images"]))
+        data["twin_of"] = np.concatenate([parts[0]["twin_of"], second])
     os.makedirs(args.data, exist_ok=True)
     tmp = path + ".tmp.npz"
     np.savez(tmp, **data)

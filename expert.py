@@ -179,7 +179,7 @@ class CACPolicy(nn.Module):
         Returns (z, its log error variance (B, K) for a trust gate: exact for z_oat, the noise's
         for noisy z_oat, the VLM's detached prediction z_spread for z_hat; None without z_spread)."""
         if z_oat is None or not self.training:
-            return z_oat, z_spread
+            return z_oat, (None if z_oat is None or z_spread is None else torch.full_like(z_spread, EXACT_LOG_VAR))
         B, z = z_oat.shape[0], z_oat
         spread = None if z_spread is None else torch.full_like(z_spread, EXACT_LOG_VAR)
         if self.cfg.mem_noise_std > 0:
@@ -223,7 +223,8 @@ class CACPolicy(nn.Module):
         loss = loss if l_align_twin is None else loss + self.cfg.align_weight * l_align_twin
         detach = lambda x: None if x is None else x.detach()
         info = {"l_act": l_act.detach(), "l_align": detach(l_align), "l_ground": detach(l_ground),
-                "l_cons": detach(l_cons), "l_spread": detach(l_spread), "gate": torch.stack([s["gate"].mean() for s in stats]).detach()}  # (layers,)
+                "l_cons": detach(l_cons), "l_spread": detach(l_spread),
+                "gate": torch.stack([s["gate"].mean() for s in stats]).detach()}      # (layers,), no host sync
         return info, loss
 
     def twin_losses(self, batch, z_hat, z_oat):
