@@ -62,6 +62,26 @@ def matrix(seeds=3, extra_seeds=5):
     return sorted(runs, key=lambda r: (not core(r[0]), int(r[0].rsplit("/s", 1)[1])))
 
 
+# The robust-latent levers (train.py flags), each a "setting" of its own, chosen on validation
+# seeds against the plain plus run ("plus") of the same seed. A lever that changes the data
+# every variant reads (the perturbed share) runs for the baseline too.
+LEVERS = {"plus": [], "consistency": ["--consistency", "1.0"], "align-twin": ["--align-twin"],
+          "consistency+align-twin": ["--consistency", "1.0", "--align-twin"], "p0.2": ["--plus-p", "0.2"],
+          "p0.2+consistency": ["--plus-p", "0.2", "--consistency", "1.0"], "trust-gate": ["--trust-gate"],
+          "reword": ["--reword", "0.5"]}
+
+
+def levers(task, seeds=2):
+    """(name, train.py flags, required) for the lever runs on one task, seed by seed."""
+    runs = []
+    for s in range(seeds):
+        for lever, flags in LEVERS.items():
+            for variant in ("cac", "baseline") if lever in ("plus", "p0.2") else ("cac",):
+                runs.append((f"{task}/{variant}/{lever}/s{s}", ["--task", task, "--variant", variant, "--seed", str(s),
+                                                                 "--setting", "plus", *flags], True))
+    return runs
+
+
 def run_one(name, flags, args, results):
     """Train and evaluate one run; append its records to `results` (saved atomically)."""
     out = os.path.join(args.runs, name.replace("/", "_"))
@@ -174,15 +194,15 @@ def suite_averages(per, key):
 
 
 def setting_effects(per, rows):
-    """What a setting changes, paired over the seeds both ran: each variant's paper-pure (no
-    summary in adaLN) or zero-shot row minus its plus row, and whether cac - baseline moves
+    """What a setting changes, paired over the seeds both ran: each variant's row of another
+    setting (paper-pure: no summary in adaLN; zero-shot; H_l; a lever) minus its plus row, and whether cac - baseline moves
     with the setting ((cac - baseline) in it, minus the same in plus): does the summary path
     hide what the latent path adds? Returns Markdown lines."""
     lines = ["", "| task | difference | condition | seeds | difference [seed-level t 95%] | bootstrap 95% |",
              "|---|---|---|---|---|---|"]
     for task, variant, kind in rows:
         plus = (task, variant, "plus")
-        if kind not in ("pure", "zero-shot") or plus not in rows:
+        if kind == "plus" or plus not in rows:
             continue
         pairs = [(f"{variant}: {kind} - plus", (task, variant, kind), plus, None)]
         base = {k: (task, "baseline", k) for k in (kind, "plus")}
@@ -330,11 +350,12 @@ def plot(records, path):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--results", default=os.path.join(ROOT, "results", "ablation.json"), help="records (JSON)")
+    ap.add_argument("--results", default=None, help="records (JSON; default results/ablation.json, or levers.json)")
     ap.add_argument("--runs", default=os.path.join(ROOT, "runs"), help="run folders (checkpoints, suite JSON)")
     ap.add_argument("--data", default=os.path.join(ROOT, "data"), help="demo and tokenizer caches")
     ap.add_argument("--episodes", type=int, default=100, help="held-out episodes per condition")
-    ap.add_argument("--seed0", type=int, default=10**6, help="first episode seed (test seeds)")
+    ap.add_argument("--seed0", type=int, default=None,
+                    help="first episode seed (default: the test seeds, 10^6; with --levers the validation seeds, 5*10^5)")
     ap.add_argument("--only", default="", help="run only the runs whose name starts with this")
     ap.add_argument("--extra", action="store_true",
                     help="also the fourth and fifth training seeds (s3, s4) of cac/baseline on both tasks (when intervals straddle 0)")
@@ -342,27 +363,35 @@ def main(argv=None):
                     help="the checkout whose train.py and eval.py run, and whose commit the records name (the matrix's "
                          "recorded commit, e.g. a `git worktree` of it); this script's matrix and analysis drive it")
     ap.add_argument("--train-args", default="", help="extra train.py flags for every run (e.g. a tiny config in tests)")
+    ap.add_argument("--levers", default=None, choices=("stack", "pick_place"),
+                    help="the robust-latent levers on TASK instead of the matrix (LEVERS, 2 training seeds)")
     ap.add_argument("--analyse-only", action="store_true", help="skip training; print the analysis")
     ap.add_argument("--compare", nargs=2, metavar=("A", "B"),
                     help="two eval_suite_plus.json files: print B - A per condition, paired; nothing else runs")
     args = ap.parse_args(argv)
+    if args.results is None:
+        args.results = os.path.join(ROOT, "results", "levers.json" if args.levers else "ablation.json")
+    if args.seed0 is None:
+        args.seed0 = 5 * 10**5 if args.levers else 10**6          # levers: chosen on validation seeds
     if args.compare:
         print(compare(*args.compare))
         return
     args.code, args.runs, args.data = (os.path.abspath(p) for p in (args.code, args.runs, args.data))  # train runs in code
     args.commit = commit(args.code)
     results = json.load(open(args.results)) if os.path.exists(args.results) else []
+    runs = levers(args.levers) if args.levers else matrix()
     done = {r["run"] for r in results}
     if not args.analyse_only:
-        for name, flags, required in matrix():
+        for name, flags, required in runs:
             if name in done or not name.startswith(args.only) or not (required or args.extra):
                 continue
             print(f"ablation: {name} ({len(done)} runs done)", flush=True)
             run_one(name, flags, args, results)
             done.add(name)
-    required = [name for name, _, req in matrix() if req]
+    required = [name for name, _, req in runs if req]
     left = [name for name in required if name not in done]
-    report = analyse(results) + (f"\n\nruns: {len(required) - len(left)} of the {len(required)} the matrix requires; "
+    report = analyse(results) + (f"\n\nruns: {len(required) - len(left)} of the {len(required)} the "
+                                 f"{'lever study' if args.levers else 'matrix'} requires; "
                                  f"next: {', '.join(left[:4]) or 'none'}{' ...' * (len(left) > 4)}")
     print(report)
     with open(os.path.splitext(args.results)[0] + ".md", "w") as f:

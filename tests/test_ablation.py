@@ -160,3 +160,16 @@ def test_minutes_figure_draws_one_line_per_task_and_seed_by_policy_minutes(tmp_p
     assert np.allclose(lines["stack, training seed 0"], [[3.5, 50], [7.5, 90]])
     assert np.allclose(lines["pick_place, training seed 0"], [[3.5, 20], [7.5, 70], [11.5, 95]])   # sorted by minutes
     assert (tmp_path / "m.png").exists()
+
+
+def test_lever_runs_are_valid_train_commands_paired_with_a_plain_run_per_seed():
+    import train
+    runs = A.levers("stack")
+    names = [n for n, _, _ in runs]
+    assert len(names) == len(set(names)) == 2 * (len(A.LEVERS) + 2)          # baseline: plain and p0.2
+    for name, flags, required in runs:
+        task, variant, lever, seed = name.split("/")
+        args = train.parse_args(flags)                                       # every lever is a valid run
+        assert required and args.task == task and args.variant == variant and args.seed == int(seed[1:])
+        assert f"stack/{variant}/plus/{seed}" in names                      # its control, same seed
+    assert train.parse_args(dict((n, f) for n, f, _ in runs)["stack/cac/consistency/s1"]).consistency == 1.0
