@@ -82,6 +82,19 @@ def levers(task, seeds=2):
     return runs
 
 
+def decisive(seeds=8, other_seeds=5):
+    """(name, train.py flags, required) of the robust-latent issue's comparison, run on one
+    recorded commit with its defaults: stack and pick_place x {cac, baseline} on 8 training
+    seeds, stack {no_gate, no_latent} on 5; seed by seed, so a stopped comparison still pairs."""
+    runs = []
+    for s in range(seeds):
+        for task, variant in [(t, v) for t in ("stack", "pick_place") for v in ("cac", "baseline")] + \
+                [("stack", v) for v in ("no_gate", "no_latent") if s < other_seeds]:
+            runs.append((f"{task}/{variant}/plus/s{s}", ["--task", task, "--variant", variant, "--seed", str(s),
+                                                          "--setting", "plus"], True))
+    return runs
+
+
 def run_one(name, flags, args, results):
     """Train and evaluate one run; append its records to `results` (saved atomically)."""
     out = os.path.join(args.runs, name.replace("/", "_"))
@@ -365,6 +378,9 @@ def main(argv=None):
     ap.add_argument("--train-args", default="", help="extra train.py flags for every run (e.g. a tiny config in tests)")
     ap.add_argument("--levers", default=None, choices=("stack", "pick_place"),
                     help="the robust-latent levers on TASK instead of the matrix (LEVERS, 2 training seeds)")
+    ap.add_argument("--decisive", action="store_true",
+                    help="the robust-latent comparison instead of the matrix: 8 seeds of cac and baseline per task, "
+                         "5 of stack no_gate and no_latent, at the --code checkout's commit")
     ap.add_argument("--analyse-only", action="store_true", help="skip training; print the analysis")
     ap.add_argument("--compare", nargs=2, metavar=("A", "B"),
                     help="two eval_suite_plus.json files: print B - A per condition, paired; nothing else runs")
@@ -379,8 +395,8 @@ def main(argv=None):
     args.code, args.runs, args.data = (os.path.abspath(p) for p in (args.code, args.runs, args.data))  # train runs in code
     args.commit = commit(args.code)
     results = json.load(open(args.results)) if os.path.exists(args.results) else []
-    runs = levers(args.levers) if args.levers else matrix()
-    done = {r["run"] for r in results}
+    runs = levers(args.levers) if args.levers else decisive() if args.decisive else matrix()
+    done = {r["run"] for r in results if r.get("commit") == args.commit}      # a run is done at this commit
     if not args.analyse_only:
         for name, flags, required in runs:
             if name in done or not name.startswith(args.only) or not (required or args.extra):
@@ -388,16 +404,22 @@ def main(argv=None):
             print(f"ablation: {name} ({len(done)} runs done)", flush=True)
             run_one(name, flags, args, results)
             done.add(name)
+    # Which commit the count and the figure speak for: this checkout's, or the one commit on record.
+    commits = sorted({r.get("commit") for r in results}, key=lambda c: (c != args.commit, str(c)))   # this checkout first
+    basis = commits[0] if commits and (commits[0] == args.commit or len(commits) == 1) else args.commit
+    done = {r["run"] for r in results if r.get("commit") == basis}
     required = [name for name, _, req in runs if req]
     left = [name for name in required if name not in done]
-    report = analyse(results) + (f"\n\nruns: {len(required) - len(left)} of the {len(required)} the "
-                                 f"{'lever study' if args.levers else 'matrix'} requires; "
-                                 f"next: {', '.join(left[:4]) or 'none'}{' ...' * (len(left) > 4)}")
+    report = "\n\n".join((f"## records of commit {c}\n\n" if len(commits) > 1 else "")
+                         + analyse([r for r in results if r.get("commit") == c]) for c in commits)
+    study = "lever study" if args.levers else "comparison" if args.decisive else "matrix"
+    report += (f"\n\nruns: {len(required) - len(left)} of the {len(required)} the {study} requires (commit {basis}); "
+               f"next: {', '.join(left[:4]) or 'none'}{' ...' * (len(left) > 4)}")
     print(report)
     with open(os.path.splitext(args.results)[0] + ".md", "w") as f:
         f.write(report + "\n")
-    if results:
-        plot(results, os.path.splitext(args.results)[0] + "_dimensions.png")
+    if any(r.get("commit") == basis for r in results):
+        plot([r for r in results if r.get("commit") == basis], os.path.splitext(args.results)[0] + "_dimensions.png")
 
 
 if __name__ == "__main__":

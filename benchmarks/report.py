@@ -46,8 +46,11 @@ def clean_table():
                                "`results/suite_plus_val_*_channel.json`.*")
 
 
+MATRIX_COMMIT = "5cb0408"      # the ablation matrix README reports; later comparisons add their own commit
+
+
 def matrix():
-    records = load("ablation.json")
+    records = [r for r in load("ablation.json") if r["commit"] == MATRIX_COMMIT]
     per = {c: table(records, c) for c in SUITE}
     return per, sorted({k for t in per.values() for k in t})
 

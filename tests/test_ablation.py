@@ -111,7 +111,8 @@ def test_one_tiny_run_records_every_condition_and_is_skipped_next_time(tmp_path)
     mtime = os.path.getmtime(res)
     A.main(argv)                                               # finished runs are skipped
     assert os.path.getmtime(res) == mtime and len(json.load(open(res))) == len(recs)
-    assert "runs: 1 of the 30 the matrix requires; next: stack/no_gate/plus/s0" in (tmp_path / "ablation.md").read_text()
+    assert (f"runs: 1 of the 30 the matrix requires (commit {recs[0]['commit']}); next: stack/no_gate/plus/s0"
+            in (tmp_path / "ablation.md").read_text())
     import matplotlib.pyplot as plt
     assert (tmp_path / "ablation_dimensions.png").exists()
     bars = [p.get_height() for p in plt.gcf().axes[0].patches]                 # the chart draws the records
@@ -173,3 +174,18 @@ def test_lever_runs_are_valid_train_commands_paired_with_a_plain_run_per_seed():
         assert required and args.task == task and args.variant == variant and args.seed == int(seed[1:])
         assert f"stack/{variant}/plus/{seed}" in names                      # its control, same seed
     assert train.parse_args(dict((n, f) for n, f, _ in runs)["stack/cac/consistency/s1"]).consistency == 1.0
+
+
+def test_records_of_another_commit_neither_count_as_done_nor_mix_into_the_analysis(tmp_path, capsys):
+    res = tmp_path / "ablation.json"
+    old = [dict(r, commit="aaaaaaa") for r in _records("cac", 0.6, seeds=1)]
+    new = [dict(r, commit="bbbbbbb") for r in _records("cac", 0.9, seeds=1)]
+    json.dump(old, open(res, "w"))
+    argv = ["--results", str(res), "--analyse-only", "--code", str(tmp_path)]
+    A.main(argv)
+    assert "(commit aaaaaaa)" in capsys.readouterr().out                 # the one commit on record
+    json.dump(old + new, open(res, "w"))
+    A.main(argv)
+    out = capsys.readouterr().out
+    assert "## records of commit aaaaaaa" in out and "## records of commit bbbbbbb" in out
+    assert "60%" in out.split("## records of commit bbbbbbb")[0] and "60%" not in out.split("## records of commit bbbbbbb")[1]
