@@ -117,8 +117,9 @@ def demo_cache(args):
 
 
 def wants_twins(args):
-    """Whether a run's losses read the clean twins (the consistency loss, L_align on both views)."""
-    return getattr(args, "consistency", 0) > 0 or getattr(args, "align_twin", False)
+    """Whether a run's losses read the clean twins (the consistency losses, L_align on both views)."""
+    return (getattr(args, "consistency", 0) > 0 or getattr(args, "align_twin", False)
+            or getattr(args, "summary_consistency", 0) > 0)
 
 
 def load_or_make_demos(args, log):

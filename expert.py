@@ -45,6 +45,9 @@ class PolicyConfig:
     # L_align on the twin's view as well. Training only; both need demos with twins.
     consistency_weight: float = 0.0
     align_twin: bool = False
+    # The same consistency on the VLM's pooled summary, a feature every variant reads (the
+    # baseline too, so a comparison with it stays about the latent path).
+    summary_consistency_weight: float = 0.0
     n_action_steps: int = 2      # actions executed per chunk before replanning
     summary_adaln: bool = True   # the VLM summary joins the flow time in adaLN (False: the paper's expert)
     state_indices: tuple = (4,)  # which sim state entries the policy sees: the gripper opening only
@@ -218,25 +221,31 @@ class CACPolicy(nn.Module):
         use_spread = out["z_spread"] is not None and z_oat is not None    # the trust gate's input learns z_hat's error
         l_spread = spread_loss(out["z_spread"], out["z_hat"], z_oat) if use_spread else None
         loss = loss if l_spread is None else loss + self.cfg.align_weight * l_spread
-        l_cons, l_align_twin = self.twin_losses(batch, out["z_hat"], z_oat)
+        l_cons, l_align_twin, l_summ = self.twin_losses(batch, out, z_oat)
         loss = loss if l_cons is None else loss + self.cfg.consistency_weight * l_cons
         loss = loss if l_align_twin is None else loss + self.cfg.align_weight * l_align_twin
+        loss = loss if l_summ is None else loss + self.cfg.summary_consistency_weight * l_summ
         detach = lambda x: None if x is None else x.detach()
         info = {"l_act": l_act.detach(), "l_align": detach(l_align), "l_ground": detach(l_ground),
                 "l_cons": detach(l_cons), "l_spread": detach(l_spread),
                 "gate": torch.stack([s["gate"].mean() for s in stats]).detach()}      # (layers,), no host sync
         return info, loss
 
-    def twin_losses(self, batch, z_hat, z_oat):
-        """(consistency, L_align on the twin's view) over the samples whose frame has a clean twin
-        (batch["twin_mask"] (B,), with twin_images and twin_text); None where off or none has one."""
-        cons, both = self.cfg.consistency_weight > 0, self.cfg.align_twin
-        if not (cons or both) or z_oat is None or "twin_mask" not in batch or not batch["twin_mask"].any():
-            return None, None
+    def twin_losses(self, batch, out, z_oat):
+        """(consistency of z_hat, L_align on the twin's view, consistency of the summary) over the
+        samples whose frame has a clean twin (batch["twin_mask"] (B,), with twin_images and
+        twin_text); None where off, or where no sample has a twin."""
+        cons = self.cfg.consistency_weight > 0 and z_oat is not None
+        both = self.cfg.align_twin and z_oat is not None
+        summ = self.cfg.summary_consistency_weight > 0
+        if not (cons or both or summ) or "twin_mask" not in batch or not batch["twin_mask"].any():
+            return None, None, None
         m = batch["twin_mask"]
         with torch.set_grad_enabled(both and torch.is_grad_enabled()):   # a target only, unless L_align reads it
-            z_twin = self.vlm(batch["twin_images"][m], batch["twin_text"][m], batch["state"][m])["z_hat"]
-        return (consistency_loss(z_hat[m], z_twin) if cons else None), (align_loss(z_twin, z_oat[m]) if both else None)
+            twin = self.vlm(batch["twin_images"][m], batch["twin_text"][m], batch["state"][m])
+        return (consistency_loss(out["z_hat"][m], twin["z_hat"]) if cons else None,
+                align_loss(twin["z_hat"], z_oat[m]) if both else None,
+                consistency_loss(out["summary"][m], twin["summary"]) if summ else None)
 
     # ------------------------------------------------------------------ action frames
     def origin(self, state):

@@ -95,6 +95,8 @@ def parse_args(argv=None):
                    help="weight of a loss pulling z_hat on a perturbed frame to a stop-gradient copy of its clean "
                         "twin's (SODA, arXiv 2011.13389; plus setting; demos gain twins; 0 = off)")
     p.add_argument("--align-twin", action="store_true", help="L_align on each frame's clean twin too (plus setting)")
+    p.add_argument("--summary-consistency", type=float, default=PolicyConfig.summary_consistency_weight,
+                   help="the same consistency on the VLM's pooled summary, which every variant reads (plus setting; 0 = off)")
     p.add_argument("--trust-gate", action="store_true",
                    help="the VLM also predicts z_hat's log error variance, and the CAC gate reads it besides x "
                         "(cac variant only; the paper's gate reads x alone)")
@@ -113,6 +115,8 @@ def parse_args(argv=None):
     if (args.consistency > 0 or args.align_twin) and (args.setting != "plus" or not VARIANTS[args.variant][1]):
         refuse("--consistency and --align-twin act on z_hat in the plus setting: they need --setting plus and a "
                "variant with latent queries (cac, no_gate, no_latent)")
+    if args.summary_consistency > 0 and args.setting != "plus":
+        refuse("--summary-consistency needs the clean twins of perturbed scenes: --setting plus")
     if args.trust_gate and args.variant != "cac":
         refuse(f"--trust-gate changes the CAC gate, which only --variant cac has (got {args.variant})")
     if args.keep_every % args.save_every:
@@ -126,7 +130,7 @@ RANGES = {"seed": (0, None), "steps": (1, None), "batch_size": (1, None), "lr": 
           "heads": (1, None), "mem_self_frac": (0.0, 1.0), "ground_weight": (0.0, None), "norm_quantile": (0.0, 0.49),
           "latent_horizon": (1, None), "plus_p": (0.0, 1.0), "save_every": (1, None), "keep_every": (0, None),
           "ema": (0.0, 0.99999), "minutes": (0.0, None), "mlp_ratio": (1, None), "patch": (1, 64),
-          "consistency": (0.0, None), "reword": (0.0, 1.0)}
+          "consistency": (0.0, None), "reword": (0.0, 1.0), "summary_consistency": (0.0, None)}
 
 
 # --------------------------------------- 2. the policy and its action normaliser (1: demos.py)
@@ -139,7 +143,8 @@ def build_policy(args, data, device):
     cfg = PolicyConfig(variant=args.variant, vlm=vlm_cfg, action_dim=data["actions"].shape[-1],
                        mem_self_frac=args.mem_self_frac, ground_weight=args.ground_weight,
                        norm_quantile=args.norm_quantile, horizon=CHUNK, summary_adaln=not args.no_summary_adaln,
-                       consistency_weight=args.consistency, align_twin=args.align_twin)
+                       consistency_weight=args.consistency, align_twin=args.align_twin,
+                       summary_consistency_weight=args.summary_consistency)
     torch.manual_seed(args.seed)
     policy = CACPolicy(cfg).to(device)
     chunks, masks = relative_chunks(data, policy, CHUNK)

@@ -137,7 +137,7 @@ def spread_loss(log_var, z_hat, z_target):
 def consistency_loss(z_hat, z_clean):
     """SODA's consistency (arXiv 2011.13389), with exact pairs: the perturbed view's latents
     regress to a stop-gradient copy of its clean twin's, so the twin is only ever a target
-    and the gradient moves the perturbed view alone. z (B, K, C)."""
+    and the gradient moves the perturbed view alone. z (B, K, C), or any features (B, ...)."""
     return F.smooth_l1_loss(z_hat, z_clean.detach(), beta=1.0)
 
 

@@ -63,12 +63,15 @@ def matrix(seeds=3, extra_seeds=5):
 
 
 # The robust-latent levers (train.py flags), each a "setting" of its own, chosen on validation
-# seeds against the plain plus run ("plus") of the same seed. A lever that changes the data
-# every variant reads (the perturbed share) runs for the baseline too.
+# seeds against the plain plus run ("plus") of the same seed. A lever on what every variant
+# reads (the perturbed share of the data, the summary's consistency) runs for the baseline too.
 LEVERS = {"plus": [], "consistency": ["--consistency", "1.0"], "align-twin": ["--align-twin"],
           "consistency+align-twin": ["--consistency", "1.0", "--align-twin"], "p0.2": ["--plus-p", "0.2"],
           "p0.2+consistency": ["--plus-p", "0.2", "--consistency", "1.0"], "trust-gate": ["--trust-gate"],
-          "reword": ["--reword", "0.5"]}
+          "reword": ["--reword", "0.5"], "summary-consistency": ["--summary-consistency", "1.0"]}
+
+
+SHARED = ("plus", "p0.2", "summary-consistency")     # levers on what every variant reads: the baseline gets them too
 
 
 def levers(task, seeds=2):
@@ -76,7 +79,7 @@ def levers(task, seeds=2):
     runs = []
     for s in range(seeds):
         for lever, flags in LEVERS.items():
-            for variant in ("cac", "baseline") if lever in ("plus", "p0.2") else ("cac",):
+            for variant in ("cac", "baseline") if lever in SHARED else ("cac",):
                 runs.append((f"{task}/{variant}/{lever}/s{s}", ["--task", task, "--variant", variant, "--seed", str(s),
                                                                  "--setting", "plus", *flags], True))
     return runs

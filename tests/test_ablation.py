@@ -167,7 +167,7 @@ def test_lever_runs_are_valid_train_commands_paired_with_a_plain_run_per_seed():
     import train
     runs = A.levers("stack")
     names = [n for n, _, _ in runs]
-    assert len(names) == len(set(names)) == 2 * (len(A.LEVERS) + 2)          # baseline: plain and p0.2
+    assert len(names) == len(set(names)) == 2 * (len(A.LEVERS) + len(A.SHARED))   # + the baseline on shared ones
     for name, flags, required in runs:
         task, variant, lever, seed = name.split("/")
         args = train.parse_args(flags)                                       # every lever is a valid run

@@ -476,15 +476,21 @@ def test_consistency_loss_sends_no_gradient_into_the_twin_and_pulls_the_perturbe
         torch.manual_seed(0)
         p = CACPolicy(PolicyConfig(vlm=tiny_vlm(), consistency_weight=weight, align_twin=both))
         p.normalizer.fit(torch.rand(50, 5) * 2 - 1)
-        l_cons, l_twin = p.twin_losses({**b, **twin}, p.vlm(b["images"], b["text"], b["state"])["z_hat"], b["z_oat"])
-        assert (l_cons is not None) == (weight > 0) and (l_twin is not None) == both
+        l_cons, l_twin, l_summ = p.twin_losses({**b, **twin}, p.vlm(b["images"], b["text"], b["state"]), b["z_oat"])
+        assert (l_cons is not None) == (weight > 0) and (l_twin is not None) == both and l_summ is None
         assert (l_twin is not None and l_twin.requires_grad) == graph
         info, loss = p({**b, **twin})
         assert (info["l_cons"] is not None) == (weight > 0)
+    out = p.vlm(b["images"], b["text"], b["state"])
     off = tiny_policy()                                                    # off by default: no twin pass at all
-    assert off.twin_losses({**b, **twin}, torch.zeros(4, 8, 4), b["z_oat"]) == (None, None)
-    assert p.twin_losses({**b, **twin, "twin_mask": torch.zeros(4, dtype=torch.bool)}, torch.zeros(4, 8, 4),
-                         b["z_oat"]) == (None, None)
+    assert off.twin_losses({**b, **twin}, out, b["z_oat"]) == (None, None, None)
+    assert p.twin_losses({**b, **twin, "twin_mask": torch.zeros(4, dtype=torch.bool)}, out, b["z_oat"]) == (None,) * 3
+    # The summary's consistency needs no latent path: the baseline gets it too.
+    torch.manual_seed(0)
+    base = CACPolicy(PolicyConfig(variant="baseline", vlm=tiny_vlm(n_queries=0), summary_consistency_weight=1.0))
+    base.normalizer.fit(torch.rand(50, 5) * 2 - 1)
+    l_cons, l_twin, l_summ = base.twin_losses({**b, **twin}, base.vlm(b["images"], b["text"], b["state"]), None)
+    assert l_cons is None and l_twin is None and l_summ.requires_grad and l_summ > 0
 
 
 def test_spread_loss_is_least_at_the_log_squared_error_and_leaves_z_hat_alone():
