@@ -97,6 +97,11 @@ def parse_args(argv=None):
     p.add_argument("--align-twin", action="store_true", help="L_align on each frame's clean twin too (plus setting)")
     p.add_argument("--summary-consistency", type=float, default=PolicyConfig.summary_consistency_weight,
                    help="the same consistency on the VLM's pooled summary, which every variant reads (plus setting; 0 = off)")
+    p.add_argument("--word-pieces", type=int, default=VLMConfig.word_pieces,
+                   help="each word also reads up to this many of its character trigrams known from the training "
+                        "words, so an unseen word is more than <unk> (0 = whole words only)")
+    p.add_argument("--word-unk", type=float, default=0.0,
+                   help="word dropout: the chance that a training word is read as <unk> (its pieces stay)")
     p.add_argument("--trust-gate", action="store_true",
                    help="the VLM also predicts z_hat's log error variance, and the CAC gate reads it besides x "
                         "(cac variant only; the paper's gate reads x alone)")
@@ -130,7 +135,8 @@ RANGES = {"seed": (0, None), "steps": (1, None), "batch_size": (1, None), "lr": 
           "heads": (1, None), "mem_self_frac": (0.0, 1.0), "ground_weight": (0.0, None), "norm_quantile": (0.0, 0.49),
           "latent_horizon": (1, None), "plus_p": (0.0, 1.0), "save_every": (1, None), "keep_every": (0, None),
           "ema": (0.0, 0.99999), "minutes": (0.0, None), "mlp_ratio": (1, None), "patch": (1, 64),
-          "consistency": (0.0, None), "reword": (0.0, 1.0), "summary_consistency": (0.0, None)}
+          "consistency": (0.0, None), "reword": (0.0, 1.0), "summary_consistency": (0.0, None),
+          "word_pieces": (0, 12), "word_unk": (0.0, 1.0)}
 
 
 # --------------------------------------- 2. the policy and its action normaliser (1: demos.py)
@@ -139,6 +145,7 @@ def build_policy(args, data, device):
     vlm_cfg = VLMConfig(width=args.width, layers=args.layers, heads=args.heads, film=not args.no_film,
                         mlp_ratio=args.mlp_ratio, patch=args.patch, stem=tuple(args.stem),
                         image_norm=args.image_norm, vocab=tuple(sim_ur7e.instruction_vocabulary()), spread=args.trust_gate,
+                        word_pieces=args.word_pieces,
                         ground_dim=data["objects"].shape[1] if args.ground_weight > 0 else 0)
     cfg = PolicyConfig(variant=args.variant, vlm=vlm_cfg, action_dim=data["actions"].shape[-1],
                        mem_self_frac=args.mem_self_frac, ground_weight=args.ground_weight,
@@ -236,7 +243,7 @@ def rewordings(data, tokenizer, args):
     wordings = sim_ur7e.training_wordings(args.task)
     texts = [w.format(a=a, b=b or None, c=c) for a, b, c in data["slots"] for w in wordings]
     return {"episode": torch.from_numpy(data["episode"]).long(),
-            "rewordings": tokenizer(texts).reshape(len(data["slots"]), len(wordings), -1)}
+            "rewordings": tokenizer(texts).unflatten(0, (len(data["slots"]), len(wordings)))}   # (E, W, L(, 1 + G))
 
 
 def twins(data, policy):
@@ -248,7 +255,7 @@ def twins(data, policy):
     canonical = policy.vlm.tokenizer(list(data["canonical"]))
     ep, twin_of = torch.from_numpy(data["episode"]), torch.from_numpy(data["twin_of"]).long()
     return {"twin_of": twin_of, "twin_images": torch.from_numpy(data["twin_images"]), "twin_text": canonical[ep],
-            "twin_mask": (twin_of >= 0) | (canonical != text).any(-1)[ep]}
+            "twin_mask": (twin_of >= 0) | (canonical != text).flatten(1).any(-1)[ep]}
 
 
 def get_batch(tensors, i, g, args, device):
@@ -269,8 +276,14 @@ def get_batch(tensors, i, g, args, device):
     if "rewordings" in tensors:                     # drawn last: the images' shifts stay those of a plain run
         swap = torch.rand(len(i), generator=g) < args.reword
         w = torch.randint(tensors["rewordings"].shape[1], (len(i),), generator=g)
-        text = torch.where(swap[:, None], tensors["rewordings"][tensors["episode"][i], w], tensors["text"][i])
+        swap = swap.view(-1, *[1] * (tensors["text"].dim() - 1))
+        text = torch.where(swap, tensors["rewordings"][tensors["episode"][i], w], tensors["text"][i])
         batch["text"] = text.to(device)
+    if args.word_unk > 0:                           # word dropout: a word becomes <unk>, its pieces stay
+        text = batch["text"].clone()
+        ids = text[..., 0] if text.dim() == 3 else text
+        ids[(torch.rand(ids.shape, generator=g) < args.word_unk).to(device) & (ids > 1)] = 1
+        batch["text"] = text
     return batch
 
 

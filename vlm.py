@@ -61,22 +61,46 @@ class VLMConfig:
     # A head that predicts each latent token's log error variance, log |z_hat - z_oat|^2, for a
     # gate that reads how far z_hat can be trusted (cac_gate.CACConfig.trust). Off: the paper's.
     spread: bool = False
+    # Word pieces: each word also reads up to this many of its character trigrams ("<cu", "cub",
+    # "ube", "be>" for "cube"), those that occur in the training words; an unseen word is then
+    # <unk> plus the known pieces it shares, not <unk> alone. 0: whole words only.
+    word_pieces: int = 0
 
 
 class WordTokenizer:
-    """Lower-case words -> ids; 0 = <pad>, 1 = <unk> (paraphrases with new words still run)."""
+    """Lower-case words -> ids; 0 = <pad>, 1 = <unk> (paraphrases with new words still run).
+    pieces > 0: per word also the ids of up to `pieces` of its character trigrams that occur in
+    the vocabulary's words (0 = none), after the word's own id: (B, L, 1 + pieces)."""
 
-    def __init__(self, vocab, max_len):
+    def __init__(self, vocab, max_len, pieces=0):
         self.itos = ["<pad>", "<unk>"] + sorted(set(vocab))
         self.stoi = {w: i for i, w in enumerate(self.itos)}
-        self.max_len = max_len
+        self.max_len, self.pieces = max_len, pieces
+        self.piece_itos = ["<pad>"] + sorted({g for w in set(vocab) for g in trigrams(w)}) if pieces else ["<pad>"]
+        self.piece_stoi = {g: i for i, g in enumerate(self.piece_itos)}
 
     def __call__(self, texts):
-        ids = torch.zeros(len(texts), self.max_len, dtype=torch.long)
+        ids = torch.zeros(len(texts), self.max_len, 1 + self.pieces, dtype=torch.long)
         for i, t in enumerate(texts):
-            words = re.findall(r"[a-z]+", t.lower())[:self.max_len]
-            ids[i, :len(words)] = torch.tensor([self.stoi.get(w, 1) for w in words], dtype=torch.long)
-        return ids                                                              # (B, L)
+            for j, w in enumerate(re.findall(r"[a-z]+", t.lower())[:self.max_len]):
+                known = [self.piece_stoi[g] for g in trigrams(w) if g in self.piece_stoi][:self.pieces]
+                ids[i, j, :1 + len(known)] = torch.tensor([self.stoi.get(w, 1)] + known, dtype=torch.long)
+        return ids if self.pieces else ids[..., 0]                                # (B, L, 1 + pieces) or (B, L)
+
+
+def trigrams(word):
+    """Character trigrams of a word with its boundaries marked: "cube" -> <cu, cub, ube, be>."""
+    w = f"<{word}>"
+    return [w[i:i + 3] for i in range(len(w) - 2)]
+
+
+def word_vectors(words, pieces, text):
+    """Token ids (B, L), or with word pieces (B, L, 1 + pieces) -> vectors (B, L, dim): the word's
+    embedding (nn.Embedding `words`) plus the mean of its known pieces' (`pieces`)."""
+    if text.dim() == 2:
+        return words(text)
+    have = (text[..., 1:] != 0).float()[..., None]                                       # (B, L, G, 1)
+    return words(text[..., 0]) + (pieces(text[..., 1:]) * have).sum(2) / have.sum(2).clamp(min=1)
 
 
 class Attention(nn.Module):
@@ -145,7 +169,7 @@ class ConvStem(nn.Module):
     """Stride-2 3x3 convs over the image plus two coordinate channels, each conv FiLM-ed by
     the instruction. The patchify that turns the map into tokens is the VLM's own module."""
 
-    def __init__(self, cfg: VLMConfig, n_words):
+    def __init__(self, cfg: VLMConfig, n_words, n_pieces=1):
         super().__init__()
         self.cfg = cfg
         convs, c_in = [], 3 + 2 * cfg.coords
@@ -157,6 +181,7 @@ class ConvStem(nn.Module):
             # Flattened word slots keep the word order ("stack A on B" != "stack B on A"); a mean
             # of words cannot, and a one-layer text transformer generalised worse in a probe.
             self.film_words = nn.Embedding(n_words, cfg.film_dim, padding_idx=0)
+            self.film_pieces = nn.Embedding(n_pieces, cfg.film_dim, padding_idx=0) if cfg.word_pieces else None
             self.film_text = nn.Sequential(nn.Linear(cfg.film_dim * cfg.max_text, cfg.width), nn.GELU(approximate=cfg.gelu))
             self.film = nn.ModuleList([nn.Linear(cfg.width, 2 * c) for c in cfg.stem])
             for f in self.film:           # zero init: training starts from the plain stem
@@ -166,7 +191,7 @@ class ConvStem(nn.Module):
         self.convs = nn.ModuleList(convs)
 
     def forward(self, x, text):
-        """x (B*V, H, W, 3) in [-1, 1], text (B, L) -> feature map (B*V, c, H/2**n, W/2**n)."""
+        """x (B*V, H, W, 3) in [-1, 1], text (B, L) or (B, L, 1 + pieces) -> feature map (B*V, c, H/2**n, W/2**n)."""
         BV, H, W, _ = x.shape
         if self.cfg.coords:
             yy, xx = torch.meshgrid(torch.linspace(-1, 1, H, device=x.device), torch.linspace(-1, 1, W, device=x.device),
@@ -180,7 +205,8 @@ class ConvStem(nn.Module):
                 x = self.act(conv(x))
             return x
         V = BV // text.shape[0]
-        code = self.film_text(self.film_words(text).flatten(1)).repeat_interleave(V, 0)    # (B*V, D)
+        words = word_vectors(self.film_words, self.film_pieces, text)                       # (B, L, film_dim)
+        code = self.film_text(words.flatten(1)).repeat_interleave(V, 0)                      # (B*V, D)
         for conv, film in zip(self.convs, self.film):
             gamma, beta = film(code)[..., None, None].chunk(2, 1)                        # (B*V, c, 1, 1) each
             x = self.act(conv(x) * (1 + gamma) + beta)                                   # conv, FiLM, GELU
@@ -194,8 +220,8 @@ class VLM(nn.Module):
         D, P = cfg.width, (cfg.image_size // cfg.patch) ** 2
         if cfg.image_norm not in ("fixed", "channel"):
             raise ValueError(f"image_norm must be 'fixed' or 'channel', got {cfg.image_norm!r}")
-        self.tokenizer = WordTokenizer(cfg.vocab, cfg.max_text)
-        self.stem = ConvStem(cfg, len(self.tokenizer.itos))
+        self.tokenizer = WordTokenizer(cfg.vocab, cfg.max_text, cfg.word_pieces)
+        self.stem = ConvStem(cfg, len(self.tokenizer.itos), len(self.tokenizer.piece_itos))
         rest = cfg.patch // 2 ** len(cfg.stem)                  # what the stem leaves to the patchify
         if rest < 1 or rest * 2 ** len(cfg.stem) != cfg.patch:
             raise ValueError(f"patch {cfg.patch} must be 2**len(stem) ({2 ** len(cfg.stem)}) times a whole number")
@@ -208,6 +234,7 @@ class VLM(nn.Module):
         self.vit = nn.ModuleList([Block(D, cfg.heads, cfg.gelu, cfg.mlp_ratio) for _ in range(cfg.vit_layers)])
         self.vit_ln = nn.LayerNorm(D)
         self.word_emb = nn.Embedding(len(self.tokenizer.itos), D)
+        self.piece_emb = nn.Embedding(len(self.tokenizer.piece_itos), D, padding_idx=0) if cfg.word_pieces else None
         self.text_pos = nn.Parameter(torch.randn(cfg.max_text, D) * 0.02)
         self.state_in = nn.Linear(cfg.state_dim, D)
         self.queries = nn.Parameter(torch.randn(cfg.n_queries, D) * 0.02)
@@ -247,7 +274,8 @@ class VLM(nn.Module):
         return mask[:, None], valid
 
     def forward(self, images, text, state):
-        """images uint8 (B, V, H, W, 3), text long (B, L), state (B, S) -> {z_hat (B, K, C) | None,
+        """images uint8 (B, V, H, W, 3), text long (B, L) (or (B, L, 1 + pieces) with word pieces),
+        state (B, S) -> {z_hat (B, K, C) | None,
         z_spread (B, K) | None, prefix_kv [(k, v) per layer, each (B, h, N, d)], prefix_valid (B, N), summary (B, 3D),
         ground (B, ground_dim) | None}. The losses on z_hat and ground live in CACPolicy.forward."""
         B = images.shape[0]
@@ -256,10 +284,12 @@ class VLM(nn.Module):
         # the batch uses are dropped before the transformer: the same outputs, and with ~9 words in
         # 16 slots each block runs on 52 tokens instead of 59 (a quarter less time: attention and
         # the MLP's working set shrink together).
-        text = text[:, :max(1, int((text != 0).sum(1).max()))]                         # (B, L')
-        x = torch.cat([img, self.word_emb(text) + self.text_pos[:text.shape[1]],
+        words = text[..., 0] if text.dim() == 3 else text                                # (B, L) word ids
+        text = text[:, :max(1, int((words != 0).sum(1).max()))]                        # (B, L'(, 1 + pieces))
+        words = words[:, :text.shape[1]]
+        x = torch.cat([img, word_vectors(self.word_emb, self.piece_emb, text) + self.text_pos[:text.shape[1]],
                        self.state_in(state)[:, None], self.queries.expand(B, -1, -1)], 1)  # (B, N+K, D)
-        mask, valid = self.attention_mask(text != 0)
+        mask, valid = self.attention_mask(words != 0)
         N, prefix_kv = valid.shape[1], []
         for blk in self.blocks:
             x, (k, v) = blk(x, mask)
@@ -269,7 +299,7 @@ class VLM(nn.Module):
         # A pooled summary of the prefix (never the queries) for the expert's adaptive norm:
         # [mean of the per-camera global tokens (or of all image tokens without them) |
         #  mean of the valid words | state token].
-        n_img, t_valid = N - text.shape[1] - 1, (text != 0).float()[..., None]            # (B, L, 1)
+        n_img, t_valid = N - text.shape[1] - 1, (words != 0).float()[..., None]           # (B, L, 1)
         per_cam = x[:, :n_img].reshape(B, self.cfg.n_cams, -1, self.cfg.width)          # (B, V, P(+1), D)
         words = (x[:, n_img:N - 1] * t_valid).sum(1) / t_valid.sum(1).clamp(min=1)
         image = per_cam[:, :, -1] if self.cfg.global_token else per_cam.mean(2)         # (B, V, D)

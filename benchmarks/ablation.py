@@ -68,7 +68,8 @@ def matrix(seeds=3, extra_seeds=5):
 LEVERS = {"plus": [], "consistency": ["--consistency", "1.0"], "align-twin": ["--align-twin"],
           "consistency+align-twin": ["--consistency", "1.0", "--align-twin"], "p0.2": ["--plus-p", "0.2"],
           "p0.2+consistency": ["--plus-p", "0.2", "--consistency", "1.0"], "trust-gate": ["--trust-gate"],
-          "reword": ["--reword", "0.5"], "summary-consistency": ["--summary-consistency", "1.0"]}
+          "reword": ["--reword", "0.5"], "summary-consistency": ["--summary-consistency", "1.0"],
+          "word-pieces": ["--word-pieces", "6", "--word-unk", "0.1"], "word-unk": ["--word-unk", "0.1"]}
 
 
 SHARED = ("plus", "p0.2", "summary-consistency")     # levers on what every variant reads: the baseline gets them too

@@ -405,6 +405,26 @@ def test_tokenizer_handles_unseen_words():
     assert ids.shape == (2, 8) and ids[0, 2] == 1 and ids[1].sum() == 0
 
 
+def test_word_pieces_give_an_unseen_word_its_known_trigrams_and_reach_the_model():
+    from vlm import trigrams
+    assert trigrams("cube") == ["<cu", "cub", "ube", "be>"]
+    vlm = VLM(tiny_vlm(word_pieces=4))
+    tok = vlm.tokenizer
+    ids = tok(["stack the red block", "stack the redd blocks"])             # (B, L, 1 + pieces)
+    assert ids.shape == (2, 8, 5)
+    assert [tok.piece_itos[i] for i in ids[0, 2, 1:].tolist()] == trigrams("red") + ["<pad>"]
+    assert ids[1, 2, 0] == 1 and [tok.piece_itos[i] for i in ids[1, 2, 1:] if i] == ["<re", "red"]   # unseen: <unk>
+    assert ids[1, 3, 0] == 1 and set(tok.piece_itos[i] for i in ids[1, 3, 1:] if i) <= set(trigrams("block"))
+    torch.manual_seed(0)
+    b = tiny_batch(B=2)
+    out = vlm(b["images"], ids, b["state"])
+    bare = ids.clone()
+    bare[1, 2, 1:] = 0                                                      # the same <unk> without its pieces
+    assert not torch.allclose(vlm(b["images"], bare, b["state"])["z_hat"][1], out["z_hat"][1])
+    assert torch.allclose(vlm(b["images"], bare, b["state"])["z_hat"][0], out["z_hat"][0])
+    assert VLM(tiny_vlm()).tokenizer(["stack the red block"]).shape == (1, 8)     # off: word ids only
+
+
 def test_grounding_loss_only_with_targets_and_weight():
     b = tiny_batch()
     objects = torch.rand(4, tiny_vlm().ground_dim)

@@ -477,3 +477,19 @@ def test_reword_swaps_instructions_for_training_wordings_of_the_same_blocks(data
         assert (allowed == row).all(-1).any()                              # a training wording, its own blocks
         assert not (tok([w.format(**slots) for w in test]) == row).all(-1).any()
     assert not torch.equal(b["text"], plain["text"])
+
+
+def test_every_language_and_twin_lever_trains_together_and_word_unk_drops_words(data_dir, tmp_path):
+    levers = ["--word-pieces", "3", "--word-unk", "0.3", "--reword", "0.5", "--summary-consistency", "1.0",
+              "--consistency", "1.0", "--trust-gate", "--plus-p", "1.0"]
+    T.main(TINY + levers + ["--steps", "2", "--data", str(tmp_path), "--out", str(tmp_path / "o")])
+    rec = [json.loads(ln) for ln in open(tmp_path / "o" / "stack_cac" / "log.jsonl")][-1]
+    assert rec["l_cons"] is not None and rec["l_spread"] is not None
+    policy, _ = load_policy(str(tmp_path / "o" / "stack_cac" / "ckpt.pt"))
+    assert policy.vlm.tokenizer(["stack the red block"]).shape == (1, 16, 4)      # the checkpoint keeps its pieces
+    a = T.parse_args(TINY + ["--word-unk", "1.0"])
+    text = torch.tensor([[5, 7, 1, 0], [3, 0, 0, 0]])
+    tensors = {k: torch.zeros(2, 1) for k in ("actions", "action_mask", "z_oat", "objects", "state")}
+    tensors.update(images=torch.zeros(2, 2, 8, 8, 3, dtype=torch.uint8), text=text)
+    b = T.get_batch(tensors, torch.arange(2), torch.Generator().manual_seed(0), a, torch.device("cpu"))
+    assert b["text"].tolist() == [[1, 1, 1, 0], [1, 0, 0, 0]] and text[0, 0] == 5     # pads stay; tensors untouched
