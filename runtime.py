@@ -119,16 +119,18 @@ def recipe_of(run):
 
 
 def expected_success(task, steps, run, path=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
-                                                         "minutes.json")):
+                                                         "minutes.json"), defaults=None):
     """What `steps` policy steps should give: the validation success of this task and recipe in
     the measured budget curve (benchmarks/minutes.py; seeds averaged per budget), interpolated by
-    steps, which carry over between machines where minutes do not. Returns (success, the curve's
-    machine), or None without a curve or outside its range of steps."""
+    steps, which carry over between machines where minutes do not. A setting that a record or
+    the run lacks (a flag added since) counts as at its default (`defaults`, train.py's).
+    Returns (success, the curve's machine), or None without a curve or outside its range of steps."""
     if not os.path.exists(path):
         return None
     import json
-    recipe = json.loads(json.dumps(recipe_of(run)))
-    rows = [r for r in json.load(open(path)) if r["task"] == task and r["recipe"] == recipe]
+    recipe, defaults = json.loads(json.dumps(recipe_of(run))), json.loads(json.dumps(defaults or {}))
+    same = lambda r: all(r.get(k, defaults.get(k)) == recipe.get(k, defaults.get(k)) for k in set(r) | set(recipe))
+    rows = [r for r in json.load(open(path)) if r["task"] == task and same(r["recipe"])]
     budgets = sorted({r["budget_min"] for r in rows})
     pts = [(sum(r["steps"] for r in rs) / len(rs), sum(r["success"] for r in rs) / len(rs))
            for rs in ([r for r in rows if r["budget_min"] == b] for b in budgets)]

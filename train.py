@@ -427,7 +427,7 @@ def budget_steps(policy, tensors, args, elapsed_s, ckpt_path, device):
 
 def say_expected_success(args, log):
     """The success this many steps gave in the measured budget curve, if it covers this recipe."""
-    got = expected_success(args.task, args.steps, run_key(args))
+    got = expected_success(args.task, args.steps, run_key(args), defaults=run_key(parse_args([])))
     if got:
         log(f"expected: ~{got[0]:.0%} validation success at {args.steps} steps, from the budget curve in "
             f"results/minutes.json (measured on {got[1].split(',')[0]})")

@@ -425,6 +425,10 @@ def test_expected_success_interpolates_the_budget_curve_of_the_same_recipe(tmp_p
     assert runtime.expected_success("stack", 900, run, str(path)) is None                     # outside the curve
     assert runtime.expected_success("stack", 1550, dict(run, width=64), str(path)) is None    # another recipe
     assert runtime.expected_success("pick_place", 1550, run, str(path)) is None               # one point only
+    newer = dict(run, new_flag=0)                                     # a flag added after the curve, at its default
+    assert runtime.expected_success("stack", 1550, newer, str(path)) is None
+    assert runtime.expected_success("stack", 1550, newer, str(path), defaults={"new_flag": 0})[0] == y
+    assert runtime.expected_success("stack", 1550, dict(run, new_flag=1), str(path), defaults={"new_flag": 0}) is None
 
 
 def test_twin_losses_train_on_demos_with_twins_and_pairs_share_their_shifts(tmp_path):
