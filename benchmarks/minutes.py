@@ -72,12 +72,16 @@ def plot(records, path):
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(6, 3.6))
     groups = sorted({(r["task"], r["seed"], json.dumps(r["recipe"], sort_keys=True)) for r in records})
+    recipes = [json.loads(g[2]) for g in groups]
+    differ = sorted(k for k in set().union(*recipes) if len({json.dumps(r.get(k)) for r in recipes}) > 1)
     for task, seed, recipe in groups:
+        said = ", ".join(f"{k} {json.loads(recipe).get(k)}" for k in differ)          # what tells the curves apart
         rs = sorted((r for r in records if (r["task"], r["seed"], json.dumps(r["recipe"], sort_keys=True))
                      == (task, seed, recipe)), key=lambda r: r["policy_min"])
         x, y = [r["policy_min"] for r in rs], [100 * r["success"] for r in rs]
         err = [[100 * (r["success"] - r["ci95"][0]) for r in rs], [100 * (r["ci95"][1] - r["success"]) for r in rs]]
-        ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=f"{task}, training seed {seed}")
+        label = f"{task}, training seed {seed}" + (f", {said}" if said else "")
+        ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=label)
         for r in rs:
             ax.annotate(f"{r['steps']}", (r["policy_min"], 100 * r["success"]), textcoords="offset points",
                         xytext=(4, -11), fontsize=7)

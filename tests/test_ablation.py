@@ -154,8 +154,11 @@ def test_minutes_figure_draws_one_line_per_task_and_seed_by_policy_minutes(tmp_p
     records = [dict(rec, task=t, seed=0, budget_min=m, steps=100 * m, policy_min=m - 0.5, success=y, ci95=[y - .1, y])
                for t, pts in (("stack", ((4, .5), (8, .9))), ("pick_place", ((8, .7), (4, .2), (12, .95))))
                for m, y in pts]
-    minutes.plot(records, str(tmp_path / "m.png"))
     import matplotlib.pyplot as plt
+    minutes.plot(records + [dict(records[0], recipe={"width": 64})], str(tmp_path / "two.png"))
+    labels = [c.get_label() for c in plt.gcf().axes[0].containers]         # two recipes: the label says which
+    assert "stack, training seed 0, width 64" in labels and "stack, training seed 0, width 96" in labels
+    minutes.plot(records, str(tmp_path / "m.png"))
     lines = {c.get_label(): c.lines[0].get_xydata() for c in plt.gcf().axes[0].containers}
     assert sorted(lines) == ["pick_place, training seed 0", "stack, training seed 0"]
     assert np.allclose(lines["stack, training seed 0"], [[3.5, 50], [7.5, 90]])
