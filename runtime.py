@@ -131,9 +131,9 @@ def expected_success(task, steps, run, path=os.path.join(os.path.dirname(os.path
     recipe, defaults = json.loads(json.dumps(recipe_of(run))), json.loads(json.dumps(defaults or {}))
     same = lambda r: all(r.get(k, defaults.get(k)) == recipe.get(k, defaults.get(k)) for k in set(r) | set(recipe))
     rows = [r for r in json.load(open(path)) if r["task"] == task and same(r["recipe"])]
-    budgets = sorted({r["budget_min"] for r in rows})
-    pts = [(sum(r["steps"] for r in rs) / len(rs), sum(r["success"] for r in rs) / len(rs))
-           for rs in ([r for r in rows if r["budget_min"] == b] for b in budgets)]
+    budgets = {json.dumps(r["budget_min"]) for r in rows}           # a fixed-steps run has none: its own point
+    pts = sorted((sum(r["steps"] for r in rs) / len(rs), sum(r["success"] for r in rs) / len(rs))
+                 for rs in ([r for r in rows if json.dumps(r["budget_min"]) == b] for b in budgets))
     for (s0, y0), (s1, y1) in zip(pts, pts[1:]):
         if s0 <= steps <= s1:
             return y0 + (y1 - y0) * (steps - s0) / max(1.0, s1 - s0), rows[0]["machine"]
