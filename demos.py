@@ -5,7 +5,9 @@
 The expert reads the sim's true state (sim_ur7e.ScriptedExpert); a policy learns from its
 cameras, words and gripper opening only. Demos are made on two worker processes (the sim
 renders and steps on one core), kept only where the episode succeeded, and cached under
-data/ by a key of every setting that makes them, the sim's source included.
+data/ by a key of every setting that makes them, the sim's source included. Below them: the
+tensors a training batch is cut from (actions, tokens, OAT latents, clean twins, rewordings)
+and one batch (get_batch, with its augmentation), which train.py's loop draws.
 
 Shapes: N frames, E episodes, V cameras (2), S image size (64), H chunk, A action dim (5).
 """
@@ -21,6 +23,7 @@ import torch
 import plus
 import sim_ur7e
 from progress import Progress
+from vlm import augment_images
 
 DATA_VERSION = 9          # bump when the demo format changes (9: slots)
 
@@ -171,7 +174,73 @@ def make_chunks(data, horizon):
     return torch.from_numpy(acts[idx]), torch.from_numpy(mask)                       # (N, H, A), (N, H)
 
 
-# ---------------------------------------------------------------------------- 2. tokenizer
+# ------------------------------------------------ the tensors a training batch is cut from, and a batch
+def training_tensors(data, policy, oat, chunks, masks, z_chunks, device):
+    """Everything a training batch is cut from, indexed by frame. z_chunks: what OAT encodes
+    (the H_l-step chunks; the expert's own when H_l = H_e)."""
+    norm_chunks = policy.normalizer.normalize(chunks.to(device))
+    norm_z = policy.normalizer.normalize(z_chunks.to(device))
+    with torch.no_grad():
+        z_oat = torch.cat([oat.encode(norm_z[i:i + 4096]) for i in range(0, len(norm_z), 4096)])
+    objects = torch.from_numpy(data["objects"])
+    return {"images": torch.from_numpy(data["images"]),                                  # (N, V, H, W, 3) u8
+            "text": policy.vlm.tokenizer(list(data["instructions"]))[torch.from_numpy(data["episode"])],
+            "state": torch.from_numpy(data["state"][:, list(policy.cfg.state_indices)]),
+            "actions": norm_chunks, "action_mask": masks.to(device), "z_oat": z_oat,
+            "objects": ((objects - objects.mean(0)) / objects.std(0).clamp(min=1e-3)).to(device), **twins(data, policy)}
+
+
+def rewordings(data, tokenizer, args):
+    """--reword: every episode's instruction in each training wording of its task, (E, W, L)."""
+    if args.reword == 0:
+        return {}
+    wordings = sim_ur7e.training_wordings(args.task)
+    texts = [w.format(a=a, b=b or None, c=c) for a, b, c in data["slots"] for w in wordings]
+    return {"episode": torch.from_numpy(data["episode"]).long(),
+            "rewordings": tokenizer(texts).unflatten(0, (len(data["slots"]), len(wordings)))}   # (E, W, L(, 1 + G))
+
+
+def twins(data, policy):
+    """The clean twins, where the demos have them: per frame, the row of its twin image (-1: its
+    own), the canonical instruction, and whether the twin differs at all."""
+    if "twin_of" not in data:
+        return {}
+    text = policy.vlm.tokenizer(list(data["instructions"]))
+    canonical = policy.vlm.tokenizer(list(data["canonical"]))
+    ep, twin_of = torch.from_numpy(data["episode"]), torch.from_numpy(data["twin_of"]).long()
+    return {"twin_of": twin_of, "twin_images": torch.from_numpy(data["twin_images"]), "twin_text": canonical[ep],
+            "twin_mask": (twin_of >= 0) | (canonical != text).flatten(1).any(-1)[ep]}
+
+
+def get_batch(tensors, i, g, args, device):
+    """Frames i (local batch) -> a training batch; images get the random-shift augmentation,
+    and clean twins (if any) the very same shifts, so a pair differs only by its perturbation."""
+    j = i.to(device)
+    g_twin = torch.Generator().set_state(g.get_state()) if "twin_of" in tensors else None
+    images = augment_images(tensors["images"][i], g)
+    batch = {"images": images.to(device), "text": tensors["text"][i].to(device), "state": tensors["state"][i].to(device),
+             **{k: tensors[k][j] for k in ("actions", "action_mask", "z_oat", "objects")}}
+    if g_twin is not None:
+        row = tensors["twin_of"][i]
+        raw = tensors["images"][i]
+        if len(tensors["twin_images"]):
+            raw = torch.where((row >= 0)[:, None, None, None, None], tensors["twin_images"][row.clamp(min=0)], raw)
+        batch.update(twin_images=augment_images(raw, g_twin).to(device), twin_text=tensors["twin_text"][i].to(device),
+                     twin_mask=tensors["twin_mask"][i].to(device))
+    if "rewordings" in tensors:                     # drawn last: the images' shifts stay those of a plain run
+        swap = torch.rand(len(i), generator=g) < args.reword
+        w = torch.randint(tensors["rewordings"].shape[1], (len(i),), generator=g)
+        swap = swap.view(-1, *[1] * (tensors["text"].dim() - 1))
+        text = torch.where(swap, tensors["rewordings"][tensors["episode"][i], w], tensors["text"][i])
+        batch["text"] = text.to(device)
+    if args.word_unk > 0:                           # word dropout: a word becomes <unk>, its pieces stay
+        text = batch["text"].clone()
+        ids = text[..., 0] if text.dim() == 3 else text
+        ids[(torch.rand(ids.shape, generator=g) < args.word_unk).to(device) & (ids > 1)] = 1
+        batch["text"] = text
+    return batch
+
+
 
 
 if __name__ == "__main__":

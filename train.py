@@ -25,7 +25,7 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel as DDP
 
 import sim_ur7e
-from demos import demo_cache, load_or_make_demos, make_chunks
+from demos import demo_cache, get_batch, load_or_make_demos, make_chunks, rewordings, training_tensors
 from eval import evaluate, refuse
 from progress import Progress, machine_line
 from runtime import (Optimizers, check_ranges, expected_success, forecast_minutes, on_rank0_first,
@@ -33,7 +33,7 @@ from runtime import (Optimizers, check_ranges, expected_success, forecast_minute
 from checkpoint import FORMAT, config_from_json, git_commit, load_policy, save_atomic
 from expert import VARIANTS, CACPolicy, PolicyConfig
 from oat import OAT, OATConfig
-from vlm import VLMConfig, augment_images
+from vlm import VLMConfig
 
 OAT_VERSION = 5           # bump when the tokenizer's training changes (5: its own seeded RNG stream)
 CHUNK = 10                # H_e: the chunk the expert predicts; OAT encodes H_l = H_e unless --latent-horizon
@@ -220,73 +220,7 @@ def fit_oat(oat, x, m, args, log):
     log(f"oat: {args.oat_steps} steps in {time.time() - t0:.0f}s")
 
 
-# ----------------------------------------------------------------- 4. policy training
-def training_tensors(data, policy, oat, chunks, masks, z_chunks, device):
-    """Everything a training batch is cut from, indexed by frame. z_chunks: what OAT encodes
-    (the H_l-step chunks; the expert's own when H_l = H_e)."""
-    norm_chunks = policy.normalizer.normalize(chunks.to(device))
-    norm_z = policy.normalizer.normalize(z_chunks.to(device))
-    with torch.no_grad():
-        z_oat = torch.cat([oat.encode(norm_z[i:i + 4096]) for i in range(0, len(norm_z), 4096)])
-    objects = torch.from_numpy(data["objects"])
-    return {"images": torch.from_numpy(data["images"]),                                  # (N, V, H, W, 3) u8
-            "text": policy.vlm.tokenizer(list(data["instructions"]))[torch.from_numpy(data["episode"])],
-            "state": torch.from_numpy(data["state"][:, list(policy.cfg.state_indices)]),
-            "actions": norm_chunks, "action_mask": masks.to(device), "z_oat": z_oat,
-            "objects": ((objects - objects.mean(0)) / objects.std(0).clamp(min=1e-3)).to(device), **twins(data, policy)}
-
-
-def rewordings(data, tokenizer, args):
-    """--reword: every episode's instruction in each training wording of its task, (E, W, L)."""
-    if args.reword == 0:
-        return {}
-    wordings = sim_ur7e.training_wordings(args.task)
-    texts = [w.format(a=a, b=b or None, c=c) for a, b, c in data["slots"] for w in wordings]
-    return {"episode": torch.from_numpy(data["episode"]).long(),
-            "rewordings": tokenizer(texts).unflatten(0, (len(data["slots"]), len(wordings)))}   # (E, W, L(, 1 + G))
-
-
-def twins(data, policy):
-    """The clean twins, where the demos have them: per frame, the row of its twin image (-1: its
-    own), the canonical instruction, and whether the twin differs at all."""
-    if "twin_of" not in data:
-        return {}
-    text = policy.vlm.tokenizer(list(data["instructions"]))
-    canonical = policy.vlm.tokenizer(list(data["canonical"]))
-    ep, twin_of = torch.from_numpy(data["episode"]), torch.from_numpy(data["twin_of"]).long()
-    return {"twin_of": twin_of, "twin_images": torch.from_numpy(data["twin_images"]), "twin_text": canonical[ep],
-            "twin_mask": (twin_of >= 0) | (canonical != text).flatten(1).any(-1)[ep]}
-
-
-def get_batch(tensors, i, g, args, device):
-    """Frames i (local batch) -> a training batch; images get the random-shift augmentation,
-    and clean twins (if any) the very same shifts, so a pair differs only by its perturbation."""
-    j = i.to(device)
-    g_twin = torch.Generator().set_state(g.get_state()) if "twin_of" in tensors else None
-    images = augment_images(tensors["images"][i], g)
-    batch = {"images": images.to(device), "text": tensors["text"][i].to(device), "state": tensors["state"][i].to(device),
-             **{k: tensors[k][j] for k in ("actions", "action_mask", "z_oat", "objects")}}
-    if g_twin is not None:
-        row = tensors["twin_of"][i]
-        raw = tensors["images"][i]
-        if len(tensors["twin_images"]):
-            raw = torch.where((row >= 0)[:, None, None, None, None], tensors["twin_images"][row.clamp(min=0)], raw)
-        batch.update(twin_images=augment_images(raw, g_twin).to(device), twin_text=tensors["twin_text"][i].to(device),
-                     twin_mask=tensors["twin_mask"][i].to(device))
-    if "rewordings" in tensors:                     # drawn last: the images' shifts stay those of a plain run
-        swap = torch.rand(len(i), generator=g) < args.reword
-        w = torch.randint(tensors["rewordings"].shape[1], (len(i),), generator=g)
-        swap = swap.view(-1, *[1] * (tensors["text"].dim() - 1))
-        text = torch.where(swap, tensors["rewordings"][tensors["episode"][i], w], tensors["text"][i])
-        batch["text"] = text.to(device)
-    if args.word_unk > 0:                           # word dropout: a word becomes <unk>, its pieces stay
-        text = batch["text"].clone()
-        ids = text[..., 0] if text.dim() == 3 else text
-        ids[(torch.rand(ids.shape, generator=g) < args.word_unk).to(device) & (ids > 1)] = 1
-        batch["text"] = text
-    return batch
-
-
+# -------------------------------------- 4. policy training (its tensors and batches: demos.py)
 def lr_at(step, args):
     """The peak LR times the schedule: a linear warmup, then cosine decay to 0, or (wsd:
     warmup-stable-decay, arXiv 2404.06395) flat until the last fifth and linear to 0 there."""
