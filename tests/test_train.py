@@ -440,7 +440,7 @@ def test_twin_losses_train_on_demos_with_twins_and_pairs_share_their_shifts(tmp_
     data, _ = demos.load_or_make_demos(a, print)
     assert demos.demo_cache(a)[0].endswith("_twins.npz") and len(data["twin_images"]) > 0
     policy, chunks, masks = T.build_policy(a, data, torch.device("cpu"))
-    tw = T.twins(data, policy)                         # plus_p 1: every frame has a twin image
+    tw = demos.twins(data, policy)                     # plus_p 1: every frame has a twin image
     assert (tw["twin_of"] >= 0).all() and tw["twin_mask"].all()
     tw["twin_of"][:2] = -1                             # as a frame of an unperturbed scene would have
     i = torch.tensor([0, 1, 5, 6])
