@@ -20,6 +20,7 @@ import time
 import numpy as np
 import torch
 
+import chains
 import plus
 import sim_ur7e
 from progress import Progress
@@ -36,42 +37,42 @@ def generate_demos(task, seeds, setting="clean", plus_p=sim_ur7e.PLUS_P, image_s
     camera, light, background or noise perturbation: twin_images (M, V, S, S, 3) and twin_of
     (N,), the row of a frame's twin or -1 where the frame is its own; and every episode's
     instruction in its clean wording, canonical (E,). The demos themselves do not change.
-    slots (E, 3): the blocks an instruction's {a} {b} {c} name ("" for none), for rewording."""
-    env = sim_ur7e.UR7eEnv(task, image_size=image_size, perturb="plus" if setting == "plus" else None, plus_p=plus_p)
+    slots (E, 3): the blocks an instruction's {a} {b} {c} name ("" for none), for rewording;
+    kinds (E,): the episode's subtask kind (its task, or in the chain world's "all" chains.KINDS).
+    task "all": each seed is a chain of the chain world (sim_ur7e, task="chain"), and each
+    subtask the expert finishes is one episode with its own instruction, CALVIN style, until the
+    chain's end or its first failure."""
+    env = sim_ur7e.UR7eEnv("chain" if task == "all" else task, image_size=image_size,
+                           perturb="plus" if setting == "plus" else None, plus_p=plus_p)
     cols = {k: [] for k in ("images", "state", "actions", "episode", "phase", "objects", "twin_of")}
-    instructions, perturbed, canonical, twin_images, slots = [], [], [], [], []
+    instructions, perturbed, canonical, twin_images, slots, kinds = [], [], [], [], [], []
     for seed in seeds:
         expert = sim_ur7e.ScriptedExpert(env, noise=noise, seed=seed)
         obs, info = env.reset(seed=seed)
         visual = twins and any(env.perturbed.get(k, 0) > 0 for k in plus.VISUAL)
-        rows = []
-        for _ in range(env.cfg.max_steps):
-            act = expert.act(obs)
-            where = grounding_targets(env)
-            twin = env.clean_twin()["images"] if visual else None
-            rows.append((obs["images"], obs["state"], expert.clean_action.astype(np.float32), expert.phase, where,
-                         twin))
-            obs, _, term, trunc, info = env.step(act)
-            if term or trunc:
+        for part in range(chains.CHAIN_LENGTH if task == "all" else 1):
+            if part:
+                obs, info = env.next_subtask()
+            rows, info = _expert_episode(env, expert, obs, visual)
+            if not info["success"]:
                 break
+            for img, st, a, ph, where, twin in rows:
+                twin_of = -1 if twin is None else len(twin_images)
+                twin_images += [] if twin is None else [twin]
+                phase = ("approach", "grasp", "move", "drop").index(ph)
+                for k, v in zip(cols, (img, st, a, len(instructions), phase, where, twin_of)):
+                    cols[k].append(v)
+            instructions.append(env.instruction)
+            perturbed.append(",".join(env.perturbed))
+            canonical.append(env.canonical_instruction)
+            slots.append([env.slots[k] or "" for k in "abc"])
+            kinds.append(env.kind)
         if counter is not None:
             with counter.get_lock():
                 counter.value += 1
-        if not info["success"]:
-            continue
-        for img, st, a, ph, where, twin in rows:
-            twin_of = -1 if twin is None else len(twin_images)
-            twin_images += [] if twin is None else [twin]
-            phase = ("approach", "grasp", "move", "drop").index(ph)
-            for k, v in zip(cols, (img, st, a, len(instructions), phase, where, twin_of)):
-                cols[k].append(v)
-        instructions.append(env.instruction)
-        perturbed.append(",".join(env.perturbed))
-        canonical.append(env.canonical_instruction)
-        slots.append([env.slots[k] or "" for k in "abc"])
     env.close()
     out = {k: np.stack(v) for k, v in cols.items()}
-    out["instructions"], out["perturbed"] = np.array(instructions), np.array(perturbed)
+    out["instructions"], out["perturbed"], out["kinds"] = np.array(instructions), np.array(perturbed), np.array(kinds)
     out["slots"] = np.array(slots).reshape(-1, 3)                # (E, 3): the blocks {a} {b} {c} of its wording
     if not twins:
         del out["twin_of"]
@@ -80,6 +81,27 @@ def generate_demos(task, seeds, setting="clean", plus_p=sim_ur7e.PLUS_P, image_s
     out["twin_images"] = np.stack(twin_images) if twin_images else np.zeros((0,) + out["images"].shape[1:], np.uint8)
     out["canonical"] = np.array(canonical)
     return out
+
+
+def _expert_episode(env, expert, obs, visual):
+    """The expert until success or the step limit: per frame (images, state, clean action,
+    phase, grounding targets, clean twin or None), and the last info."""
+    rows = []
+    for _ in range(env.cfg.max_steps):
+        act = expert.act(obs)
+        where = grounding_targets(env)
+        twin = env.clean_twin()["images"] if visual else None
+        rows.append((obs["images"], obs["state"], expert.clean_action.astype(np.float32), expert.phase, where, twin))
+        obs, _, term, trunc, info = env.step(act)
+        if term or trunc:
+            break
+    return rows, info
+
+
+def demo_seeds(task, seed, demos):
+    """The scene seeds that make `demos` demos: one each, or in the chain world one chain of up
+    to five subtasks each."""
+    return list(sim_ur7e.training_seeds(seed, -(-demos // chains.CHAIN_LENGTH) if task == "all" else demos))
 
 
 def grounding_targets(env):
@@ -107,7 +129,7 @@ def demo_cache(args):
     """(path, key) of the demo cache: a key of the settings that make the demos. The sim's source
     and its perturbations' are part of it: an edited expert or scene must never reuse old demos."""
     sim_src = hashlib.sha1()
-    for module in (sim_ur7e, plus):
+    for module in (sim_ur7e, plus, chains):
         with open(module.__file__, "rb") as f:
             sim_src.update(f.read())
     sim_src = sim_src.hexdigest()
@@ -137,17 +159,17 @@ def load_or_make_demos(args, log):
             return data, key
         except Exception as e:  # a partial or corrupt cache: rebuild rather than train on garbage
             log(f"demos: cache {path} unreadable ({e!r}); rebuilding")
-    seeds = list(sim_ur7e.training_seeds(args.seed, args.demos))
+    seeds = demo_seeds(args.task, args.seed, args.demos)
     t0, ctx = time.time(), torch.multiprocessing.get_context("spawn")
-    counter, bar = ctx.Value("i", 0), Progress("demos", args.demos)
+    counter, bar = ctx.Value("i", 0), Progress("demos" if args.task != "all" else "demo chains", len(seeds))
     with ctx.Pool(2, initializer=_init_worker, initargs=(counter,)) as pool:       # one worker per core
         job = pool.map_async(_demo_worker, [(args.task, seeds[i::2], args.setting, args.plus_p, wants_twins(args))
                                             for i in range(2)])
         while not job.ready():
             job.wait(1.0)
-            bar.update(min(counter.value, args.demos - 1))
+            bar.update(min(counter.value, len(seeds) - 1))
         parts = job.get()
-    bar.update(args.demos)
+    bar.update(len(seeds))
     data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     data["episode"] = np.concatenate([parts[0]["episode"], parts[1]["episode"] + len(parts[0]["instructions"])])
     if "twin_of" in data:                        # rows of the second worker's twins follow the first's
@@ -194,10 +216,13 @@ def rewordings(data, tokenizer, args):
     """--reword: every episode's instruction in each training wording of its task, (E, W, L)."""
     if args.reword == 0:
         return {}
-    wordings = sim_ur7e.training_wordings(args.task)
-    texts = [w.format(a=a, b=b or None, c=c) for a, b, c in data["slots"] for w in wordings]
+    kinds = data["kinds"] if "kinds" in data else [args.task] * len(data["slots"])
+    if len({len(sim_ur7e.training_wordings(k)) for k in kinds}) > 1:
+        raise ValueError("--reword needs the same number of training wordings for every subtask kind")
+    texts = [w.format(a=a, b=b or None, c=c) for (a, b, c), k in zip(data["slots"], kinds)
+             for w in sim_ur7e.training_wordings(k)]
     return {"episode": torch.from_numpy(data["episode"]).long(),
-            "rewordings": tokenizer(texts).unflatten(0, (len(data["slots"]), len(wordings)))}   # (E, W, L(, 1 + G))
+            "rewordings": tokenizer(texts).unflatten(0, (len(kinds), len(texts) // len(kinds)))}   # (E, W, L(, 1 + G))
 
 
 def twins(data, policy):

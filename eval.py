@@ -3,6 +3,7 @@
     python eval.py                              # every checkpoint under out/
     python eval.py --checkpoint out/stack_cac/ckpt.pt --episodes 100 --perturb camera=0.5
     python eval.py --suite plus                 # the robustness table: 11 conditions x --episodes
+    python eval.py --chains 100 --checkpoint out/all_cac/ckpt.pt   # CALVIN-style chains of five (chain_eval.py)
 
 Prints task, variant, episodes, success with a 95% Wilson interval, mean episode length
 and ms per action chunk; writes the table as JSON and Markdown and GIFs of both cameras
@@ -245,6 +246,9 @@ def parse_args(argv=None):
     p.add_argument("--suite", choices=("plus",), default=None,
                    help="plus: clean + the seven perturbation dimensions at the test ranges + unseen words + combined "
                         "+ grounding, --episodes each; writes eval_suite_plus.json/.md")
+    p.add_argument("--chains", type=int, default=0,
+                   help="a --task all checkpoint: N chains of five subtasks in one scene (CALVIN's protocol, "
+                        "chain_eval.py) instead of episodes; writes eval_chains.json/.md")
     p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
                    help="processes that roll the groups of --lockstep episodes side by side, one thread each (1: "
                         "this process, all its threads); the outcomes are the same either way")
@@ -293,7 +297,7 @@ def checkpoint_record(path, ck):
 def load_for_eval(path, args):
     """The checkpoint's EMA policy, checked against the requested seeds and overrides."""
     policy, ck = open_checkpoint(path)
-    refuse_training_seeds(ck, args.seed, args.episodes, path)
+    refuse_training_seeds(ck, args.seed, max(args.episodes, getattr(args, "chains", 0)), path)
     if args.n_action_steps is not None:
         if not 1 <= args.n_action_steps <= policy.cfg.horizon:
             refuse(f"--n-action-steps {args.n_action_steps}: choose 1..{policy.cfg.horizon} (the chunk)")
@@ -391,6 +395,23 @@ def save_beside(path, name, obj):
         json.dump(obj, f, indent=1)
 
 
+def run_chains(paths, loaded, args):
+    """--chains: each --task all checkpoint on the same chains; the table, and JSON per chain."""
+    from chain_eval import chain_table, evaluate_chains     # it reads nothing of this file
+    rows = []
+    for path, (policy, ck) in zip(paths, loaded):
+        if ck["meta"]["task"] != "all":
+            refuse(f"--chains needs a checkpoint trained with --task all; {path} learnt {ck['meta']['task']}")
+        res = evaluate_chains(policy, args.chains, args.seed, lockstep=args.lockstep)
+        rec = {"variant": policy.cfg.variant, **checkpoint_record(path, ck), "step": ck["step"], **res}
+        save_beside(path, f"eval_chains_seed{args.seed}.json", rec)
+        rows.append((f"{policy.cfg.variant} ({rec['checkpoint']})", rec))
+        print(f"{path}: by subtask kind (success, tries): {res['by_kind']}", flush=True)
+    table = chain_table(rows)
+    print(table)
+    write_tables(args.out, "eval_chains", [r for _, r in rows], table)
+
+
 def main(argv=None):
     args = parse_args(argv)
     perturb = parse_perturb(args.perturb)
@@ -399,13 +420,17 @@ def main(argv=None):
     for name in ("episodes", "workers", "lockstep"):
         if getattr(args, name) < 1:
             refuse(f"--{name} must be >= 1, got {getattr(args, name)}")
-    if args.seed < 0:
-        refuse(f"--seed must be >= 0, got {args.seed}")
+    if args.seed < 0 or args.chains < 0:
+        refuse(f"--seed and --chains must be >= 0, got {args.seed} and {args.chains}")
+    if args.chains and (args.suite or perturb):
+        refuse("--chains runs clean chains: drop --suite and --perturb")
     paths = args.checkpoint or sorted(glob.glob(os.path.join(args.out, "*", "ckpt.pt")))
     if not paths:
         refuse(f"no checkpoints found under {args.out}/*/ckpt.pt; run python train.py first")
     loaded = [load_for_eval(path, args) for path in paths]     # every file checked before the first rollout
     print(f"machine: {machine_line()}", flush=True)
+    if args.chains:
+        return run_chains(paths, loaded, args)
     if args.suite:
         records = [run_suite(policy, ck, path, args) for path, (policy, ck) in zip(paths, loaded)]
         for path, rec in zip(paths, records):
@@ -413,8 +438,10 @@ def main(argv=None):
         write_tables(args.out, f"eval_suite_{args.suite}", records, print_suite(records))
         return
     rows = []
-    for path, (policy, ck) in zip(paths, loaded):
-        task = ck["meta"]["task"]
+    # A --task all policy is measured on each task's own test episodes, beside the per-task policies.
+    runs = [(path, policy, ck, task) for path, (policy, ck) in zip(paths, loaded)
+            for task in (sim_ur7e.TASKS if ck["meta"]["task"] == "all" else [ck["meta"]["task"]])]
+    for path, policy, ck, task in runs:
         res = evaluate_conditions(policy, task, path, args, {"run": perturb}, keep_frames=args.video)["run"]
         res["ms_per_chunk"] = chunk_ms(policy, task)
         res["sensitivity_cm"] = sensitivity(policy, task, seed0=args.seed)
@@ -423,10 +450,12 @@ def main(argv=None):
             save_gif(frames, gif)
             print(f"wrote {gif}")
         rows.append({"task": task, "variant": policy.cfg.variant, **checkpoint_record(path, ck), "step": ck["step"],
-                     "n_action_steps": policy.cfg.n_action_steps, "perturb": perturb, "compiled": args.compile, **res})
+                     "trained_on": ck["meta"]["task"], "n_action_steps": policy.cfg.n_action_steps, "perturb": perturb,
+                     "compiled": args.compile, **res})
     tag = "_".join(f"{k}{v}" for k, v in perturb.items()) or "clean"
-    for path, row in zip(paths, rows):
-        save_beside(path, f"eval_{tag}_seed{args.seed}.json", row)
+    for (path, _, ck, task), row in zip(runs, rows):
+        save_beside(path, f"eval_{tag}_seed{args.seed}" + (f"_{task}" if ck["meta"]["task"] == "all" else "") + ".json",
+                    row)
     write_tables(args.out, f"eval_{tag}", rows, print_report(rows))
 
 

@@ -22,6 +22,8 @@ PARAPHRASES = {
                    "the {a} block belongs in the basket"],
     "stack": ["set the {a} cube on the {b} cube", "pile the {a} block onto the {b} one",
               "the {a} block belongs on top of the {b} block"],
+    "unstack": ["lift the {a} cube off and leave it on the desk", "the {a} one should sit on the tabletop",
+                "remove the {a} cube from the pile"],
 }
 
 # Every continuous parameter has a full magnitude range below. The range is cut into SLICES
@@ -74,6 +76,10 @@ GRAMMAR = {
                    ("{v} the {a} block in the basket", "{v} the {a} block into the basket",
                     "pick up the {a} block and {v} it in the basket", "into the basket {v} the {a} block",
                     "the {a} block goes in the basket")),
+    "unstack": (("put", "place", "set", "move"),           # the chain world's third subtask (chains.py)
+                ("{v} the {a} block on the table", "{v} the {a} block back on the table",
+                 "take the {a} block off the {b} block", "{v} the {a} block from the {b} block onto the table",
+                 "on the table {v} the {a} block")),
 }
 CLAUSES = ("{x}", "please {x}", "{x} now", "ignore the {c} block and {x}", "{x} not the {c} block")
 # The plus training set turns each dimension on with this probability. 0.3 left 8% of the

@@ -92,7 +92,7 @@ def check_ranges(args, ranges):
 def forecast_minutes(args, device, demos_cached, oat_cached, chunk):
     """A rough forecast of train.py's phases in minutes: one demo episode and a few steps of each
     model, timed here (a cached phase costs nothing)."""
-    env = sim_ur7e.UR7eEnv(args.task)
+    env = sim_ur7e.UR7eEnv("chain" if args.task == "all" else args.task)
     episode = timed(lambda: sim_ur7e.run_episode(env, sim_ur7e.ScriptedExpert(env).act, 0), 1)
     env.close()
     B, dev = args.batch_size, {"device": device}
@@ -104,7 +104,7 @@ def forecast_minutes(args, device, demos_cached, oat_cached, chunk):
         oat = OAT(OATConfig()).to(device)
         oat_step = timed(lambda: oat(batch["actions"][:1].expand(128, -1, -1))[1].backward())
         vlm = VLMConfig(width=args.width, layers=args.layers, heads=args.heads, mlp_ratio=args.mlp_ratio, patch=args.patch,
-                        stem=tuple(args.stem), vocab=sim_ur7e.instruction_vocabulary())
+                        stem=tuple(args.stem), vocab=sim_ur7e.instruction_vocabulary(args.task))
         policy = CACPolicy(PolicyConfig(variant=args.variant, vlm=vlm)).to(device)
         step = timed(lambda: policy(batch)[1].backward()) * 1.1       # + the optimiser and the EMA
     return {"demos": 0 if demos_cached else args.demos * episode / 2 / 60,      # two worker processes

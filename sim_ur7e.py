@@ -31,16 +31,22 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering on CPU (Mesa)
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+import chains  # noqa: E402  (the chain world's symbolic model; it never imports this file)
 import plus  # noqa: E402  (the LIBERO-Plus perturbations; plus.py never imports this file)
 from plus import EVAL_ONLY, PERTURBATIONS, PLUS_P, PLUS_RANGES, plus_draw, random_unit  # noqa: E402,F401  (re-exported)
 
 TASKS = ("pick_place", "stack")
+# task="chain": one scene of four blocks and the basket in which subtasks follow one another
+# (chains.py: put a block in the basket, stack one on another, put one back on the table).
+WORLDS = TASKS + ("chain",)
 COLOURS = {"red": (0.85, 0.1, 0.1), "green": (0.1, 0.7, 0.15), "blue": (0.1, 0.25, 0.9), "yellow": (0.95, 0.85, 0.1)}
 TEMPLATES = {
     "pick_place": ["put the {a} block in the basket", "place the {a} block into the basket",
                    "pick up the {a} block and drop it in the basket"],
     "stack": ["stack the {a} block on the {b} block", "put the {a} block on top of the {b} block",
               "place the {a} block onto the {b} block"],
+    "unstack": ["put the {a} block on the table", "take the {a} block off the {b} block",
+                "place the {a} block back on the table"],
 }
 ARM_JOINTS = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint",
               "wrist_1_joint", "wrist_2_joint", "wrist_3_joint")
@@ -76,9 +82,11 @@ def training_seeds(seed, demos):
     return range(start, start + demos)
 
 
-def instruction_vocabulary():
-    """Every word of the training instructions (the VLM tokenizer's vocabulary)."""
-    wordings = [t for ts in TEMPLATES.values() for t in ts] + [t for task in TASKS for t in plus_wordings(task, "train")]
+def instruction_vocabulary(task="stack"):
+    """Every word of the training instructions (the VLM tokenizer's vocabulary): both tasks'
+    for a per-task policy, and the unstacking subtask's too for the chain world's ("all")."""
+    kinds = TASKS + (("unstack",) if task in ("all", "chain") else ())
+    wordings = [t for k in kinds for t in TEMPLATES[k]] + [t for k in kinds for t in plus_wordings(k, "train")]
     words = {w for t in wordings for w in t.split() if "{" not in w}
     return sorted(words | set(COLOURS))
 
@@ -206,8 +214,10 @@ class UR7eEnv:
         """perturb: {dimension: severity in [0, 1]} drawn from `split`'s ranges ("test" or
         "train"), or "plus": every reset perturbs a random subset of dimensions (each with
         probability plus_p), train ranges."""
-        if task not in TASKS:
-            raise ValueError(f"unknown task {task!r}; choose one of {TASKS}")
+        if task not in WORLDS:
+            raise ValueError(f"unknown task {task!r}; choose one of {WORLDS}")
+        if task == "chain" and isinstance(perturb, dict) and perturb.get("layout", 0) > 0:
+            raise ValueError("the chain world has no layout perturbation: it moves the one named block")
         perturb = plus.checked(perturb, split, plus_p)
         self.cfg = SimConfig(task=task, image_size=image_size, perturb=perturb, max_steps=max_steps,
                              split="train" if perturb == "plus" else split, plus_p=plus_p)
@@ -291,9 +301,15 @@ class UR7eEnv:
         self.active = colours[:3]
         self.target = self.active[0]
         self.base_block = self.active[1] if self.task == "stack" else None
-        self._place_objects(rng)
+        self.kind, self.chain, self.subtask = self.task, None, 0
+        if self.task == "chain":
+            p.pop("layout", None)                   # layout moves the named block: no sense in a chain
+            self.perturbed.pop("layout", None)
+            self._reset_chain(rng)
+        else:
+            self._place_objects(rng)
         q0 = self.home_q + rng.uniform(-1, 1, 6) * 0.03
-        wording = TEMPLATES[self.task][rng.integers(len(TEMPLATES[self.task]))]
+        wording = TEMPLATES[self.kind][rng.integers(len(TEMPLATES[self.kind]))]
         self._noise_rng = np.random.default_rng(rng.integers(2**32))
         split = self.cfg.split
         if p.get("layout", 0) > 0:
@@ -304,23 +320,106 @@ class UR7eEnv:
         d.qpos[self._fingers] = FINGER_OPEN
         d.ctrl[:6], d.ctrl[6:] = q0, FINGER_OPEN
         self._front_noise = plus.perturb_visuals(m, prng, split, p, self._look, self._table)
-        if p.get("grounding", 0) > 0:               # same scene, the instruction names another block
+        if p.get("grounding", 0) > 0 and self.task != "chain":     # same scene, the instruction names another block
             self.target = self.active[2]
-        canonical = wording
-        wording = plus.perturb_wording(prng, self.task, split, p, wording, TEMPLATES[self.task])
-        other = [c for c in self.active if c not in (self.target, self.base_block)]
-        self.instruction = wording.format(a=self.target, b=self.base_block, c=other[0])
-        self.canonical_instruction = canonical.format(a=self.target, b=self.base_block, c=other[0])
-        self.slots = {"a": self.target, "b": self.base_block, "c": other[0]}     # what the wording's {a} {b} {c} name
+        self._prng = prng
+        self._word(wording)
         mujoco.mj_forward(m, d)
         self.steps, self._stable, self.lifted, self.phase = 0, 0, False, "approach"
         self._q_cmd = q0.copy()
         return self._obs(), self._info(False)
 
+    def _word(self, wording):
+        """The instruction from the clean `wording`, perturbed where the scene's language is."""
+        canonical = wording
+        wording = plus.perturb_wording(self._prng, self.kind, self.cfg.split, self.perturbed, wording,
+                                       TEMPLATES[self.kind])
+        other = [c for c in self.active if c not in (self.target, self.base_block)]
+        self.instruction = wording.format(a=self.target, b=self.base_block, c=other[0])
+        self.canonical_instruction = canonical.format(a=self.target, b=self.base_block, c=other[0])
+        self.slots = {"a": self.target, "b": self.base_block, "c": other[0]}     # what the wording's {a} {b} {c} name
+
+    # ---------------------------------------------------------------- the chain world (task="chain")
+    def _reset_chain(self, rng):
+        """Four blocks and the basket; the symbolic start (chains.initial_state) built as towers;
+        the chain of five subtasks it allows; the first of them set."""
+        self.active = list(COLOURS)
+        start = chains.initial_state(rng)
+        on_table = [c for c in COLOURS if start[c] == "table"]
+        self.active = on_table                    # _place_objects spreads what stands on the table
+        self._place_objects(rng)
+        self.active = list(COLOURS)
+        for c, below in start.items():
+            if below != "table":                  # a tower: on its base, nudged, turned a little
+                a, b = self._block_q[c], self._block_q[below]
+                xy = self.data.qpos[b:b + 2] + rng.uniform(-0.004, 0.004, 2)
+                yaw = rng.uniform(-0.3, 0.3)
+                self.data.qpos[a:a + 7] = [*xy, 3 * HALF, math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)]
+        self.symbolic, self._chain_rng = start, np.random.default_rng(rng.integers(2**32))
+        self.chain = chains.sample_chain(rng, start)
+        self._begin(self.chain[0])
+
+    def _begin(self, sub):
+        """Set subtask sub = (kind, a, b) as the one to do now (its wording comes after)."""
+        self.kind, self.target, self.base_block = sub
+        self.goal_state = chains.apply(self.symbolic, sub)
+        self._start_z = self.block_pose(self.target)[0][2]
+        others = [self.block_pose(c)[0] for c in COLOURS if c != self.target]
+        if self.kind == "unstack":                # a free spot on the table, clear of blocks and basket
+            spots = [(o[:2], 0.03) for o in others] + [(self.basket_xy, BASKET_IN + 0.04)]
+            xy = plus.free_spot(self._chain_rng, lambda: np.array([self._chain_rng.uniform(*BLOCK_X),
+                                                                    self._chain_rng.uniform(*BLOCK_Y)]), spots)
+            self._goal_xy = xy if xy is not None else np.array([np.mean(BLOCK_X), np.mean(BLOCK_Y)])
+        elif self.kind == "pick_place":           # the basket's quarter farthest from what lies in it
+            corners = [self.basket_xy + 0.03 * np.array(c) for c in ((1, 1), (1, -1), (-1, 1), (-1, -1))]
+            inside = [o[:2] for o in others if np.all(np.abs(o[:2] - self.basket_xy) < BASKET_IN)]
+            self._goal_xy = max(corners, key=lambda q: min([np.linalg.norm(q - o) for o in inside] or [1.0]))
+
+    def next_subtask(self):
+        """After a subtask (success or not), go on to the chain's next one in the same scene:
+        the robot is not reset. Returns the observation with the new instruction; IndexError
+        past the chain's end."""
+        if self.chain is None or self.subtask + 1 >= len(self.chain):
+            raise IndexError("no next subtask: the chain world's chain is over (or this is no chain world)")
+        self.subtask += 1
+        self.symbolic = self.goal_state
+        self._begin(self.chain[self.subtask])
+        self._word(TEMPLATES[self.kind][self._chain_rng.integers(len(TEMPLATES[self.kind]))])
+        self.steps, self._stable, self.lifted = 0, 0, False
+        return self._obs(), self._info(False)
+
+    def read_state(self):
+        """What each block rests on, read from the physics as chains.py spells it: "table",
+        "basket", a block's colour, or None (held, tilted, fallen off)."""
+        pose = {c: self.block_pose(c)[0] for c in COLOURS}
+        out = {}
+        for c, p in pose.items():
+            a = self._block_q[c]
+            R = np.zeros(9)
+            mujoco.mju_quat2Mat(R, self.data.qpos[a + 3:a + 7])
+            upright = np.abs(R.reshape(3, 3)[2]).max() > 0.97          # some face within ~14 deg of up
+            if np.all(np.abs(p[:2] - self.basket_xy) < BASKET_IN) and p[2] < BASKET_WALL + HALF:
+                out[c] = "basket"
+            elif not upright:
+                out[c] = None
+            elif abs(p[2] - HALF) < 0.006:
+                out[c] = "table"
+            else:
+                out[c] = next((b for b, q in pose.items() if b != c and np.linalg.norm(p[:2] - q[:2]) < HALF
+                               and abs(p[2] - q[2] - 2 * HALF) < 0.006), None)
+        return out
+
+    def clear_height(self):
+        """How high a carried block must pass to clear every other block (-inf outside the chain
+        world, where the expert's paths stay as they were)."""
+        if self.task != "chain":
+            return -math.inf
+        return max(self.block_pose(c)[0][2] for c in COLOURS if c != self.target) + 2 * HALF + 0.02
+
     def _place_objects(self, rng):
         """Non-overlapping block centres with random yaw; the basket (pick_place) too."""
         self._spots = spots = []
-        if self.task == "pick_place":
+        if self.task in ("pick_place", "chain"):
             basket = np.array([rng.uniform(0.42, 0.55), rng.uniform(0.22, 0.27)])
             self.model.body_pos[self.model.body("basket").id] = [basket[0], basket[1], 0.0]
             spots.append((basket, BASKET_IN + 0.04))
@@ -392,15 +491,19 @@ class UR7eEnv:
         return bool(inside and p[2] < 0.005 + HALF + 0.01)
 
     def _success_now(self):
-        """The paper's real-robot criteria, judged on the settled state after release."""
+        """The paper's real-robot criteria, judged on the settled state after release. In the
+        chain world: the whole scene reads as the subtask's effect (chains.apply), every block
+        at rest."""
         top = self.target
         touch, pinched = self._touching(top)
         p, _ = self.block_pose(top)
-        if pinched and p[2] > HALF + 0.03:
+        if pinched and p[2] > (HALF if self.task != "chain" else self._start_z) + 0.03:
             self.lifted = True
         released = self._gripper_cmd < 0.5 and self.gripper_opening() > 0.6 and not touch
         if not (released and self._at_rest(top)):
             return False
+        if self.task == "chain":
+            return all(self._at_rest(c) for c in COLOURS) and self.read_state() == self.goal_state
         if self.task == "pick_place":
             return self.in_basket(top) and not any(self.in_basket(c) for c in self.active if c != top)
         b, _ = self.block_pose(self.base_block)
@@ -409,7 +512,10 @@ class UR7eEnv:
                     and not self._touching(self.base_block)[0])
 
     def place_target(self):
-        """Where the target block's centre should end up (xy) and its resting height."""
+        """Where the target block's centre should end up (xy) and its resting height. In the
+        chain world a block goes into the basket from above its walls, so the fingers clear them."""
+        if self.task == "chain" and self.kind != "stack":
+            return np.array([*self._goal_xy, HALF + (BASKET_WALL + 0.01 if self.kind == "pick_place" else 0.0)])
         if self.task == "pick_place":
             return np.array([*self.basket_xy, 0.005 + HALF])
         b, _ = self.block_pose(self.base_block)
@@ -535,10 +641,14 @@ class ScriptedExpert:
         place = env.place_target()
         _, pinched = env._touching(env.target)
         lost = not pinched and p[2] < HALF + 0.005 and np.linalg.norm(p[:2] - place[:2]) > 0.02
-        if self.phase in ("move", "drop") and lost:
+        if self.phase in ("move", "drop") and lost and not (env.task == "chain" and self.phase == "drop"):
             self.phase, self.timer = "approach", 0        # dropped it on the way: start over
         if self.phase == "approach":
-            if self._toward(p + [0, 0, self.hover], byaw, 0.0):
+            above, high = p + [0, 0, self.hover], env.clear_height()     # high: -inf but in the chain world
+            if high > above[2] and np.linalg.norm(self.cmd[:2] - p[:2]) > 0.01:
+                # over the towers: rise first, then across, then down
+                self._toward(np.array([*(self.cmd[:2] if self.cmd[2] < high - 0.01 else p[:2]), high]), byaw, 0.0)
+            elif self._toward(above, byaw, 0.0):
                 self.phase = "grasp"
         elif self.phase == "grasp":
             if self.timer == 0 and self._toward(p + [0, 0, -0.005], byaw, 0.0):
@@ -548,12 +658,13 @@ class ScriptedExpert:
                 self.timer += 1
                 if self.timer > 4:
                     tcp, _ = env.tcp_pose()
-                    self.phase, self.timer, self.offset = "move", 0, tcp - p
+                    self.phase, self.timer, self.offset, self.lifting = "move", 0, tcp - p, True
         elif self.phase == "move":
-            lift = place[2] + self.hover
+            lift = max(place[2], env.clear_height()) + self.hover
             goal = np.array([place[0], place[1], lift])
             goal += self.offset                             # carry the grasp offset: place the block, not the TCP
-            if self.cmd[2] < lift - 0.03:
+            self.lifting = self.cmd[2] < lift - 0.03
+            if self.lifting:
                 goal[:2] = self.cmd[:2]                    # lift first, then translate
             if self._toward(goal, self.cmd[3], 1.0):
                 self.phase, self.wait = "drop", 0
@@ -577,6 +688,8 @@ class ScriptedExpert:
             if env.steps % 10 == 0:
                 self.drift = self.rng.normal(0, 4 * self.noise, 4) * [1, 1, 1, 12.5]
             far = self.phase in ("approach", "move") and np.linalg.norm(self.goal - self.cmd[:3]) > 0.03
+            if env.task == "chain" and self.phase == "move" and self.lifting:
+                far = False                                 # a drift while lifting drags the tower below along
             act[:3] += self.drift[:3] * far
             act[3] += self.drift[3] * (far or self.phase in ("approach", "grasp"))
             act[:4] += self.rng.normal(0, self.noise, 4) * [1, 1, 1, 3]

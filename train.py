@@ -26,6 +26,7 @@ from torch.nn.parallel import DistributedDataParallel as DDP
 
 import sim_ur7e
 from demos import demo_cache, get_batch, load_or_make_demos, make_chunks, rewordings, training_tensors
+from chain_eval import evaluate_chains
 from eval import evaluate, refuse
 from progress import Progress, machine_line
 from runtime import (Optimizers, check_ranges, expected_success, forecast_minutes, on_rank0_first,
@@ -42,7 +43,9 @@ CHUNK = 10                # H_e: the chunk the expert predicts; OAT encodes H_l 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.error = refuse                                   # a usage error, too, in one line (not the whole usage)
-    p.add_argument("--task", default="stack", choices=sim_ur7e.TASKS, help="which sim task to learn")
+    p.add_argument("--task", default="stack", choices=sim_ur7e.TASKS + ("all",),
+                   help="which sim task to learn; all: one policy for every subtask of the chain world (chains.py), "
+                        "on demos cut from the expert's chains (--demos counts subtasks)")
     p.add_argument("--variant", default="cac", choices=tuple(VARIANTS), help="model variant (paper ablations)")
     p.add_argument("--seed", type=int, default=0, help="seed for demos, init and sampling")
     p.add_argument("--steps", type=int, default=6000, help="policy optimisation steps")
@@ -144,7 +147,7 @@ def build_policy(args, data, device):
     """The policy, its config and its action normaliser, fitted on relative chunks."""
     vlm_cfg = VLMConfig(width=args.width, layers=args.layers, heads=args.heads, film=not args.no_film,
                         mlp_ratio=args.mlp_ratio, patch=args.patch, stem=tuple(args.stem),
-                        image_norm=args.image_norm, vocab=tuple(sim_ur7e.instruction_vocabulary()), spread=args.trust_gate,
+                        image_norm=args.image_norm, vocab=tuple(sim_ur7e.instruction_vocabulary(args.task)), spread=args.trust_gate,
                         word_pieces=args.word_pieces,
                         ground_dim=data["objects"].shape[1] if args.ground_weight > 0 else 0)
     cfg = PolicyConfig(variant=args.variant, vlm=vlm_cfg, action_dim=data["actions"].shape[-1],
@@ -418,9 +421,15 @@ def main(argv=None):
         f"{len(tensors['images'])} frames, batch {args.batch_size} on {world} x {device}, {args.steps} steps")
     train_loop(trainer, model, tensors, args, log_f, log)
     if rank == 0 and args.eval_episodes > 0:
-        res = evaluate(trainer.ema.eval(), args.task, episodes=args.eval_episodes)
-        log(f"held-out eval ({args.eval_episodes} episodes, seeds from {res['seed0']}): success {res['success']:.0%}"
-            f" task score {res['task_score']:.2f}; whole pipeline {(time.time() - t_start) / 60:.1f} min")
+        if args.task == "all":
+            res = evaluate_chains(trainer.ema.eval(), args.eval_episodes)
+            log(f"held-out chains ({args.eval_episodes}, seeds from {res['seed0']}): average length "
+                f"{res['avg_len']:.2f}; whole pipeline {(time.time() - t_start) / 60:.1f} min")
+        else:
+            res = evaluate(trainer.ema.eval(), args.task, episodes=args.eval_episodes)
+            log(f"held-out eval ({args.eval_episodes} episodes, seeds from {res['seed0']}): success "
+                f"{res['success']:.0%} task score {res['task_score']:.2f}; whole pipeline "
+                f"{(time.time() - t_start) / 60:.1f} min")
     if world > 1:
         dist.barrier()               # rank 0 may still be saving; tearing gloo down early aborts it
         dist.destroy_process_group()

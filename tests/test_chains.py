@@ -1,0 +1,113 @@
+"""The chain world: its symbolic model (chains.py) and the sim's scene, predicates and expert."""
+import numpy as np
+import pytest
+
+import chains as C
+import sim_ur7e as S
+
+
+def test_preconditions_and_effects():
+    s = {"red": "table", "green": "red", "blue": "green", "yellow": "basket"}
+    assert not C.allowed(s, ("pick_place", "red", None))           # green sits on it
+    assert not C.allowed(s, ("stack", "yellow", "blue"))           # in the basket: out of play
+    assert not C.allowed(s, ("stack", "blue", "green"))            # already there
+    assert C.allowed(s, ("unstack", "blue", "green")) and not C.allowed(s, ("unstack", "blue", "red"))
+    assert C.allowed({**s, "blue": "table"}, ("stack", "blue", "green"))   # green clear, on one block
+    t = {"red": "table", "green": "red", "blue": "table", "yellow": "table"}
+    assert C.allowed(t, ("stack", "blue", "green"))                # a third block on a two-block tower
+    assert not C.allowed(C.apply(t, ("stack", "blue", "green")), ("stack", "yellow", "blue"))  # no fourth
+    assert not C.allowed(t, ("unstack", "blue", "table"))          # on the table already
+    assert C.apply(t, ("pick_place", "green", None))["green"] == "basket"
+    with pytest.raises(ValueError, match="not allowed"):
+        C.apply(t, ("pick_place", "red", None))
+
+
+def test_sampled_chains_follow_the_rules():
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        state = C.initial_state(rng)
+        chain = C.sample_chain(rng, state)
+        assert len(chain) == 5 and len(set(chain)) == 5
+        assert all(a[0] != b[0] for a, b in zip(chain, chain[1:]))
+        for sub in chain:
+            state = C.apply(state, sub)                              # raises if one is not allowed
+            assert all(C.level(state, x) <= C.MAX_HEIGHT for x in state)
+
+
+def test_chain_world_scene_and_subtasks():
+    env = S.UR7eEnv("chain", render=False)
+    for seed in range(4):
+        obs, info = env.reset(seed=seed)
+        assert env.read_state() == env.symbolic                     # towers built as the model says
+        assert obs["instruction"] == env.instruction and env.kind == env.chain[0][0]
+        assert set(obs["instruction"].split()) <= set(S.instruction_vocabulary("all")) | set(S.COLOURS)
+    qpos = env.data.qpos.copy()
+    obs, info = env.next_subtask()                                  # the scene carries over, counters restart
+    assert np.array_equal(env.data.qpos, qpos) and env.steps == 0 and env.kind == env.chain[1][0]
+    with pytest.raises(ValueError, match="layout"):
+        S.UR7eEnv("chain", perturb={"layout": 1.0})
+    with pytest.raises(IndexError):
+        for _ in range(5):
+            env.next_subtask()
+    with pytest.raises(ValueError, match="chain"):
+        S.UR7eEnv("chains")
+
+
+def test_success_needs_the_whole_scene():
+    """A subtask is judged on the scene it leaves: the block in place but a tower knocked over fails."""
+    env = S.UR7eEnv("chain", render=False)
+    seed = next(s for s in range(100) if env.reset(seed=s) and env.chain[0][0] == "stack")
+    env.reset(seed=seed)
+    _, a, b = env.chain[0]
+    hold = np.array([*S.HOME_TCP, 0.0, 0.0])
+    pb = env.block_pose(b)[0]
+    qa = env._block_q[a]
+    env.data.qpos[qa:qa + 7] = [pb[0], pb[1], pb[2] + 2 * S.HALF + 0.001, 1, 0, 0, 0]   # a set down on b
+    for _ in range(8):
+        _, _, term, _, info = env.step(hold)
+    assert info["success"] and env.read_state() == env.goal_state
+    env.reset(seed=seed)
+    other = next(c for c in S.COLOURS if c not in (a, b) and env.symbolic[c] == "table"
+                 and C.on(env.symbolic, c) is None)
+    qo = env._block_q[other]
+    env.data.qpos[qa:qa + 7] = [pb[0], pb[1], pb[2] + 2 * S.HALF + 0.001, 1, 0, 0, 0]
+    env.data.qpos[qo:qo + 3] = [*env.basket_xy, 0.005 + S.HALF]        # ... and another block moved away
+    infos = [env.step(hold)[-1] for _ in range(8)]
+    assert not any(i["success"] for i in infos) and env.read_state()[other] == "basket"
+
+
+def _chain_rollouts(env, seeds, noise):
+    """Per subtask kind: [successes, tries], the expert running each chain until a failure."""
+    out = {k: [0, 0] for k in C.KINDS}
+    for seed in seeds:
+        obs, info = env.reset(seed=seed)
+        expert = S.ScriptedExpert(env, noise=noise, seed=seed)
+        for i in range(C.CHAIN_LENGTH):
+            for _ in range(env.cfg.max_steps):
+                obs, _, term, trunc, info = env.step(expert.act(obs))
+                if term or trunc:
+                    break
+            out[env.kind][0] += info["success"]
+            out[env.kind][1] += 1
+            if not info["success"] or i == C.CHAIN_LENGTH - 1:
+                break
+            obs, info = env.next_subtask()
+    return out
+
+
+def test_expert_runs_chains():
+    counts = _chain_rollouts(S.UR7eEnv("chain", render=False), range(6), noise=0.005)
+    assert sum(n for n, _ in counts.values()) >= 28                # of the 30 subtasks six chains hold
+
+
+@pytest.mark.slow
+def test_scripted_expert_200_seeds_per_subtask():
+    """The issue's bar: >= 98% per subtask kind over >= 200 tries each (demo noise on)."""
+    env, counts, seed = S.UR7eEnv("chain", render=False), {k: [0, 0] for k in C.KINDS}, 0
+    while min(t for _, t in counts.values()) < 200:
+        for k, (n, t) in _chain_rollouts(env, [seed], noise=0.005).items():
+            counts[k][0] += n
+            counts[k][1] += t
+        seed += 1
+    for kind, (n, t) in counts.items():
+        assert n >= 0.98 * t, (kind, n, t)
