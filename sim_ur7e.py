@@ -19,6 +19,10 @@ Action float (5,), absolute targets, clipped to ACTION_LOW / ACTION_HIGH:
   4   gripper command in [0, 1] (0 = open, 1 = closed)
 Each action is held for 1/10 s (10 Hz control); damped-least-squares IK turns the
 TCP target into joint targets for the position servos, rate-limited to pi rad/s.
+
+task="chain" (the same observation and action): four blocks and the basket, a chain of five
+subtasks (chains.py) done one after the other in one scene; next_subtask() moves on without
+resetting the robot, and success is the whole scene reading as the subtask's effect.
 """
 import atexit
 import copy
@@ -697,8 +701,9 @@ class ScriptedExpert:
 
 
 def run_episode(env, policy, seed):
-    """Roll one episode; returns the final info and the number of steps."""
-    obs, info = env.reset(seed=seed)
+    """Roll one episode (seed None: go on from the current state, e.g. a chain's next subtask);
+    returns the final info."""
+    obs, info = env.reset(seed=seed) if seed is not None else (env._obs(), env._info(False))
     for _ in range(env.cfg.max_steps):
         obs, _, term, trunc, info = env.step(policy(obs))
         if term or trunc:
@@ -722,5 +727,15 @@ if __name__ == "__main__":
         env.reset(seed=0)
         frames.append(np.concatenate(list(env.render()), axis=1))                 # (H, 2W, 3)
         env.close()
+    env = UR7eEnv("chain")
+    expert, done = ScriptedExpert(env), 0
+    env.reset(seed=0)
+    for i in range(len(env.chain)):
+        done += run_episode(env, expert.act, None)["success"]
+        print(f"chain subtask {i + 1}: '{env.instruction}' -> scene {env.read_state()}")
+        if i + 1 < len(env.chain):
+            env.next_subtask()
+    print(f"chain world: the expert finished {done} of {len(env.chain)} subtasks in one scene")
+    env.close()
     Image.fromarray(np.concatenate(frames, axis=0)).resize((512, 512), Image.NEAREST).save("out/sim_cameras.png")
     print("obs: images (2, 64, 64, 3) uint8, state (11,) float32; wrote out/sim_cameras.png (rows: tasks; front | wrist)")

@@ -177,10 +177,12 @@ def fmt_interval(res, digits=1):
 
 
 def compare(path_a, path_b):
-    """Two eval.py --suite plus files (one checkpoint each): B - A per condition, paired over
-    the episode seeds both ran, with a bootstrap interval over episodes. Returns the Markdown."""
+    """Two eval.py --suite plus files (one checkpoint each: out/eval_suite_plus.json or the record
+    saved beside the checkpoint): B - A per condition, paired over the episode seeds both ran,
+    with a bootstrap interval over episodes. Returns the Markdown."""
     def outcomes(path):
-        conds = json.load(open(path))[0]["conditions"]
+        rec = json.load(open(path))
+        conds = (rec[0] if isinstance(rec, list) else rec)["conditions"]
         return {c: {o["seed"]: float(o["success"]) for o in v["outcomes"]} for c, v in conds.items()}
     a, b = outcomes(path_a), outcomes(path_b)
     lines = [f"A = {path_a}", f"B = {path_b}", "", "| condition | A | B | B - A (95% CI) |", "|---|---|---|---|"]

@@ -192,3 +192,22 @@ def test_records_of_another_commit_neither_count_as_done_nor_mix_into_the_analys
     out = capsys.readouterr().out
     assert "## records of commit aaaaaaa" in out and "## records of commit bbbbbbb" in out
     assert "60%" in out.split("## records of commit bbbbbbb")[0] and "60%" not in out.split("## records of commit bbbbbbb")[1]
+
+
+def test_chain_study_pairs_seeds_on_the_average_length():
+    """The chain comparison's headline: per-seed differences of the chains' lengths, t-interval."""
+    import chains_study as CS
+    rng = np.random.default_rng(0)
+    recs = []
+    for s in range(5):
+        for v, shift in (("cac", 1), ("baseline", 0)):
+            done = np.clip(rng.integers(0, 5, 50) + shift * (rng.random(50) < 0.8), 0, 5)
+            rates = [float((done >= k).mean()) for k in range(1, 6)]
+            recs.append({"run": f"all/{v}/s{s}", "variant": v, "seed": s, "rates": rates, "avg_len": sum(rates),
+                         "completed": done.tolist(), "train_min": 30.0, "machine": "CPU, 2 threads"})
+    text = CS.analyse(recs)
+    assert "| all/cac | 5 |" in text and "over 5 paired seeds" in text
+    lo = float(text.split("average length ")[1].split("[")[1].split(",")[0])
+    assert lo > 0                                             # a real gain of ~0.8 clears zero at 5 seeds
+    same = CS.analyse([dict(r, completed=recs[i - i % 2]["completed"]) for i, r in enumerate(recs)])
+    assert "average length +0.000" in same

@@ -1,4 +1,6 @@
 """The chain world: its symbolic model (chains.py) and the sim's scene, predicates and expert."""
+import json
+
 import numpy as np
 import pytest
 
@@ -111,3 +113,29 @@ def test_scripted_expert_200_seeds_per_subtask():
         seed += 1
     for kind, (n, t) in counts.items():
         assert n >= 0.98 * t, (kind, n, t)
+
+
+def test_task_all_trains_one_policy_that_runs_chains_and_each_task(tmp_path, capsys):
+    """Tiny sizes: demos cut from chains (one episode per finished subtask), a policy whose
+    vocabulary has the unstacking words, chains on the test seeds, and both tasks' episodes."""
+    import eval as E
+    import train as T
+    from tests.test_train import TINY
+    out, data = tmp_path / "o", tmp_path / "d"
+    T.main([a if a != "stack" else "all" for a in TINY] + ["--demos", "6", "--steps", "2", "--setting", "clean",
+                                                             "--data", str(data), "--out", str(out)])
+    demos = np.load(next(data.glob("demos_all_clean_6_*.npz")))
+    assert len(demos["instructions"]) == len(demos["kinds"]) >= 5 and len(set(demos["kinds"])) >= 2
+    ckpt = out / "all_cac" / "ckpt.pt"
+    E.main(["--checkpoint", str(ckpt), "--chains", "2", "--out", str(out)])
+    rec = json.load(open(out / "eval_chains.json"))[0]
+    assert rec["chains"] == 2 and len(rec["records"]) == 2 and len(rec["rates"]) == 5
+    assert all(1 <= len(r["instructions"]) <= 5 and len(r["steps"]) == len(r["instructions"]) for r in rec["records"])
+    assert rec["avg_len"] == pytest.approx(np.mean([r["completed"] for r in rec["records"]]))
+    assert "Avg. Len." in (out / "eval_chains.md").read_text()
+    E.main(["--checkpoint", str(ckpt), "--episodes", "1", "--out", str(out)])
+    rows = json.load(open(out / "eval_clean.json"))
+    assert [r["task"] for r in rows] == ["pick_place", "stack"] and all(r["trained_on"] == "all" for r in rows)
+    with pytest.raises(SystemExit):
+        E.main(["--checkpoint", str(ckpt), "--chains", "2", "--suite", "plus"])
+    assert "drop --suite" in capsys.readouterr().err
