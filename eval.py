@@ -132,10 +132,10 @@ def evaluate(policy, task, episodes=100, seed0=TEST_SEED0, perturb=None, lockste
 
 def share_worker(job):
     """A worker process's job: some groups of one condition, its own copy of the policy, one thread."""
-    path, args, name, perturb, grps, keep_frames = job
+    path, args, task, name, perturb, grps, keep_frames = job
     torch.set_num_threads(1)
     policy, ck = load_for_eval(path, args)
-    return name, run_groups(policy, ck["meta"]["task"], perturb, grps, keep_frames)
+    return name, run_groups(policy, task, perturb, grps, keep_frames)
 
 
 def evaluate_conditions(policy, task, path, args, conditions, keep_frames=False):
@@ -149,7 +149,7 @@ def evaluate_conditions(policy, task, path, args, conditions, keep_frames=False)
                 for name, perturb in conditions.items()}
     grps = groups(args.episodes, args.seed, args.lockstep)
     shares = min(len(grps), -(-args.workers // len(conditions)))
-    jobs = [(path, args, name, perturb, grps[i::shares], keep_frames) for name, perturb in conditions.items()
+    jobs = [(path, args, task, name, perturb, grps[i::shares], keep_frames) for name, perturb in conditions.items()
             for i in range(shares)]
     parts = {name: [] for name in conditions}
     bar = Progress(f"eval {len(conditions)} condition(s) in {args.workers} processes", len(jobs))

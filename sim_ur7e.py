@@ -711,6 +711,20 @@ def run_episode(env, policy, seed):
     return info
 
 
+def run_chain(env, act, seed):
+    """Roll one chain of the chain world: its subtasks one after the other in one scene until
+    the first failure. act(obs) -> action (e.g. ScriptedExpert(env).act, which restarts itself
+    at every subtask). Returns [(kind, info)] for the subtasks tried."""
+    env.reset(seed=seed)
+    out = []
+    for i in range(len(env.chain)):
+        info = run_episode(env, act, None)
+        out.append((env.kind, info))
+        if not info["success"] or i + 1 == len(env.chain):
+            return out
+        env.next_subtask()
+
+
 if __name__ == "__main__":
     import time
     from PIL import Image
@@ -728,14 +742,10 @@ if __name__ == "__main__":
         frames.append(np.concatenate(list(env.render()), axis=1))                 # (H, 2W, 3)
         env.close()
     env = UR7eEnv("chain")
-    expert, done = ScriptedExpert(env), 0
-    env.reset(seed=0)
-    for i in range(len(env.chain)):
-        done += run_episode(env, expert.act, None)["success"]
-        print(f"chain subtask {i + 1}: '{env.instruction}' -> scene {env.read_state()}")
-        if i + 1 < len(env.chain):
-            env.next_subtask()
-    print(f"chain world: the expert finished {done} of {len(env.chain)} subtasks in one scene")
+    done = run_chain(env, ScriptedExpert(env).act, seed=0)
+    print(f"chain world: the expert finished {sum(i['success'] for _, i in done)} of {len(env.chain)} subtasks "
+          f"in one scene: " + "; ".join(f"{k} {'ok' if i['success'] else 'failed'}" for k, i in done)
+          + f"; the scene now {env.read_state()}")
     env.close()
     Image.fromarray(np.concatenate(frames, axis=0)).resize((512, 512), Image.NEAREST).save("out/sim_cameras.png")
     print("obs: images (2, 64, 64, 3) uint8, state (11,) float32; wrote out/sim_cameras.png (rows: tasks; front | wrist)")

@@ -1,7 +1,8 @@
 """Sim benchmark: scripted-expert success over many seeds, env steps/s with and without
 cameras, and scripted-demo episodes per minute. Run: python benchmarks/bench_sim.py
 --perturb: instead, the expert's success under each perturbation at severity 1 (test ranges)
-and in the plus training scenes, on test seeds."""
+and in the plus training scenes, on test seeds. --chains: instead, the expert on the chain
+world's chains (test seeds) until every subtask kind has --seeds tries: success per kind."""
 import argparse
 import os
 import sys
@@ -17,6 +18,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seeds", type=int, default=200, help="episodes per task for the expert success rate")
     ap.add_argument("--noise", type=float, default=0.005, help="expert action noise (as used for demos)")
+    ap.add_argument("--chains", action="store_true", help="expert success per subtask kind on chains (no cameras)")
     ap.add_argument("--perturb", action="store_true", help="expert success per perturbation dimension (no cameras)")
     ap.add_argument("--dims", nargs="*", default=list(S.PERTURBATIONS + S.EVAL_ONLY) + ["plus"],
                     help="with --perturb: which conditions ('plus' = the plus training scenes)")
@@ -24,6 +26,8 @@ def main():
     args = ap.parse_args()
     if args.perturb:
         return expert_under_perturbations(args)
+    if args.chains:
+        return expert_on_chains(args)
     for task in S.TASKS:
         for render in (True, False):
             env = S.UR7eEnv(task, render=render)
@@ -45,6 +49,23 @@ def main():
         q = rng.uniform(-np.pi, np.pi, 6)
         worst = max(worst, np.abs(env.flange_in_base(q)[0] - S.dh_forward(q)[:3, 3]).max())
     print(f"FK vs UR DH table, 1000 random configurations: max position error {worst * 1000:.2e} mm")
+
+
+def expert_on_chains(args):
+    """Chains on test seeds until each kind has been tried args.seeds times (a chain stops at
+    its first failure, as in evaluation)."""
+    env, counts, lengths, seed = S.UR7eEnv("chain", render=False), {}, [], S.TEST_SEED0
+    while len(counts) < 3 or min(t for _, t in counts.values()) < args.seeds:
+        done = S.run_chain(env, S.ScriptedExpert(env, noise=args.noise, seed=seed).act, seed)
+        for kind, info in done:
+            n, t = counts.get(kind, (0, 0))
+            counts[kind] = (n + info["success"], t + 1)
+        lengths.append(sum(i["success"] for _, i in done))
+        seed += 1
+    for kind, (n, t) in counts.items():
+        print(f"chain world {kind:10s} expert success {n}/{t} = {n / t:.1%}")
+    print(f"{len(lengths)} chains (noise {args.noise}): average length {np.mean(lengths):.3f} of 5, "
+          f"all five done {np.mean(np.array(lengths) == 5):.1%}")
 
 
 def expert_under_perturbations(args):

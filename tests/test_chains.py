@@ -69,8 +69,7 @@ def test_success_needs_the_whole_scene():
         _, _, term, _, info = env.step(hold)
     assert info["success"] and env.read_state() == env.goal_state
     env.reset(seed=seed)
-    other = next(c for c in S.COLOURS if c not in (a, b) and env.symbolic[c] == "table"
-                 and C.on(env.symbolic, c) is None)
+    other = next(c for c in S.COLOURS if c not in (a, b) and C.on(env.symbolic, c) is None)
     qo = env._block_q[other]
     env.data.qpos[qa:qa + 7] = [pb[0], pb[1], pb[2] + 2 * S.HALF + 0.001, 1, 0, 0, 0]
     env.data.qpos[qo:qo + 3] = [*env.basket_xy, 0.005 + S.HALF]        # ... and another block moved away
@@ -82,18 +81,9 @@ def _chain_rollouts(env, seeds, noise):
     """Per subtask kind: [successes, tries], the expert running each chain until a failure."""
     out = {k: [0, 0] for k in C.KINDS}
     for seed in seeds:
-        obs, info = env.reset(seed=seed)
-        expert = S.ScriptedExpert(env, noise=noise, seed=seed)
-        for i in range(C.CHAIN_LENGTH):
-            for _ in range(env.cfg.max_steps):
-                obs, _, term, trunc, info = env.step(expert.act(obs))
-                if term or trunc:
-                    break
-            out[env.kind][0] += info["success"]
-            out[env.kind][1] += 1
-            if not info["success"] or i == C.CHAIN_LENGTH - 1:
-                break
-            obs, info = env.next_subtask()
+        for kind, info in S.run_chain(env, S.ScriptedExpert(env, noise=noise, seed=seed).act, seed):
+            out[kind][0] += info["success"]
+            out[kind][1] += 1
     return out
 
 
