@@ -16,11 +16,12 @@ the per-seed differences with a Student-t interval, for the average length and f
 of finishing all five. Five seeds per variant, fixed before the first result.
 """
 import argparse
+import hashlib
 import json
 import os
+import re
 import subprocess
 import sys
-import time
 
 import numpy as np
 
@@ -31,28 +32,37 @@ from ablation import fmt_interval, seed_t_interval  # noqa: E402
 from checkpoint import git_commit  # noqa: E402
 from progress import machine_line  # noqa: E402
 
-SEEDS, VARIANTS, CURVE_STEPS = 5, ("cac", "baseline"), (2000, 4000, 6000)
+SEEDS, VARIANTS, STEPS, CURVE_STEPS = 5, ("cac", "baseline"), 6000, (2000, 4000, 6000)
 
 
 def runs(args):
-    """(name, train.py flags, chain seed0, also per-task episodes) in the order they run."""
+    """(name, train.py flags, chain seed0, also per-task episodes) in the order they run. The
+    curve's longest run is the comparison's cac seed 0 (one training, two evaluations)."""
+    flags = lambda v, s, n: ["--variant", v, "--seed", str(s), "--steps", str(n)]
     if args.curve:
-        return [(f"curve/cac/steps{n}", ["--variant", "cac", "--seed", "0", "--steps", str(n)], 5 * 10**5, False)
-                for n in CURVE_STEPS]
-    return [(f"all/{v}/s{s}", ["--variant", v, "--seed", str(s)], 10**6, True) for s in range(SEEDS) for v in VARIANTS]
+        return [(f"curve/cac/steps{n}", flags("cac", 0, n), 5 * 10**5, False) for n in CURVE_STEPS]
+    return [(f"all/{v}/s{s}", flags(v, s, STEPS), 10**6, True) for s in range(SEEDS) for v in VARIANTS]
 
 
 def run_one(name, flags, seed0, per_task, args, results):
-    out = os.path.join(args.runs, name.replace("/", "_"))
+    recipe = "_" + hashlib.sha1(args.extra.encode()).hexdigest()[:6] if args.extra else ""
+    out = os.path.join(args.runs, f"{flags[1]}_s{flags[3]}_steps{flags[5]}{recipe}")
     train = [sys.executable, "train.py", "--task", "all", *flags, "--out", out, "--data", args.data,
              "--eval-episodes", "0", *args.extra.split()] + (["--resume"] if os.path.exists(out) else [])
-    t0 = time.time()
-    subprocess.run(train, cwd=args.code, check=True)
-    train_min = (time.time() - t0) / 60
+    log = os.path.join(out, "train.log")
+    if not (os.path.exists(log) and re.search(r"^trained \d+ steps", open(log).read(), flags=re.M)):
+        os.makedirs(out, exist_ok=True)
+        with open(log, "a") as f:                   # a resumed run appends; its minutes are its last part's
+            subprocess.run(train, cwd=args.code, check=True, stdout=f, stderr=subprocess.STDOUT)
+    text, phases = open(log).read(), {}            # minutes as train.py timed them (none where cached)
+    for phase, pattern, unit in (("demos", r"^demos: .* in (\d+)s", 60), ("oat", r"^oat: \d+ steps in (\d+)s", 60),
+                                 ("policy", r"^trained \d+ steps in ([\d.]+) min", 1)):
+        found = re.findall(pattern, text, flags=re.M)
+        phases[phase] = float(found[-1]) / unit if found else None
     ckpt = os.path.join(out, f"all_{flags[1]}", "ckpt.pt")
     subprocess.run([sys.executable, "eval.py", "--checkpoint", ckpt, "--chains", str(args.chains), "--seed", str(seed0),
                     "--out", out], cwd=args.code, check=True)
-    rec = json.load(open(os.path.join(out, "eval_chains.json")))[0]
+    rec = json.load(open(os.path.join(os.path.dirname(ckpt), f"eval_chains_seed{seed0}.json")))
     tasks = {}
     if per_task:
         subprocess.run([sys.executable, "eval.py", "--checkpoint", ckpt, "--episodes", str(args.episodes),
@@ -62,7 +72,7 @@ def run_one(name, flags, seed0, per_task, args, results):
     results.append({"run": name, "variant": flags[1], "seed": int(flags[3]), "flags": flags, "extra": args.extra,
                     "seed0": seed0, "rates": rec["rates"], "avg_len": rec["avg_len"], "by_kind": rec["by_kind"],
                     "completed": [r["completed"] for r in sorted(rec["records"], key=lambda r: r["seed"])],
-                    "tasks": tasks, "train_min": train_min, "commit": args.commit, "machine": machine_line(0.3)})
+                    "tasks": tasks, "phases_min": phases, "commit": args.commit, "machine": machine_line(0.3)})
     tmp = args.results + ".tmp"
     with open(tmp, "w") as f:
         json.dump(results, f, indent=1)
@@ -71,14 +81,14 @@ def run_one(name, flags, seed0, per_task, args, results):
 
 def analyse(results):
     """The chain table per variant (mean over seeds) and the paired cac - baseline intervals."""
-    lines = ["| runs | seeds | 1 | 2 | 3 | 4 | 5 | Avg. Len. | minutes to train |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| runs | seeds | 1 | 2 | 3 | 4 | 5 | Avg. Len. | policy minutes |", "|---|---|---|---|---|---|---|---|---|"]
     groups = {}
     for r in results:
         groups.setdefault(r["run"].rsplit("/s", 1)[0] if r["run"].startswith("all/") else r["run"], []).append(r)
     for name, rs in groups.items():
         rates = np.mean([r["rates"] for r in rs], 0)
         lines.append(f"| {name} | {len(rs)} | " + " | ".join(f"{x:.1%}" for x in rates)
-                     + f" | {rates.sum():.3f} | {np.mean([r['train_min'] for r in rs]):.0f} ({rs[0]['machine'].split(',')[0]}) |")
+                     + f" | {rates.sum():.3f} | {np.mean([r['phases_min']['policy'] for r in rs]):.0f} ({rs[0]['machine'].split(',')[0]}) |")
     by = {v: {r["seed"]: np.array(r["completed"], float) for r in results if r["run"].startswith(f"all/{v}/")}
           for v in VARIANTS}
     if by["cac"] and by["baseline"]:
@@ -94,6 +104,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--curve", action="store_true", help=f"cac seed 0 at {CURVE_STEPS} steps, validation chains")
     ap.add_argument("--analyse-only", action="store_true", help="skip training; print the tables")
+    ap.add_argument("--max-runs", type=int, default=None, help="stop after this many new runs (the rest next time)")
     ap.add_argument("--chains", type=int, default=100, help="chains per run")
     ap.add_argument("--episodes", type=int, default=100, help="per-task test episodes per run (the comparison)")
     ap.add_argument("--extra", default="", help="more train.py flags for every run (the recipe), one string")
@@ -106,9 +117,8 @@ def main(argv=None):
     args.commit = git_commit(args.code)
     results = json.load(open(args.results)) if os.path.exists(args.results) else []
     if not args.analyse_only:
-        for name, flags, seed0, per_task in runs(args):
-            if any(r["run"] == name and r["extra"] == args.extra for r in results):
-                continue
+        todo = [r for r in runs(args) if not any(x["run"] == r[0] and x["extra"] == args.extra for x in results)]
+        for name, flags, seed0, per_task in todo[:args.max_runs]:
             print(f"== {name}", flush=True)
             run_one(name, flags, seed0, per_task, args, results)
     print(analyse(results))

@@ -204,7 +204,7 @@ def test_chain_study_pairs_seeds_on_the_average_length():
             done = np.clip(rng.integers(0, 5, 50) + shift * (rng.random(50) < 0.8), 0, 5)
             rates = [float((done >= k).mean()) for k in range(1, 6)]
             recs.append({"run": f"all/{v}/s{s}", "variant": v, "seed": s, "rates": rates, "avg_len": sum(rates),
-                         "completed": done.tolist(), "train_min": 30.0, "machine": "CPU, 2 threads"})
+                         "completed": done.tolist(), "phases_min": {"policy": 30.0}, "machine": "CPU, 2 threads"})
     text = CS.analyse(recs)
     assert "| all/cac | 5 |" in text and "over 5 paired seeds" in text
     lo = float(text.split("average length ")[1].split("[")[1].split(",")[0])
