@@ -380,11 +380,15 @@ class UR7eEnv:
             self._goal_xy = max(corners, key=lambda q: min([np.linalg.norm(q - o) for o in inside] or [1.0]))
 
     def next_subtask(self):
-        """After a subtask (success or not), go on to the chain's next one in the same scene:
-        the robot is not reset. Returns the observation with the new instruction; IndexError
-        past the chain's end."""
+        """After a finished subtask, go on to the chain's next one in the same scene: the robot
+        is not reset. Returns the observation with the new instruction. IndexError past the
+        chain's end; ValueError while the scene does not read as the last subtask's effect (a
+        chain stops at its first failure)."""
         if self.chain is None or self.subtask + 1 >= len(self.chain):
             raise IndexError("no next subtask: the chain world's chain is over (or this is no chain world)")
+        if self.read_state() != self.goal_state:
+            raise ValueError(f"subtask {self.subtask + 1} ({self.instruction!r}) is not done: the scene reads "
+                             f"{self.read_state()}, not {self.goal_state}; a chain stops at its first failure")
         self.subtask += 1
         self.symbolic = self.goal_state
         self._begin(self.chain[self.subtask])

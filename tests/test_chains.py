@@ -43,14 +43,19 @@ def test_chain_world_scene_and_subtasks():
         assert env.read_state() == env.symbolic                     # towers built as the model says
         assert obs["instruction"] == env.instruction and env.kind == env.chain[0][0]
         assert set(obs["instruction"].split()) <= set(S.instruction_vocabulary("all")) | set(S.COLOURS)
+    with pytest.raises(ValueError, match="not done"):
+        env.next_subtask()                                          # the first subtask is still to do
+    info = S.run_episode(env, S.ScriptedExpert(env).act, None)
     qpos = env.data.qpos.copy()
     obs, info = env.next_subtask()                                  # the scene carries over, counters restart
     assert np.array_equal(env.data.qpos, qpos) and env.steps == 0 and env.kind == env.chain[1][0]
+    assert obs["instruction"] == env.instruction != env.chain[0]
     with pytest.raises(ValueError, match="layout"):
         S.UR7eEnv("chain", perturb={"layout": 1.0})
+    done = S.run_chain(env, S.ScriptedExpert(env).act, seed=3)
+    assert len(done) == 5 and all(i["success"] for _, i in done)
     with pytest.raises(IndexError):
-        for _ in range(5):
-            env.next_subtask()
+        env.next_subtask()
     with pytest.raises(ValueError, match="chain"):
         S.UR7eEnv("chains")
 
