@@ -347,7 +347,6 @@ class UR7eEnv:
     def _reset_chain(self, rng):
         """Four blocks and the basket; the symbolic start (chains.initial_state) built as towers;
         the chain of five subtasks it allows; the first of them set."""
-        self.active = list(COLOURS)
         start = chains.initial_state(rng)
         on_table = [c for c in COLOURS if start[c] == "table"]
         self.active = on_table                    # _place_objects spreads what stands on the table
