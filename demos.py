@@ -24,7 +24,7 @@ import chains
 import plus
 import sim_ur7e
 from progress import Progress
-from vlm import augment_images
+from vlm import random_shifts, shift_images
 
 DATA_VERSION = 9          # bump when the demo format changes (9: slots)
 
@@ -239,19 +239,23 @@ def twins(data, policy):
 
 def get_batch(tensors, i, g, args, device):
     """Frames i (local batch) -> a training batch; images get the random-shift augmentation,
-    and clean twins (if any) the very same shifts, so a pair differs only by its perturbation."""
+    and clean twins (if any) the very same shifts, so a pair differs only by its perturbation.
+    Only the M samples whose twin differs get one: twin_rows (M,), twin_images, twin_text."""
     j = i.to(device)
-    g_twin = torch.Generator().set_state(g.get_state()) if "twin_of" in tensors else None
-    images = augment_images(tensors["images"][i], g)
-    batch = {"images": images.to(device), "text": tensors["text"][i].to(device), "state": tensors["state"][i].to(device),
+    raw = tensors["images"][i]                                                     # (B, V, H, W, 3) u8
+    shifts = random_shifts(raw.shape[0] * raw.shape[1], g)                        # (2, B*V)
+    batch = {"images": shift_images(raw, shifts).to(device), "text": tensors["text"][i].to(device),
+             "state": tensors["state"][i].to(device),
              **{k: tensors[k][j] for k in ("actions", "action_mask", "z_oat", "objects")}}
-    if g_twin is not None:
-        row = tensors["twin_of"][i]
-        raw = tensors["images"][i]
+    if "twin_of" in tensors:
+        rows = tensors["twin_mask"][i].nonzero()[:, 0]                             # (M,)
+        src, row = i[rows], tensors["twin_of"][i[rows]]
+        twin = raw[rows]
         if len(tensors["twin_images"]):
-            raw = torch.where((row >= 0)[:, None, None, None, None], tensors["twin_images"][row.clamp(min=0)], raw)
-        batch.update(twin_images=augment_images(raw, g_twin).to(device), twin_text=tensors["twin_text"][i].to(device),
-                     twin_mask=tensors["twin_mask"][i].to(device))
+            twin = torch.where((row >= 0)[:, None, None, None, None], tensors["twin_images"][row.clamp(min=0)], twin)
+        twin_shifts = shifts.view(2, *raw.shape[:2])[:, rows].reshape(2, -1)       # (2, M*V): the frames' own
+        batch.update(twin_rows=rows.to(device), twin_images=shift_images(twin, twin_shifts).to(device),
+                     twin_text=tensors["twin_text"][src].to(device))
     if "rewordings" in tensors:                     # drawn last: the images' shifts stay those of a plain run
         swap = torch.rand(len(i), generator=g) < args.reword
         w = torch.randint(tensors["rewordings"].shape[1], (len(i),), generator=g)

@@ -233,16 +233,16 @@ class CACPolicy(nn.Module):
 
     def twin_losses(self, batch, out, z_oat):
         """(consistency of z_hat, L_align on the twin's view, consistency of the summary) over the
-        samples whose frame has a clean twin (batch["twin_mask"] (B,), with twin_images and
-        twin_text); None where off, or where no sample has a twin."""
+        samples whose frame has a clean twin (batch["twin_rows"] (M,), their twin_images (M, V, H, W, 3)
+        and twin_text (M, L)); None where off, or where no sample has a twin."""
         cons = self.cfg.consistency_weight > 0 and z_oat is not None
         both = self.cfg.align_twin and z_oat is not None
         summ = self.cfg.summary_consistency_weight > 0
-        if not (cons or both or summ) or "twin_mask" not in batch or not batch["twin_mask"].any():
+        if not (cons or both or summ) or len(batch.get("twin_rows", ())) == 0:
             return None, None, None
-        m = batch["twin_mask"]
+        m = batch["twin_rows"]
         with torch.set_grad_enabled(both and torch.is_grad_enabled()):   # a target only, unless L_align reads it
-            twin = self.vlm(batch["twin_images"][m], batch["twin_text"][m], batch["state"][m])
+            twin = self.vlm(batch["twin_images"], batch["twin_text"], batch["state"][m])
         return (consistency_loss(out["z_hat"][m], twin["z_hat"]) if cons else None,
                 align_loss(twin["z_hat"], z_oat[m]) if both else None,
                 consistency_loss(out["summary"][m], twin["summary"]) if summ else None)

@@ -314,17 +314,26 @@ class VLM(nn.Module):
 # preprocess_observation (train=True only); train.py calls it on every batch, eval never does.
 def augment_images(images, g, pad=4):
     """Random shift per image (pad by edge replication, crop back): DrQ's cheap augmentation.
+    images u8 (B, V, H, W, 3) -> same shape."""
+    return shift_images(images, random_shifts(images.shape[0] * images.shape[1], g, pad), pad)
+
+
+def random_shifts(n, g, pad=4):
+    """One (dx, dy) in [0, 2 pad] for each of n images: (2, n)."""
+    return torch.randint(0, 2 * pad + 1, (2, n), generator=g)
+
+
+def shift_images(images, shifts, pad=4):
+    """images u8 (B, V, H, W, 3), shifts (2, B*V) from random_shifts -> the shifted images.
     Read as one gather: output pixel (y, x) is the input's (y + dy - pad, x + dx - pad), clamped
     to the image, which is what replicate padding and a crop give, without float copies or a
-    Python loop over the images (2.7x faster at batch 64).
-    images u8 (B, V, H, W, 3) -> same shape."""
+    Python loop over the images (2.7x faster at batch 64)."""
     B, V, H, W, _ = images.shape
-    dx, dy = torch.randint(0, 2 * pad + 1, (2, B * V), generator=g)                   # one shift per image
+    dx, dy = shifts
     rows = (torch.arange(H) + dy[:, None] - pad).clamp(0, H - 1)                       # (B*V, H)
     cols = (torch.arange(W) + dx[:, None] - pad).clamp(0, W - 1)                       # (B*V, W)
     pixel = (torch.arange(B * V)[:, None, None] * H + rows[:, :, None]) * W + cols[:, None, :]   # (B*V, H, W)
     return images.reshape(-1, 3).index_select(0, pixel.reshape(-1)).reshape(B, V, H, W, 3)
-
 
 if __name__ == "__main__":
     torch.manual_seed(0)

@@ -490,8 +490,8 @@ def test_consistency_loss_sends_no_gradient_into_the_twin_and_pulls_the_perturbe
     assert z_twin.grad is None and z.grad.abs().min() > 0
     # In the policy: the twin's VLM pass is a target only (no graph), unless L_align reads it too.
     b = tiny_batch()
-    twin = {"twin_images": torch.flip(b["images"], [3]), "twin_text": b["text"].flip(0),
-            "twin_mask": torch.tensor([True, False, True, False])}
+    rows = torch.tensor([0, 2])                                            # the samples with a twin
+    twin = {"twin_images": torch.flip(b["images"], [3])[rows], "twin_text": b["text"].flip(0)[rows], "twin_rows": rows}
     for weight, both, graph in ((1.0, False, False), (0.0, True, True), (1.0, True, True)):
         torch.manual_seed(0)
         p = CACPolicy(PolicyConfig(vlm=tiny_vlm(), consistency_weight=weight, align_twin=both))
@@ -504,7 +504,8 @@ def test_consistency_loss_sends_no_gradient_into_the_twin_and_pulls_the_perturbe
     out = p.vlm(b["images"], b["text"], b["state"])
     off = tiny_policy()                                                    # off by default: no twin pass at all
     assert off.twin_losses({**b, **twin}, out, b["z_oat"]) == (None, None, None)
-    assert p.twin_losses({**b, **twin, "twin_mask": torch.zeros(4, dtype=torch.bool)}, out, b["z_oat"]) == (None,) * 3
+    none = {"twin_rows": rows[:0], "twin_images": twin["twin_images"][:0], "twin_text": twin["twin_text"][:0]}
+    assert p.twin_losses({**b, **none}, out, b["z_oat"]) == (None,) * 3
     # The summary's consistency needs no latent path: the baseline gets it too.
     torch.manual_seed(0)
     base = CACPolicy(PolicyConfig(variant="baseline", vlm=tiny_vlm(n_queries=0), summary_consistency_weight=1.0))

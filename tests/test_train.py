@@ -443,13 +443,16 @@ def test_twin_losses_train_on_demos_with_twins_and_pairs_share_their_shifts(tmp_
     tw = demos.twins(data, policy)                     # plus_p 1: every frame has a twin image
     assert (tw["twin_of"] >= 0).all() and tw["twin_mask"].all()
     tw["twin_of"][:2] = -1                             # as a frame of an unperturbed scene would have
+    tw["twin_mask"][5] = False                         # ... and one whose twin is itself, wording included
     i = torch.tensor([0, 1, 5, 6])
     tensors = {k: torch.zeros(len(data["images"]), 1) for k in ("actions", "action_mask", "z_oat", "objects")}
     tensors.update(images=torch.from_numpy(data["images"]), text=tw["twin_text"], state=torch.zeros(len(data["images"]), 1),
                    **tw)
     b = T.get_batch(tensors, i, torch.Generator().manual_seed(3), a, torch.device("cpu"))
+    assert b["twin_rows"].tolist() == [0, 1, 3]                                    # frame 5 has no twin pass
     assert torch.equal(b["twin_images"][:2], b["images"][:2])                      # its own twin: the same shift
-    assert not torch.equal(b["twin_images"][2:], b["images"][2:])
+    assert not torch.equal(b["twin_images"][2], b["images"][3])
+    assert torch.equal(b["twin_text"], tw["twin_text"][[0, 1, 6]])
     plain = T.get_batch({k: v for k, v in tensors.items() if not k.startswith("twin")}, i,
                         torch.Generator().manual_seed(3), a, torch.device("cpu"))
     assert torch.equal(plain["images"], b["images"])                               # the batch RNG stream is unchanged
