@@ -23,7 +23,7 @@ MODES = ("gated", "ungated", "none")     # the paper's ablation rows
 
 @dataclass
 class CACConfig:
-    width: int = 128
+    width: int = 96
     latent_dim: int = 4
     n_tokens: int = 8
     heads: int = 4          # the policy passes the VLM's

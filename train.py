@@ -38,6 +38,9 @@ from vlm import VLMConfig
 
 OAT_VERSION = 5           # bump when the tokenizer's training changes (5: its own seeded RNG stream)
 CHUNK = 10                # H_e: the chunk the expert predicts; OAT encodes H_l = H_e unless --latent-horizon
+# The consistency loss's default weight. At the small default shape it wins back the robustness
+# the shape loses (pick_place plus average +4.1 points on validation seeds, docs/EXPERIMENTS.md).
+CONSISTENCY = 1.0
 
 
 def parse_args(argv=None):
@@ -94,9 +97,10 @@ def parse_args(argv=None):
                         "or fixed grey levels to [-1, 1]")
     p.add_argument("--plus-p", type=float, default=sim_ur7e.PLUS_P,
                    help="plus setting: the chance each perturbation dimension is on in a demo scene")
-    p.add_argument("--consistency", type=float, default=PolicyConfig.consistency_weight,
+    p.add_argument("--consistency", type=float, default=None,
                    help="weight of a loss pulling z_hat on a perturbed frame to a stop-gradient copy of its clean "
-                        "twin's (SODA, arXiv 2011.13389; plus setting; demos gain twins; 0 = off)")
+                        f"twin's (SODA, arXiv 2011.13389; demos gain twins; 0 = off). Default: {CONSISTENCY} in the plus "
+                        "setting for a variant with latent queries, else 0")
     p.add_argument("--align-twin", action="store_true", help="L_align on each frame's clean twin too (plus setting)")
     p.add_argument("--summary-consistency", type=float, default=PolicyConfig.summary_consistency_weight,
                    help="the same consistency on the VLM's pooled summary, which every variant reads (plus setting; 0 = off)")
@@ -119,8 +123,11 @@ def parse_args(argv=None):
     p.add_argument("--forecast", action="store_true",
                    help="first time one demo and a few steps of each model here, and print the run's expected minutes")
     args = p.parse_args(argv)
+    applies = args.setting == "plus" and VARIANTS[args.variant][1]
+    if args.consistency is None:                     # the recipe's default, where it applies
+        args.consistency = CONSISTENCY if applies else 0.0
     check_ranges(args, RANGES)
-    if (args.consistency > 0 or args.align_twin) and (args.setting != "plus" or not VARIANTS[args.variant][1]):
+    if (args.consistency > 0 or args.align_twin) and not applies:
         refuse("--consistency and --align-twin act on z_hat in the plus setting: they need --setting plus and a "
                "variant with latent queries (cac, no_gate, no_latent)")
     if args.summary_consistency > 0 and args.setting != "plus":

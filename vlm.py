@@ -19,11 +19,15 @@ import torch.nn.functional as F
 @dataclass
 class VLMConfig:
     image_size: int = 64
-    patch: int = 16          # 16 tokens per 64 px camera: 3x cheaper than patch 8 and learns as much
+    # 4 tokens per 64 px camera, plus its global token. This and the thin stem, width 96, two
+    # layers and MLP ratio 2 below make a step ~0.4 of patch 16 / (16, 32, 64) / 128 / 3 / 4's,
+    # and trained with the consistency loss (train.py) they keep its clean success and its
+    # robustness on validation seeds (docs/EXPERIMENTS.md, "A recipe at half the minutes").
+    patch: int = 32
     # Conv stem (Xiao et al., arXiv 2106.14881): stride-2 3x3 convs with these channels do most
-    # of the patchify. A block is a few pixels in the front view, and one linear 16x16 patch
+    # of the patchify. A block is a few pixels in the front view, and one linear 32x32 patch
     # could not place it. () gives the plain ViT patch embedding.
-    stem: tuple = (16, 32, 64)
+    stem: tuple = (8, 16, 32)
     # CoordConv (arXiv 1807.03247): pixel x and y as two extra input channels, so the features
     # say *where* a block is, which conv nets and ViTs otherwise learn slowly.
     coords: bool = True
@@ -35,11 +39,11 @@ class VLMConfig:
     film: bool = True
     film_dim: int = 16       # per-word embedding; the FiLM text code is all word slots, flattened
     n_cams: int = 2
-    width: int = 128
-    heads: int = 4           # 4 heads of 32
+    width: int = 96
+    heads: int = 4           # 4 heads of 24
     vit_layers: int = 1      # per-camera blocks before fusion
-    layers: int = 3          # transformer over [image | text | state | queries]; the expert matches it
-    mlp_ratio: int = 4       # every transformer MLP (VLM and expert) is D -> mlp_ratio * D -> D, as in ViT
+    layers: int = 2          # transformer over [image | text | state | queries]; the expert matches it
+    mlp_ratio: int = 2       # every transformer MLP (VLM and expert) is D -> mlp_ratio * D -> D (ViT: 4)
     n_queries: int = 8       # K; 0 gives the pi0.5-style baseline with no latent path
     # Grounding head: the prefix summary also regresses the poses of the objects the
     # instruction names (training only, from the sim's true state: demos.grounding_targets,

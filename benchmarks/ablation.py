@@ -63,12 +63,13 @@ def matrix(seeds=3, extra_seeds=5):
 
 
 # The robust-latent levers (train.py flags), each a "setting" of its own, chosen on validation
-# seeds against the plain plus run ("plus") of the same seed. A lever on what every variant
-# reads (the perturbed share of the data, the summary's consistency) runs for the baseline too.
-LEVERS = {"plus": [], "consistency": ["--consistency", "1.0"], "align-twin": ["--align-twin"],
-          "consistency+align-twin": ["--consistency", "1.0", "--align-twin"], "p0.2": ["--plus-p", "0.2"],
-          "p0.2+consistency": ["--plus-p", "0.2", "--consistency", "1.0"], "trust-gate": ["--trust-gate"],
-          "reword": ["--reword", "0.5"], "summary-consistency": ["--summary-consistency", "1.0"],
+# seeds against the plain plus run ("plus", the recipe as train.py defaults it: with the
+# consistency loss for the variants with latent queries) of the same seed; "no-consistency" is
+# that loss taken out. A lever on what every variant reads (the perturbed share of the data, the
+# summary's consistency) runs for the baseline too.
+LEVERS = {"plus": [], "no-consistency": ["--consistency", "0"], "align-twin": ["--align-twin"],
+          "p0.2": ["--plus-p", "0.2"], "trust-gate": ["--trust-gate"], "reword": ["--reword", "0.5"],
+          "summary-consistency": ["--summary-consistency", "1.0"],
           "word-pieces": ["--word-pieces", "6", "--word-unk", "0.1"], "word-unk": ["--word-unk", "0.1"]}
 
 

@@ -176,7 +176,10 @@ def test_lever_runs_are_valid_train_commands_paired_with_a_plain_run_per_seed():
         args = train.parse_args(flags)                                       # every lever is a valid run
         assert required and args.task == task and args.variant == variant and args.seed == int(seed[1:])
         assert f"stack/{variant}/plus/{seed}" in names                      # its control, same seed
-    assert train.parse_args(dict((n, f) for n, f, _ in runs)["stack/cac/consistency/s1"]).consistency == 1.0
+    flags = dict((n, f) for n, f, _ in runs)
+    assert train.parse_args(flags["stack/cac/plus/s1"]).consistency == 1.0            # the recipe's default
+    assert train.parse_args(flags["stack/cac/no-consistency/s1"]).consistency == 0.0
+    assert train.parse_args(flags["stack/baseline/plus/s1"]).consistency == 0.0      # no latent queries
 
 
 def test_records_of_another_commit_neither_count_as_done_nor_mix_into_the_analysis(tmp_path, capsys):
