@@ -335,8 +335,9 @@ def train_loop(trainer, model, tensors, args, log_f, log):
             log_f.write(json.dumps(rec) + "\n")
             log_f.flush()
             fmt = lambda v: "-" if v is None else f"{v:.4f}"
+            cons = "" if rec["l_cons"] is None else f" l_cons {fmt(rec['l_cons'])}"
             losses = (f"loss {fmt(rec['loss'])} l_act {fmt(rec['l_act'])} l_align {fmt(rec['l_align'])} "
-                      f"l_ground {fmt(rec['l_ground'])} gate {[round(g, 4) for g in rec['gate']]}")
+                      f"l_ground {fmt(rec['l_ground'])}{cons} gate {[round(g, 4) for g in rec['gate']]}")
         bar.update(step, losses)
         if step % args.save_every == 0 or step == args.steps:
             trainer.save()

@@ -2,7 +2,8 @@
 validation episodes, plotted as success against minutes of policy training.
 
     python benchmarks/minutes.py --task stack --budgets 6 10 15 22
-    python benchmarks/minutes.py --plot-only --png docs/minutes.png
+    python benchmarks/minutes.py --add-run out/stack_cac/ckpt.pt          # a fixed-steps run as a point
+    python benchmarks/minutes.py --plot-only --commit <sha> --png results/minutes.png
 
 The demos and the tokenizer are built once first (a one-step run into a scratch folder), so
 every budget finds them cached and spends its minutes on the policy: the x axis is policy
@@ -47,17 +48,32 @@ def train(task, seed, minutes, extra, runs, data):
 
 def measure(args, minutes, records):
     path, log = train(args.task, args.seed, minutes, shlex.split(args.extra), args.runs, args.data)
+    policy_min = float(re.search(r"^trained \d+ steps in ([\d.]+) min", log, flags=re.M).group(1))
+    record(args, path, minutes, policy_min, records)
+
+
+def add_run(args, path, records):
+    """A fixed-steps run (train.py without --minutes) as its own point of the curve: its policy
+    minutes are the mean step time its log.jsonl recorded, times its steps."""
+    with open(os.path.join(os.path.dirname(path), "log.jsonl")) as f:
+        last = [json.loads(line) for line in f][-1]
+    record(args, path, None, last["step_ms"] * last["step"] / 6e4, records)
+
+
+def record(args, path, minutes, policy_min, records):
+    """Evaluate the checkpoint on the validation episodes and append its record (written atomically)."""
     policy, ck = load_policy(path)
     run = ck["meta"]["run"]
     refuse_training_seeds(ck, args.episodes_seed, args.episodes, path)
     torch.manual_seed(0)
-    res = evaluate(policy, args.task, args.episodes, args.episodes_seed)
-    policy_min = float(re.search(r"^trained \d+ steps in ([\d.]+) min", log, flags=re.M).group(1))
-    rec = {"task": args.task, "seed": args.seed, "budget_min": minutes, "steps": run["steps"], "policy_min": policy_min,
-           "recipe": recipe_of(run), "episodes": res["episodes"], "seed0": args.episodes_seed,
+    res = evaluate(policy, run["task"], args.episodes, args.episodes_seed)
+    rec = {"task": run["task"], "seed": run["seed"], "budget_min": minutes, "steps": run["steps"],
+           "policy_min": policy_min, "recipe": recipe_of(run), "episodes": res["episodes"], "seed0": args.episodes_seed,
            "success": res["success"], "ci95": res["ci95"], "outcomes": res["outcomes"],
-           "checkpoint": os.path.relpath(path, args.runs), "commit": git_commit(), "machine": machine_line()}
-    print(f"{args.task} seed {args.seed}, --minutes {minutes:g}: {run['steps']} steps in {policy_min:.1f} min -> "
+           "checkpoint": os.path.relpath(path, args.runs), "commit": ck.get("commit") or git_commit(),
+           "machine": machine_line()}
+    budget = "fixed steps" if minutes is None else f"--minutes {minutes:g}"
+    print(f"{rec['task']} seed {rec['seed']}, {budget}: {run['steps']} steps in {policy_min:.1f} min -> "
           f"{res['success']:.0%} [{res['ci95'][0]:.0%}, {res['ci95'][1]:.0%}]", flush=True)
     records.append(rec)
     tmp = args.json + ".tmp"
@@ -108,9 +124,14 @@ def main():
     ap.add_argument("--json", default=os.path.join(ROOT, "results", "minutes.json"), help="records (kept, extended)")
     ap.add_argument("--png", default=None, help="write the figure here")
     ap.add_argument("--plot-only", action="store_true", help="train nothing; re-plot --json")
+    ap.add_argument("--add-run", nargs="+", default=[], metavar="CKPT",
+                    help="train nothing; add these fixed-steps checkpoints (train.py without --minutes) as points")
+    ap.add_argument("--commit", default=None, help="plot only the records trained at this commit (one machine)")
     args = ap.parse_args()
     records = json.load(open(args.json)) if os.path.exists(args.json) else []
-    if not args.plot_only:
+    for path in args.add_run:
+        add_run(args, os.path.abspath(path), records)
+    if not args.plot_only and not args.add_run:
         args.runs, args.data = os.path.abspath(args.runs), os.path.abspath(args.data)
         path, _ = train(args.task, args.seed, 0, shlex.split(args.extra), args.runs, args.data)   # the caches
         recipe = recipe_of(json.loads(torch.load(path, map_location="cpu", weights_only=True)["config"])["run"])
@@ -120,8 +141,9 @@ def main():
                 print(f"--minutes {m:g}: measured already")
                 continue
             measure(args, m, records)
-    if args.png and records:
-        plot(records, args.png)
+    shown = [r for r in records if args.commit is None or r["commit"] == args.commit]
+    if args.png and shown:
+        plot(shown, args.png)
         print(f"wrote {args.png}")
 
 

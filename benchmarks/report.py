@@ -126,8 +126,29 @@ def params_line():
             f"OAT tokenizer {n(OAT(OATConfig())) / 1e6:.2f}M.")
 
 
+SPEED_BEFORE = "39735e1"        # the last commit at the previous default shape, timed beside today's
+
+
+def speed_table():
+    """The default pipeline from nothing, before and after the recipe change, on one machine, one job at a
+    time (results/pipeline.json)."""
+    from pipeline import table as pipeline_table
+    records = load("pipeline.json")
+    cpu = lambda r: r["machine"].split(",")[0]
+    ratios = []
+    for r in records:
+        old = [o for o in records if o["commit"] == SPEED_BEFORE and o["task"] == r["task"] and cpu(o) == cpu(r)]
+        if r["commit"] != SPEED_BEFORE and old:
+            ratios.append(f"- {r['task']}: train.py at {r['commit']} takes **{r['train_min'] / old[-1]['train_min']:.2f}x**"
+                          f" the wall time of {SPEED_BEFORE} ({r['train_min']:.1f} against {old[-1]['train_min']:.1f} min).")
+    machines = "; ".join(sorted({cpu(r) for r in records}))
+    note = (f"*Machine: {machines}, 2 cores. `python benchmarks/pipeline.py --revs {SPEED_BEFORE} HEAD --tasks stack "
+            f"pick_place` (minutes; held-out = 200 test episodes).*")
+    return "\n\n".join([pipeline_table(records)] + (["\n".join(ratios)] if ratios else []) + [note])
+
+
 BLOCKS = {"clean": clean_table, "plus": plus_table, "comparison": comparison_table, "gate": gate_table,
-          "params": params_line}
+          "params": params_line, "speed": speed_table}
 
 
 def render(text):

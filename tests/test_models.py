@@ -240,7 +240,8 @@ def test_public_shapes():
     b = tiny_batch()
     out = p.vlm(b["images"], b["text"], b["state"])
     assert out["z_hat"].shape == (4, 8, 4) and align_loss(out["z_hat"], b["z_oat"]).ndim == 0
-    assert out["prefix_kv"][0][0].shape == (4, 2, 2 * (16 + 1) + 8 + 1, 16) and len(out["prefix_kv"]) == 2
+    P = (64 // tiny_vlm().patch) ** 2                                  # patches per camera
+    assert out["prefix_kv"][0][0].shape == (4, 2, 2 * (P + 1) + 8 + 1, 16) and len(out["prefix_kv"]) == 2
     info, loss = p(b)
     assert loss.ndim == 0 and len(info["gate"]) == 2
     p.eval()
@@ -526,10 +527,10 @@ def test_spread_loss_is_least_at_the_log_squared_error_and_leaves_z_hat_alone():
 def test_trust_gate_reads_the_memorys_spread_and_treats_a_missing_one_as_exact():
     from cac_gate import EXACT_LOG_VAR
     cfg = CACConfig(width=32, heads=2, trust=True)
-    layer, phi = CACLayer(cfg), LatentProjector(cfg)
+    layer = CACLayer(cfg)
     nn_init = torch.nn.init
     nn_init.normal_(layer.w_g.weight)                                  # an opened gate, as after training
-    x, kv = torch.randn(3, 10, 32), layer.memory_kv(phi(torch.rand(3, 8, 4)))
+    x = torch.randn(3, 10, 32)
     exact = torch.full((3, 8), EXACT_LOG_VAR)
     g_none, g_exact = layer.gate(layer.norm(x)), layer.gate(layer.norm(x), exact)
     g_wide = layer.gate(layer.norm(x), torch.zeros(3, 8))

@@ -411,6 +411,25 @@ def test_minutes_budget_sets_the_steps_and_a_resumed_run_keeps_them(data_dir, tm
     assert "leaves no time to train" in capsys.readouterr().err
 
 
+def test_minutes_adds_a_fixed_steps_run_as_its_own_point_and_plots_one_commit(data_dir, tmp_path, monkeypatch):
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import minutes
+    out, js = tmp_path / "f", tmp_path / "m.json"
+    T.main(TINY + ["--steps", "3", "--data", str(data_dir), "--out", str(out)])
+    ckpt = str(out / "stack_cac" / "ckpt.pt")
+    monkeypatch.setattr(sys, "argv", ["minutes.py", "--add-run", ckpt, "--episodes", "2", "--json", str(js)])
+    minutes.main()
+    rec, = json.load(open(js))
+    assert rec["budget_min"] is None and rec["steps"] == 3 and rec["policy_min"] > 0
+    assert [o["seed"] for o in rec["outcomes"]] == [500000, 500001]            # validation episodes
+    for commit, drawn in (("not-a-commit", False), (rec["commit"], True)):
+        png = tmp_path / f"{commit}.png"
+        monkeypatch.setattr(sys, "argv", ["minutes.py", "--plot-only", "--json", str(js), "--commit", commit,
+                                          "--png", str(png)])
+        minutes.main()
+        assert png.exists() == drawn
+
+
 def test_expected_success_interpolates_the_budget_curve_of_the_same_recipe(tmp_path):
     import runtime
     run = vars(T.parse_args(TINY))
