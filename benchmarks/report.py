@@ -17,7 +17,7 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
-from ablation import paired_difference, reference, seed_outcomes, seed_t_interval, table  # noqa: E402
+from ablation import paired_difference, reference, seed_outcomes, seed_t_interval, suite_averages, table  # noqa: E402
 from eval import DIMENSIONS, SUITE  # noqa: E402
 
 README = os.path.join(ROOT, "README.md")
@@ -147,8 +147,32 @@ def speed_table():
     return "\n\n".join([pipeline_table(records)] + (["\n".join(ratios)] if ratios else []) + [note])
 
 
+DEFAULT_AT = "f763f09"          # the commit whose default runs the speed section's plus table reads
+
+
+def default_plus_table():
+    """The current default's plus suite on the test seeds, one training seed per task
+    (results/suite_plus_test_<task>_<commit>_s0.json), beside the previous default's seed range."""
+    per, _ = matrix()
+    cols = ["Clean", *DIMENSIONS]
+    lines = ["| task | trained at | seed | " + " | ".join(cols) + " | Avg. | previous default, cac seeds at "
+             f"{MATRIX_COMMIT} |", "|---" * (len(cols) + 5) + "|"]
+    for task in ("pick_place", "stack"):
+        path = os.path.join(ROOT, "results", f"suite_plus_test_{task}_{DEFAULT_AT}_s0.json")
+        if not os.path.exists(path):
+            continue
+        c = load(os.path.basename(path))[0]["conditions"]
+        old = suite_averages(per, (task, "cac", "plus"))
+        lines.append(f"| {task} | {DEFAULT_AT} | 0 | " + " | ".join(f"{c[d]['success']:.0%}" for d in cols)
+                     + f" | **{np.mean([c[d]['success'] for d in DIMENSIONS]):.1%}** | {min(old):.1%} - "
+                     f"{max(old):.1%} ({len(old)} seeds) |")
+    return "\n".join(lines) + ("\n\n*`python eval.py --suite plus --checkpoint <the pipeline run's checkpoint>` "
+                               "(test seeds, 100 episodes per condition); the range: `results/ablation.json`.*")
+
+
 BLOCKS = {"clean": clean_table, "plus": plus_table, "comparison": comparison_table, "gate": gate_table,
-          "params": params_line, "speed": speed_table}
+          "params": params_line, "speed": speed_table,
+          "default_plus": default_plus_table}
 
 
 def render(text):
