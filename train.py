@@ -362,7 +362,9 @@ def budget_steps(policy, tensors, args, elapsed_s, ckpt_path, device):
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-        step_s = timed(step, 3) * 1.05                                # + clipping, the EMA and checkpoints
+        # Ten steps, not three: the twins in a batch vary in number, and a three-step mean read 98-123 ms
+        # for the same run, which left a 6-minute budget at 4.9 minutes of policy training.
+        step_s = timed(step, 10) * 1.05                               # + clipping, the EMA and checkpoints
     left = args.minutes * 60 - elapsed_s - 1.5 * args.eval_episodes     # ~1.5 s an episode for the final check
     if left < 10 * step_s:
         refuse(f"--minutes {args.minutes} leaves no time to train: the demos and the tokenizer took "
