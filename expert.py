@@ -20,7 +20,7 @@ import torch.nn.functional as F
 
 from cac_gate import EXACT_LOG_VAR, CACConfig, CACLayer, LatentProjector
 from oat import Normalizer
-from vlm import MLP, VLM, Attention, VLMConfig, align_loss, consistency_loss, spread_loss
+from vlm import MLP, VLM, Attention, VLMConfig, align_loss, consistency_loss, spread_loss, summary_consistency_loss
 
 VARIANTS = {  # variant -> (CAC mode, latent queries + alignment loss)
     "cac": ("gated", True), "no_gate": ("ungated", True), "no_latent": ("none", True), "baseline": ("none", False)}
@@ -245,7 +245,7 @@ class CACPolicy(nn.Module):
             twin = self.vlm(batch["twin_images"], batch["twin_text"], batch["state"][m])
         return (consistency_loss(out["z_hat"][m], twin["z_hat"]) if cons else None,
                 align_loss(twin["z_hat"], z_oat[m]) if both else None,
-                consistency_loss(out["summary"][m], twin["summary"]) if summ else None)
+                summary_consistency_loss(out["summary"][m], twin["summary"]) if summ else None)
 
     # ------------------------------------------------------------------ action frames
     def origin(self, state):

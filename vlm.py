@@ -169,6 +169,16 @@ def consistency_loss(z_hat, z_clean):
     return F.smooth_l1_loss(z_hat, z_clean.detach(), beta=1.0)
 
 
+def summary_consistency_loss(summary, summary_clean):
+    """The same consistency on the pooled summary (B, 3D), each side layer-normed first. The
+    summary is raw residual stream, unbounded: regressed as it is, the perturbed view chased a
+    target that the shared weights moved with it, and on pick_place the loss grew to 2e9 within
+    800 steps (the clipped gradient then starved every other loss). Normed, the pull acts on
+    its direction and pattern, never on its scale."""
+    norm = lambda x: F.layer_norm(x, x.shape[-1:])
+    return consistency_loss(norm(summary), norm(summary_clean))
+
+
 class ConvStem(nn.Module):
     """Stride-2 3x3 convs over the image plus two coordinate channels, each conv FiLM-ed by
     the instruction. The patchify that turns the map into tokens is the VLM's own module."""

@@ -10,7 +10,7 @@ from cac_gate import CACConfig, CACLayer, LatentProjector
 from checkpoint import config_from_json
 from expert import VARIANTS, CACPolicy, PolicyConfig, euler_sample, sample_time
 from oat import OAT, Normalizer, OATConfig, fsq_ids, fsq_quantize
-from vlm import MLP, VLM, VLMConfig, align_loss, consistency_loss, spread_loss
+from vlm import MLP, VLM, VLMConfig, align_loss, consistency_loss, spread_loss, summary_consistency_loss
 
 VOCAB = ("stack", "the", "red", "blue", "block", "on")
 
@@ -513,6 +513,16 @@ def test_consistency_loss_sends_no_gradient_into_the_twin_and_pulls_the_perturbe
     base.normalizer.fit(torch.rand(50, 5) * 2 - 1)
     l_cons, l_twin, l_summ = base.twin_losses({**b, **twin}, base.vlm(b["images"], b["text"], b["state"]), None)
     assert l_cons is None and l_twin is None and l_summ.requires_grad and l_summ > 0
+
+
+def test_summary_consistency_ignores_the_summarys_scale_and_sends_no_gradient_into_the_twin():
+    s, s_twin = torch.randn(3, 96, requires_grad=True), torch.randn(3, 96, requires_grad=True)
+    loss = summary_consistency_loss(s, s_twin)
+    loss.backward()
+    assert s_twin.grad is None and s.grad.abs().max() > 0
+    # A summary grown 1000x gives the same loss: only its direction and pattern are pulled.
+    assert torch.allclose(summary_consistency_loss(1000 * s, 1000 * s_twin), loss, atol=1e-5)
+    assert summary_consistency_loss(s, 3 * s + 2) < 1e-6                 # the same pattern, shifted and scaled
 
 
 def test_spread_loss_is_least_at_the_log_squared_error_and_leaves_z_hat_alone():
