@@ -124,7 +124,7 @@ def expected_success(task, steps, run, path=os.path.join(os.path.dirname(os.path
     the measured budget curve (benchmarks/minutes.py; seeds averaged per budget), interpolated by
     steps, which carry over between machines where minutes do not. A setting that a record or
     the run lacks (a flag added since) counts as at its default (`defaults`, train.py's); of the
-    commits whose records match, the newest gives the curve.
+    machines whose records match, the newest record's gives the curve.
     Returns (success, the curve's machine), or None without a curve or outside its range of steps."""
     if not os.path.exists(path):
         return None
@@ -132,9 +132,11 @@ def expected_success(task, steps, run, path=os.path.join(os.path.dirname(os.path
     recipe, defaults = json.loads(json.dumps(recipe_of(run))), json.loads(json.dumps(defaults or {}))
     same = lambda r: all(r.get(k, defaults.get(k)) == recipe.get(k, defaults.get(k)) for k in set(r) | set(recipe))
     rows = [r for r in json.load(open(path)) if r["task"] == task and same(r["recipe"])]
-    # One curve is one commit's (the file is appended to, so the last is the newest): a record made
-    # before a default changed (e.g. the consistency loss's, at f763f09) reads as at today's default.
-    rows = [r for r in rows if r.get("commit") == rows[-1].get("commit")] if rows else rows
+    # One curve is one machine's (the file is appended to, so the last is the newest): an older
+    # record that lacks a setting reads as at today's default even where its commit had another
+    # (the consistency loss's, before f763f09), and another machine's budgets buy other steps.
+    cpu = lambda r: r.get("machine", "").split(",")[0]
+    rows = [r for r in rows if cpu(r) == cpu(rows[-1])] if rows else rows
     budgets = {json.dumps(r["budget_min"]) for r in rows}           # a fixed-steps run has none: its own point
     pts = sorted((sum(r["steps"] for r in rs) / len(rs), sum(r["success"] for r in rs) / len(rs))
                  for rs in ([r for r in rows if json.dumps(r["budget_min"]) == b] for b in budgets))

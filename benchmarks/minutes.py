@@ -3,7 +3,7 @@ validation episodes, plotted as success against minutes of policy training.
 
     python benchmarks/minutes.py --task stack --budgets 6 10 15 22
     python benchmarks/minutes.py --add-run out/stack_cac/ckpt.pt          # a fixed-steps run as a point
-    python benchmarks/minutes.py --plot-only --commit <sha> --png results/minutes.png
+    python benchmarks/minutes.py --plot-only --commit <sha> [<sha> ...] --png results/minutes.png
 
 The demos and the tokenizer are built once first (a one-step run into a scratch folder), so
 every budget finds them cached and spends its minutes on the policy: the x axis is policy
@@ -126,7 +126,8 @@ def main():
     ap.add_argument("--plot-only", action="store_true", help="train nothing; re-plot --json")
     ap.add_argument("--add-run", nargs="+", default=[], metavar="CKPT",
                     help="train nothing; add these fixed-steps checkpoints (train.py without --minutes) as points")
-    ap.add_argument("--commit", default=None, help="plot only the records trained at this commit (one machine)")
+    ap.add_argument("--commit", nargs="+", default=None,
+                    help="plot only the records trained at these commits (one recipe, one machine)")
     args = ap.parse_args()
     records = json.load(open(args.json)) if os.path.exists(args.json) else []
     for path in args.add_run:
@@ -141,7 +142,7 @@ def main():
                 print(f"--minutes {m:g}: measured already")
                 continue
             measure(args, m, records)
-    shown = [r for r in records if args.commit is None or r["commit"] == args.commit]
+    shown = [r for r in records if args.commit is None or r["commit"] in args.commit]
     if args.png and shown:
         plot(shown, args.png)
         print(f"wrote {args.png}")

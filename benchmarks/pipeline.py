@@ -60,14 +60,15 @@ def one(rev, task, work, episodes, extra):
 
 
 def table(records):
-    lines = ["| commit | task | demos | tokenizer | policy | train.py total | eval.py | held-out success |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| commit | task | demos | tokenizer | policy | train.py total | eval.py | held-out success | "
+             "matmul probe after the run |", "|---|---|---|---|---|---|---|---|---|"]
     fmt = lambda v: "-" if v is None else f"{v:.1f}"
     for r in records:
         p = r["phases_min"]
+        probe = re.search(r"([\d.]+ GFLOP/s)", r["machine"])     # the machine's speed that day (they drift)
         lines.append(f"| {r['commit']} | {r['task']} | {fmt(p['demos'])} | {fmt(p['oat'])} | {fmt(p['policy'])} | "
                      f"**{r['train_min']:.1f}** | {r['eval_min']:.1f} | {r['success']:.1%} [{r['ci95'][0]:.1%}, "
-                     f"{r['ci95'][1]:.1%}] of {r['episodes']} |")
+                     f"{r['ci95'][1]:.1%}] of {r['episodes']} | {probe.group(1) if probe else '-'} |")
     return "\n".join(lines)
 
 
@@ -79,6 +80,9 @@ def main():
     ap.add_argument("--work", default=os.path.join(tempfile.gettempdir(), "nanovla_pipeline"),
                     help="folder for the checkouts, data and outputs")
     ap.add_argument("--results", default=os.path.join("results", "pipeline.json"), help="records, kept between runs")
+    ap.add_argument("--again", action="store_true",
+                    help="measure a recorded (commit, task) again and replace its record, e.g. beside a new run on "
+                         "another day's machine")
     ap.add_argument("--train-args", nargs=argparse.REMAINDER, default=[], help="extra train.py flags (all runs)")
     args = ap.parse_args()
     os.makedirs(args.work, exist_ok=True)
@@ -87,7 +91,10 @@ def main():
     for rev in args.revs:
         for task in args.tasks:
             sha = subprocess.check_output(["git", "rev-parse", "--short", rev], cwd=ROOT, text=True).strip()
-            if any(r["commit"] == sha and r["task"] == task and r["extra_args"] == args.train_args for r in records):
+            same = lambda r: r["commit"] == sha and r["task"] == task and r["extra_args"] == args.train_args
+            if args.again:
+                records = [r for r in records if not same(r)]
+            elif any(same(r) for r in records):
                 print(f"{sha} {task}: done before, skipped", flush=True)
                 continue
             print(f"{sha} {task}: training from nothing ...", flush=True)

@@ -448,12 +448,16 @@ def test_expected_success_interpolates_the_budget_curve_of_the_same_recipe(tmp_p
     assert runtime.expected_success("stack", 1550, newer, str(path)) is None
     assert runtime.expected_success("stack", 1550, newer, str(path), defaults={"new_flag": 0})[0] == y
     assert runtime.expected_success("stack", 1550, dict(run, new_flag=1), str(path), defaults={"new_flag": 0}) is None
-    # A newer commit's curve of the same recipe replaces the older one; the two are never averaged.
-    later = [dict(r, commit="b", machine="CPU Y") for r in (dict(rec, budget_min=5, steps=1000, success=0.1),
-                                                            dict(rec, budget_min=10, steps=2000, success=0.3))]
+    # A newer machine's curve of the same recipe replaces the older one; the two are never averaged.
+    later = [dict(r, commit="b", machine="CPU Y, 2 threads") for r in (dict(rec, budget_min=5, steps=1000, success=0.1),
+                                                                       dict(rec, budget_min=10, steps=2000, success=0.3))]
     path.write_text(json.dumps([dict(r, commit="a") for r in curve] + later))
     y, machine = runtime.expected_success("stack", 1500, run, str(path))
-    assert abs(y - 0.2) < 1e-9 and machine == "CPU Y"
+    assert abs(y - 0.2) < 1e-9 and machine.startswith("CPU Y")
+    # A later commit's budget on the same machine joins its curve (the default did not change).
+    more = dict(rec, commit="c", machine="CPU Y, 2 threads", budget_min=20, steps=3000, success=0.5)
+    path.write_text(json.dumps([dict(r, commit="a") for r in curve] + later + [more]))
+    assert abs(runtime.expected_success("stack", 2500, run, str(path))[0] - 0.4) < 1e-9
 
 
 def test_twin_losses_train_on_demos_with_twins_and_pairs_share_their_shifts(tmp_path):
