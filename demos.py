@@ -22,11 +22,16 @@ import torch
 
 import chains
 import plus
+import scene_ur7e
+import scripted_ur7e
 import sim_ur7e
 from progress import Progress
 from vlm import random_shifts, shift_images
 
 DATA_VERSION = 9          # bump when the demo format changes (9: slots)
+# Every file whose code makes a demo: the world, its scene, its expert, its perturbations and the
+# chain world's symbolic model. Their source is part of the cache key (demo_cache).
+SIM_MODULES = (sim_ur7e, scene_ur7e, scripted_ur7e, plus, chains)
 
 
 def generate_demos(task, seeds, setting="clean", plus_p=sim_ur7e.PLUS_P, image_size=64, noise=0.005, counter=None,
@@ -126,10 +131,10 @@ def _demo_worker(job):
 
 
 def demo_cache(args):
-    """(path, key) of the demo cache: a key of the settings that make the demos. The sim's source
-    and its perturbations' are part of it: an edited expert or scene must never reuse old demos."""
+    """(path, key) of the demo cache: a key of the settings that make the demos. The source of
+    SIM_MODULES is part of it: an edited expert or scene must never reuse old demos."""
     sim_src = hashlib.sha1()
-    for module in (sim_ur7e, plus, chains):
+    for module in SIM_MODULES:
         with open(module.__file__, "rb") as f:
             sim_src.update(f.read())
     sim_src = sim_src.hexdigest()

@@ -1,8 +1,10 @@
 """A self-contained MuJoCo UR7e tabletop world: pick-and-place and block stacking.
 
-Everything is built from primitive geoms in this file (no meshes, no downloads).
-The arm is an exact UR7e kinematic chain (UR7e = UR5e kinematics, 7.5 kg payload);
-a two-finger parallel gripper sits on the tool flange; two cameras (front, wrist).
+Everything is built from primitive geoms (scene_ur7e.py: no meshes, no downloads). The arm
+is an exact UR7e kinematic chain (UR7e = UR5e kinematics, 7.5 kg payload); a two-finger
+parallel gripper sits on the tool flange; two cameras (front, wrist). This file is the world
+itself: resets, physics steps, renders, success and the seed ranges. The scripted expert that
+makes the demos is scripted_ur7e.py; both are re-exported here.
 
 Shapes: H, W image height/width; S state dim (11); A action dim (5).
 
@@ -38,12 +40,16 @@ import numpy as np  # noqa: E402
 import chains  # noqa: E402  (the chain world's symbolic model; it never imports this file)
 import plus  # noqa: E402  (the LIBERO-Plus perturbations; plus.py never imports this file)
 from plus import EVAL_ONLY, PERTURBATIONS, PLUS_P, PLUS_RANGES, plus_draw, random_unit  # noqa: E402,F401  (re-exported)
+# The scene's geometry and MJCF (scene_ur7e.py) and the scripted expert (scripted_ur7e.py) live in
+# their own files; the names below are re-exported, so `from sim_ur7e import ScriptedExpert` holds.
+from scene_ur7e import (ACTION_HIGH, ACTION_LOW, ARM_JOINTS, BASKET_IN, BASKET_WALL, COLOURS,  # noqa: E402
+                        FINGER_OPEN, HALF, HOME_TCP, PARK, build_xml)
+from scripted_ur7e import ScriptedExpert, run_chain, run_episode  # noqa: E402,F401
 
 TASKS = ("pick_place", "stack")
 # task="chain": one scene of four blocks and the basket in which subtasks follow one another
 # (chains.py: put a block in the basket, stack one on another, put one back on the table).
 WORLDS = TASKS + ("chain",)
-COLOURS = {"red": (0.85, 0.1, 0.1), "green": (0.1, 0.7, 0.15), "blue": (0.1, 0.25, 0.9), "yellow": (0.95, 0.85, 0.1)}
 TEMPLATES = {
     "pick_place": ["put the {a} block in the basket", "place the {a} block into the basket",
                    "pick up the {a} block and drop it in the basket"],
@@ -52,21 +58,7 @@ TEMPLATES = {
     "unstack": ["put the {a} block on the table", "take the {a} block off the {b} block",
                 "place the {a} block back on the table"],
 }
-ARM_JOINTS = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint",
-              "wrist_1_joint", "wrist_2_joint", "wrist_3_joint")
-DH_D = (0.1625, 0.0, 0.0, 0.1333, 0.0997, 0.0996)
-DH_A = (0.0, -0.425, -0.3922, 0.0, 0.0, 0.0)
-DH_ALPHA = (math.pi / 2, 0.0, 0.0, math.pi / 2, -math.pi / 2, 0.0)
-HALF = 0.025             # block half size (5 cm cubes: ~6 px in the 64 px front view)
-BASKET_IN = 0.07         # basket inner half width
-BASKET_WALL = 0.05       # basket wall height
-TCP_OFFSET = 0.065       # flange -> TCP along the tool z axis (between the finger tips)
-FINGER_OPEN = 0.04       # finger slide travel: half gap when open
-ACTION_LOW = np.array([0.25, -0.35, 0.005, -math.pi / 2, 0.0])
-ACTION_HIGH = np.array([0.75, 0.35, 0.45, math.pi / 2, 1.0])
-HOME_TCP = np.array([0.45, 0.0, 0.25])
 BLOCK_X, BLOCK_Y = (0.35, 0.58), (-0.2, 0.12)      # training range of block centres
-PARK = np.array([-2.0, 2.0, HALF])                   # unused blocks wait out of view
 # Episode seeds (one seed, one scene and one expert trajectory) in three disjoint ranges:
 # training demos below 5 * 10^5 (training_seeds), choices made on validation seeds from
 # 5 * 10^5, results reported on test seeds from 10^6.
@@ -106,95 +98,6 @@ def plus_wordings(task, split):
     return plus.plus_wordings(task, split, TEMPLATES[task])
 
 
-def dh_forward(q):
-    """UR DH forward kinematics: base -> tool flange as a 4x4 matrix (reference for tests)."""
-    T = np.eye(4)
-    for i in range(6):
-        ct, st = math.cos(q[i]), math.sin(q[i])
-        ca, sa = math.cos(DH_ALPHA[i]), math.sin(DH_ALPHA[i])
-        T = T @ np.array([[ct, -st * ca, st * sa, DH_A[i] * ct], [st, ct * ca, -ct * sa, DH_A[i] * st],
-                          [0, sa, ca, DH_D[i]], [0, 0, 0, 1]])
-    return T
-
-
-def _block_xml(name, rgb):
-    return (f'<body name="{name}" pos="{PARK[0]} {PARK[1]} {HALF}"><freejoint/>'
-            f'<geom type="box" size="{HALF} {HALF} {HALF}" mass="0.05" rgba="{rgb[0]} {rgb[1]} {rgb[2]} 1" '
-            f'friction="1.2 0.01 0.001" condim="4"/></body>')
-
-
-def build_xml(image_size=64):
-    """The scene as MJCF. Arm chain: parent-frame offsets in MuJoCo Menagerie's convention,
-    whose root is the DH base frame turned 180 deg about z (hence quat 0 0 0 1 under `base`).
-    The `base` body itself is turned 180 deg in the world so the arm works towards +x."""
-    arm = """
-<body name="mroot" quat="0 0 0 1">
- <geom type="cylinder" size=".075 .045" pos="0 0 .045" class="vis"/>
- <body name="shoulder" pos="0 0 .1625"><inertial pos="0 0 0" mass="3.7" diaginertia=".0103 .0103 .0067"/>
-  <joint name="shoulder_pan_joint" axis="0 0 1" class="big"/><geom type="cylinder" size=".06 .06" class="vis"/>
-  <body name="upper_arm" pos="0 .138 0" quat="1 0 1 0"><inertial pos="0 0 .2125" mass="8.393" diaginertia=".134 .134 .0151"/>
-   <joint name="shoulder_lift_joint" axis="0 1 0" class="big"/>
-   <geom type="capsule" fromto="0 0 0 0 0 .425" size=".054" class="vis"/>
-   <body name="forearm" pos="0 -.131 .425"><inertial pos="0 0 .196" mass="2.275" diaginertia=".0312 .0312 .004"/>
-    <joint name="elbow_joint" axis="0 1 0" class="big" range="-3.1416 3.1416"/>
-    <geom type="capsule" fromto="0 0 0 0 0 .3922" size=".04" class="vis"/>
-    <body name="wrist1" pos="0 0 .3922" quat="1 0 1 0"><inertial pos="0 .127 0" mass="1.219" diaginertia=".0025 .0025 .0021"/>
-     <joint name="wrist_1_joint" axis="0 1 0" class="small"/><geom type="cylinder" size=".04 .05" quat="1 1 0 0" pos="0 .07 0" class="vis"/>
-     <body name="wrist2" pos="0 .1263 0"><inertial pos="0 0 .1" mass="1.219" diaginertia=".0025 .0025 .0021"/>
-      <joint name="wrist_2_joint" axis="0 0 1" class="small"/><geom type="cylinder" size=".04 .05" pos="0 0 .05" class="vis"/>
-      <body name="wrist3" pos="0 0 .0997"><inertial pos="0 .077 0" mass=".1889" diaginertia=".0001 .0001 .0001"/>
-       <joint name="wrist_3_joint" axis="0 1 0" class="small"/><geom type="cylinder" size=".04 .04" quat="1 1 0 0" pos="0 .06 0" class="vis"/>
-       <site name="flange" pos="0 .0996 0" quat="-1 1 0 0"/>
-       <body name="gripper" pos="0 .0996 0" quat="-1 1 0 0"><inertial pos="0 0 .03" mass=".3" diaginertia=".0003 .0003 .0003"/>
-        <geom type="box" size=".055 .02 .015" pos="0 0 .015" rgba=".2 .2 .2 1"/>
-        <camera name="wrist" pos="0 -.06 .0" quat="0 1 0 0" fovy="80"/>
-        <site name="tcp" pos="0 0 %(tcp)s" size=".005"/>
-        <body name="finger_l"><joint name="finger_l" type="slide" axis="1 0 0" class="finger"/>
-         <geom name="finger_l" type="box" size=".006 .012 .025" pos=".006 0 .055" class="pad"/></body>
-        <body name="finger_r"><joint name="finger_r" type="slide" axis="-1 0 0" class="finger"/>
-         <geom name="finger_r" type="box" size=".006 .012 .025" pos="-.006 0 .055" class="pad"/></body>
-       </body></body></body></body></body></body></body></body>""" % {"tcp": TCP_OFFSET}
-    arm = arm.replace("<body name=", '<body gravcomp="1" name=')  # servos track without gravity sag
-    wall = [(f"{BASKET_IN + .005} 0 {BASKET_WALL / 2}", f".005 {BASKET_IN + .01} {BASKET_WALL / 2}"),
-            (f"-{BASKET_IN + .005} 0 {BASKET_WALL / 2}", f".005 {BASKET_IN + .01} {BASKET_WALL / 2}"),
-            (f"0 {BASKET_IN + .005} {BASKET_WALL / 2}", f"{BASKET_IN} .005 {BASKET_WALL / 2}"),
-            (f"0 -{BASKET_IN + .005} {BASKET_WALL / 2}", f"{BASKET_IN} .005 {BASKET_WALL / 2}"),
-            ("0 0 .0025", f"{BASKET_IN} {BASKET_IN} .0025")]
-    basket = "".join(f'<geom type="box" pos="{p}" size="{s}" rgba=".55 .35 .2 1"/>' for p, s in wall)
-    blocks = "".join(_block_xml(n, c) for n, c in COLOURS.items())
-    # Distractors park inside the box the parked blocks and basket already span: a larger model
-    # extent would move the cameras' clip planes and change every clean image.
-    blocks += "".join(f'<body name="{n}" pos="{PARK[0] + 0.1 * i} {PARK[1] - 0.3} {HALF}"><freejoint/>{g}</body>'
-                      for i, (n, (g, _)) in enumerate(plus.DISTRACTORS.items()))
-    return f"""<mujoco model="ur7e_tabletop">
-<compiler angle="radian" autolimits="true"/>
-<option timestep="0.002" integrator="implicitfast" cone="elliptic" impratio="10"/>
-<visual><global offwidth="{max(image_size, 256)}" offheight="{max(image_size, 256)}"/><quality shadowsize="0" offsamples="0" numslices="12" numstacks="4" numquads="1"/></visual>
-<asset>{plus.TABLE_TEXTURE_XML}</asset>
-<default>
- <joint armature="0.1" damping="0" range="-6.2832 6.2832"/>
- <geom condim="4" friction="1.0 0.01 0.001"/>
- <default class="vis"><geom contype="0" conaffinity="0" rgba=".6 .65 .7 1"/></default>
- <default class="pad"><geom friction="1.5 0.02 0.002" rgba=".15 .15 .15 1" condim="4"/></default>
- <default class="big"><joint/></default><default class="small"><joint/></default>
- <default class="finger"><joint range="0 {FINGER_OPEN}" damping="4" armature="0.01"/></default>
-</default>
-<worldbody>
- <light name="sun" pos="0.5 0.5 1.5" dir="-0.2 -0.3 -1" directional="true" castshadow="false" diffuse=".6 .6 .6"/>
- <geom name="table" type="plane" size="1.5 1.5 .05" rgba=".55 .53 .5 1"/>
- <body name="look_at" pos="0.47 0.03 0"/>
- <camera name="front" pos="0.8 0.04 0.7" mode="targetbody" target="look_at" fovy="42"/>
- <body name="base" quat="0 0 0 1">{arm}</body>
- <body name="basket" pos="{PARK[0]} {-PARK[1]} 0">{basket}</body>
- {blocks}
-</worldbody>
-<actuator>
- {"".join(f'<position name="{j}" joint="{j}" kp="{kp}" kv="{kv}" forcerange="-{f} {f}" ctrlrange="-6.2832 6.2832"/>'
-          for j, kp, kv, f in zip(ARM_JOINTS, [2000] * 3 + [500] * 3, [150] * 3 + [30] * 3, [150] * 3 + [28] * 3))}
- <position name="finger_l" joint="finger_l" kp="300" kv="10" forcerange="-15 15" ctrlrange="0 {FINGER_OPEN}"/>
- <position name="finger_r" joint="finger_r" kp="300" kv="10" forcerange="-15 15" ctrlrange="0 {FINGER_OPEN}"/>
-</actuator>
-</mujoco>"""
 
 
 @dataclass
@@ -270,7 +173,7 @@ class UR7eEnv:
 
     def flange_in_base(self, q):
         """Model forward kinematics: tool flange pose (p (3,), R (3, 3)) in the `base` body's
-        frame for arm joints q, computed on scratch data (compare with dh_forward)."""
+        frame for arm joints q, computed on scratch data (compare with scene_ur7e.dh_forward)."""
         m, d = self.model, self._ik
         d.qpos[self._arm_q] = q
         mujoco.mj_kinematics(m, d)
@@ -605,128 +508,6 @@ class UR7eEnv:
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
-
-
-class ScriptedExpert:
-    """Waypoints on the true object state: approach -> grasp -> move -> drop.
-
-    Closed-loop: if the block slips out before the drop it starts over. With `noise`
-    > 0 the executed action is perturbed (DART-style diverse demos) while
-    `clean_action` keeps the label to imitate."""
-
-    def __init__(self, env, noise=0.0, seed=0):
-        self.env, self.noise = env, noise
-        self.rng = np.random.default_rng(seed)
-        self.reset()
-
-    def reset(self):
-        self.phase, self.timer, self.cmd, self.drift = "approach", 0, None, np.zeros(4)
-        self.speed = self.rng.uniform(0.035, 0.05)      # metres per 0.1 s step
-        self.hover = self.rng.uniform(0.08, 0.12)
-
-    def _toward(self, goal, yaw, grip):
-        delta = goal - self.cmd[:3]
-        n = np.linalg.norm(delta)
-        self.cmd[:3] += delta * min(1.0, self.speed / max(n, 1e-9))
-        self.cmd[3] += np.clip(yaw - self.cmd[3], -0.15, 0.15)
-        self.cmd[4], self.goal = grip, goal
-        tcp, _ = self.env.tcp_pose()                    # wait for the arm's position, not just the command;
-        # not for its yaw: a 5 cm cube fits the 8 cm opening up to 45 deg off, and with the yaw
-        # drift below the demos must show closing on a block the gripper is not square to.
-        return (np.linalg.norm(goal - self.cmd[:3]) < 1e-3 and abs(yaw - self.cmd[3]) < 1e-3
-                and np.linalg.norm(goal - tcp) < 0.008)
-
-    def act(self, obs):
-        env = self.env
-        if self.cmd is None or env.steps == 0:
-            if env.steps == 0:
-                self.reset()
-            tcp, yaw = env.tcp_pose()
-            self.cmd = np.array([*tcp, yaw, 0.0])
-        p, byaw = env.block_pose(env.target)
-        byaw = self.cmd[3] + (byaw - self.cmd[3] + math.pi / 4) % (math.pi / 2) - math.pi / 4  # nearest grasp yaw
-        place = env.place_target()
-        _, pinched = env._touching(env.target)
-        lost = not pinched and p[2] < HALF + 0.005 and np.linalg.norm(p[:2] - place[:2]) > 0.02
-        if self.phase in ("move", "drop") and lost and not (env.task == "chain" and self.phase == "drop"):
-            self.phase, self.timer = "approach", 0        # dropped it on the way: start over
-        if self.phase == "approach":
-            above, high = p + [0, 0, self.hover], env.clear_height()     # high: -inf but in the chain world
-            if high > above[2] and np.linalg.norm(self.cmd[:2] - p[:2]) > 0.01:
-                # over the towers: rise first, then across, then down
-                self._toward(np.array([*(self.cmd[:2] if self.cmd[2] < high - 0.01 else p[:2]), high]), byaw, 0.0)
-            elif self._toward(above, byaw, 0.0):
-                self.phase = "grasp"
-        elif self.phase == "grasp":
-            if self.timer == 0 and self._toward(p + [0, 0, -0.005], byaw, 0.0):
-                self.timer = 1
-            elif self.timer > 0:
-                self._toward(self.cmd[:3].copy(), self.cmd[3], 1.0)
-                self.timer += 1
-                if self.timer > 4:
-                    tcp, _ = env.tcp_pose()
-                    self.phase, self.timer, self.offset, self.lifting = "move", 0, tcp - p, True
-        elif self.phase == "move":
-            lift = max(place[2], env.clear_height()) + self.hover
-            goal = np.array([place[0], place[1], lift])
-            goal += self.offset                             # carry the grasp offset: place the block, not the TCP
-            self.lifting = self.cmd[2] < lift - 0.03
-            if self.lifting:
-                goal[:2] = self.cmd[:2]                    # lift first, then translate
-            if self._toward(goal, self.cmd[3], 1.0):
-                self.phase, self.wait = "drop", 0
-        elif self.phase == "drop":
-            self.wait += 1                                  # a block in the way must not stall the drop
-            if self.timer == 0 and (self._toward(place + [0, 0, 0.006] + self.offset, self.cmd[3], 1.0)
-                                    or self.wait > 15):
-                self.timer = 1
-            elif self.timer > 0:
-                up = self.cmd[:3] + [0, 0, 0.1] if self.timer > 3 else self.cmd[:3].copy()
-                self._toward(up, self.cmd[3], 0.0)
-                self.timer += 1
-        self.clean_action = np.clip(self.cmd, ACTION_LOW, ACTION_HIGH)
-        act = self.clean_action.copy()
-        if self.noise > 0:
-            # DART (arXiv 1703.09327): execute a perturbed action, label the clean one. Besides
-            # white noise, a drift resampled every second pushes the arm off its path while it is
-            # still > 3 cm from the phase goal, so the demos show how to recover from misalignment.
-            # The drift turns the gripper too, through the descent and the close: policies that
-            # never saw a yawed-off approach sat beside the block and never closed.
-            if env.steps % 10 == 0:
-                self.drift = self.rng.normal(0, 4 * self.noise, 4) * [1, 1, 1, 12.5]
-            far = self.phase in ("approach", "move") and np.linalg.norm(self.goal - self.cmd[:3]) > 0.03
-            if env.task == "chain" and self.phase == "move" and self.lifting:
-                far = False                                 # a drift while lifting drags the tower below along
-            act[:3] += self.drift[:3] * far
-            act[3] += self.drift[3] * (far or self.phase in ("approach", "grasp"))
-            act[:4] += self.rng.normal(0, self.noise, 4) * [1, 1, 1, 3]
-        return np.clip(act, ACTION_LOW, ACTION_HIGH)
-
-
-def run_episode(env, policy, seed):
-    """Roll one episode (seed None: go on from the current state, e.g. a chain's next subtask);
-    returns the final info."""
-    obs, info = env.reset(seed=seed) if seed is not None else (env._obs(), env._info(False))
-    for _ in range(env.cfg.max_steps):
-        obs, _, term, trunc, info = env.step(policy(obs))
-        if term or trunc:
-            break
-    return info
-
-
-def run_chain(env, act, seed):
-    """Roll one chain of the chain world: its subtasks one after the other in one scene until
-    the first failure. act(obs) -> action (e.g. ScriptedExpert(env).act, which restarts itself
-    at every subtask). Returns [(kind, info)] for the subtasks tried."""
-    env.reset(seed=seed)
-    out = []
-    for i in range(len(env.chain)):
-        info = run_episode(env, act, None)
-        out.append((env.kind, info))
-        if not info["success"] or i + 1 == len(env.chain):
-            return out
-        env.next_subtask()
-
 
 if __name__ == "__main__":
     import time

@@ -12,6 +12,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import numpy as np  # noqa: E402
 
 import sim_ur7e as S  # noqa: E402
+from scene_ur7e import dh_forward  # noqa: E402
 
 
 def main():
@@ -47,7 +48,7 @@ def main():
     rng, worst = np.random.default_rng(0), 0.0
     for _ in range(1000):
         q = rng.uniform(-np.pi, np.pi, 6)
-        worst = max(worst, np.abs(env.flange_in_base(q)[0] - S.dh_forward(q)[:3, 3]).max())
+        worst = max(worst, np.abs(env.flange_in_base(q)[0] - dh_forward(q)[:3, 3]).max())
     print(f"FK vs UR DH table, 1000 random configurations: max position error {worst * 1000:.2e} mm")
 
 

@@ -1,5 +1,8 @@
 """The sim: kinematics, determinism, expert, metrics, perturbations, bad input."""
+import inspect
 import math
+import os
+import sys
 
 import mujoco
 import numpy as np
@@ -7,6 +10,7 @@ import pytest
 
 import plus
 import sim_ur7e as S
+from scene_ur7e import dh_forward
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +33,7 @@ def test_fk_matches_ur_dh_table(stack_env):
     for _ in range(50):
         q = rng.uniform(-math.pi, math.pi, 6)
         p, R = stack_env.flange_in_base(q)
-        T = S.dh_forward(q)
+        T = dh_forward(q)
         worst = max(worst, np.abs(p - T[:3, 3]).max())
         assert np.abs(R - T[:3, :3]).max() < 1e-6
     assert worst < 1e-3
@@ -293,3 +297,24 @@ def test_scripted_expert_200_seeds(task):
     env = S.UR7eEnv(task, render=False)
     wins = sum(_rollout(env, seed, noise=0.005)[1]["success"] for seed in range(200))
     assert wins >= 196
+
+
+def test_the_demo_cache_key_reads_every_project_file_the_world_is_made_of():
+    """An edit to the scene, the expert or anything else the sim imports from the project must
+    change the demos' cache key, so that no run trains on demos an older sim made."""
+    import demos
+    root = os.path.dirname(os.path.abspath(S.__file__))
+
+    def project_modules(mod, seen):
+        for v in vars(mod).values():
+            m = v if inspect.ismodule(v) else sys.modules.get(getattr(v, "__module__", None) or "")
+            f = getattr(m, "__file__", None)
+            if f and os.path.dirname(os.path.abspath(f)) == root and m not in seen:
+                seen.add(m)
+                project_modules(m, seen)
+        return seen
+
+    made_of = project_modules(S, {S})
+    assert {m.__name__ for m in made_of} >= {"sim_ur7e", "scene_ur7e", "scripted_ur7e", "plus", "chains"}
+    missing = made_of - set(demos.SIM_MODULES)
+    assert not missing, f"demos.SIM_MODULES does not hash {sorted(m.__name__ for m in missing)}"
