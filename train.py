@@ -38,9 +38,11 @@ from vlm import VLMConfig
 
 OAT_VERSION = 5           # bump when the tokenizer's training changes (5: its own seeded RNG stream)
 CHUNK = 10                # H_e: the chunk the expert predicts; OAT encodes H_l = H_e unless --latent-horizon
-# The consistency loss's default weight. At the small default shape it wins back the robustness
-# the shape loses (pick_place plus average +4.1 points on validation seeds, docs/EXPERIMENTS.md).
-CONSISTENCY = 1.0
+# The consistency loss's default weight, per task. At the small default shape weight 1 won back
+# the robustness the shape loses (pick_place plus average +4.1 points on validation seeds), and on
+# pick_place weight 3 gained +2.3 more over two training seeds (-0.4 and +5.0: inside the noise,
+# adopted under a rule fixed before the first result); stack was not measured at 3. docs/EXPERIMENTS.md.
+CONSISTENCY = {"stack": 1.0, "pick_place": 3.0, "all": 1.0}
 
 
 def parse_args(argv=None):
@@ -99,8 +101,8 @@ def parse_args(argv=None):
                    help="plus setting: the chance each perturbation dimension is on in a demo scene")
     p.add_argument("--consistency", type=float, default=None,
                    help="weight of a loss pulling z_hat on a perturbed frame to a stop-gradient copy of its clean "
-                        f"twin's (SODA, arXiv 2011.13389; demos gain twins; 0 = off). Default: {CONSISTENCY} in the plus "
-                        "setting for a variant with latent queries, else 0")
+                        f"twin's (SODA, arXiv 2011.13389; demos gain twins; 0 = off). Default, per --task: {CONSISTENCY} "
+                        "in the plus setting for a variant with latent queries, else 0")
     p.add_argument("--align-twin", action="store_true", help="L_align on each frame's clean twin too (plus setting)")
     p.add_argument("--summary-consistency", type=float, default=PolicyConfig.summary_consistency_weight,
                    help="the same consistency on the VLM's pooled summary, which every variant reads (plus setting; 0 = off)")
@@ -125,7 +127,7 @@ def parse_args(argv=None):
     args = p.parse_args(argv)
     applies = args.setting == "plus" and VARIANTS[args.variant][1]
     if args.consistency is None:                     # the recipe's default, where it applies
-        args.consistency = CONSISTENCY if applies else 0.0
+        args.consistency = CONSISTENCY[args.task] if applies else 0.0
     check_ranges(args, RANGES)
     if (args.consistency > 0 or args.align_twin) and not applies:
         refuse("--consistency and --align-twin act on z_hat in the plus setting: they need --setting plus and a "
@@ -374,10 +376,12 @@ def budget_steps(policy, tensors, args, elapsed_s, ckpt_path, device):
 
 def say_expected_success(args, log):
     """The success this many steps gave in the measured budget curve, if it covers this recipe."""
-    got = expected_success(args.task, args.steps, run_key(args), defaults=run_key(parse_args([])))
+    got = expected_success(args.task, args.steps, run_key(args), defaults=run_key(parse_args(["--task", args.task])))
     if got:
         log(f"expected: ~{got[0]:.0%} validation success at {args.steps} steps, from the budget curve in "
             f"results/minutes.json (measured on {got[1].split(',')[0]})")
+    else:
+        log(f"expected: no budget curve in results/minutes.json covers {args.task} at this recipe and {args.steps} steps")
 
 
 def main(argv=None):

@@ -200,6 +200,15 @@ def test_cli_rejects_unknown_choices(capsys):
         assert "choose from" in capsys.readouterr().err
 
 
+def test_the_consistency_default_follows_the_task_and_applies_only_where_a_latent_path_reads_it():
+    weight = lambda *flags: T.parse_args(list(flags)).consistency
+    assert weight("--task", "pick_place") == T.CONSISTENCY["pick_place"] != weight("--task", "stack") > 0
+    assert weight("--task", "all") == T.CONSISTENCY["all"]
+    assert weight("--task", "pick_place", "--variant", "baseline") == 0.0      # no latent queries to pull
+    assert weight("--task", "pick_place", "--setting", "clean") == 0.0         # no twins without perturbed scenes
+    assert weight("--task", "stack", "--consistency", "0.5") == 0.5
+
+
 @pytest.mark.parametrize("flag, value", [("--steps", "-5"), ("--steps", "0"), ("--demos", "0"), ("--batch-size", "0"),
                                          ("--oat-steps", "-1"), ("--save-every", "0"), ("--lr", "-0.001"), ("--steps", "many"),
                                          ("--plus-p", "1.5"), ("--mem-self-frac", "2"), ("--latent-horizon", "0"),
