@@ -147,7 +147,9 @@ def speed_table():
     return "\n\n".join([pipeline_table(records)] + (["\n".join(ratios)] if ratios else []) + [note])
 
 
-DEFAULT_AT = "f763f09"          # the commit whose default runs the speed section's plus table reads
+# The commit of each task's default run that the speed section's plus table reads: pick_place's
+# default changed after f763f09 (its consistency weight), stack's did not.
+DEFAULT_AT = {"stack": "f763f09", "pick_place": "faaafff"}
 
 
 def default_plus_table():
@@ -161,7 +163,7 @@ def default_plus_table():
     lines = ["| task | trained at | seed | " + " | ".join(cols) + " | Avg. | previous default's cac seeds at "
              f"{MATRIX_COMMIT} | minus its seed 0, same episodes (bootstrap 95%) |", "|---" * (len(cols) + 6) + "|"]
     for task in ("pick_place", "stack"):
-        path = os.path.join(ROOT, "results", f"suite_plus_test_{task}_{DEFAULT_AT}_s0.json")
+        path = os.path.join(ROOT, "results", f"suite_plus_test_{task}_{DEFAULT_AT[task]}_s0.json")
         if not os.path.exists(path):
             continue
         c = load(os.path.basename(path))[0]["conditions"]
@@ -172,7 +174,7 @@ def default_plus_table():
         shared = {d: sorted(set(new_o[d]) & set(old_o[d])) for d in DIMENSIONS}
         vec = lambda o: np.array([o[d][e] for d in DIMENSIONS for e in shared[d]])
         m, lo, hi, _ = paired_difference({0: vec(new_o)}, {0: vec(old_o)})
-        lines.append(f"| {task} | {DEFAULT_AT} | 0 | " + " | ".join(f"{c[d]['success']:.0%}" for d in cols)
+        lines.append(f"| {task} | {DEFAULT_AT[task]} | 0 | " + " | ".join(f"{c[d]['success']:.0%}" for d in cols)
                      + f" | **{np.mean([c[d]['success'] for d in DIMENSIONS]):.1%}** | {min(old):.1%} - "
                      f"{max(old):.1%} ({len(old)} seeds) | {m:+.1%} [{lo:+.1%}, {hi:+.1%}] |")
     return "\n".join(lines) + ("\n\n*`python eval.py --suite plus --checkpoint <the pipeline run's checkpoint>` "
