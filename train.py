@@ -38,10 +38,9 @@ from vlm import VLMConfig
 
 OAT_VERSION = 5           # bump when the tokenizer's training changes (5: its own seeded RNG stream)
 CHUNK = 10                # H_e: the chunk the expert predicts; OAT encodes H_l = H_e unless --latent-horizon
-# The consistency loss's default weight, per task. At the small default shape weight 1 won back
-# the robustness the shape loses (pick_place plus average +4.1 points on validation seeds), and on
-# pick_place weight 3 gained +2.3 more over two training seeds (-0.4 and +5.0: inside the noise,
-# adopted under a rule fixed before the first result); stack was not measured at 3. docs/EXPERIMENTS.md.
+# The consistency loss's default weight, per task (docs/EXPERIMENTS.md, validation seeds): weight 1 won
+# back pick_place's plus average at the small shape (+4.1), weight 3 +2.3 more over two seeds (inside the
+# noise, adopted by a rule fixed in advance); stack was not measured at 3.
 CONSISTENCY = {"stack": 1.0, "pick_place": 3.0, "all": 1.0}
 
 
@@ -377,11 +376,9 @@ def budget_steps(policy, tensors, args, elapsed_s, ckpt_path, device):
 def say_expected_success(args, log):
     """The success this many steps gave in the measured budget curve, if it covers this recipe."""
     got = expected_success(args.task, args.steps, run_key(args), defaults=run_key(parse_args(["--task", args.task])))
-    if got:
-        log(f"expected: ~{got[0]:.0%} validation success at {args.steps} steps, from the budget curve in "
-            f"results/minutes.json (measured on {got[1].split(',')[0]})")
-    else:
-        log(f"expected: no budget curve in results/minutes.json covers {args.task} at this recipe and {args.steps} steps")
+    log(f"expected: ~{got[0]:.0%} validation success at {args.steps} steps, from the budget curve in results/"
+        f"minutes.json (measured on {got[1].split(',')[0]})" if got else
+        f"expected: no budget curve in results/minutes.json covers {args.task} at this recipe and {args.steps} steps")
 
 
 def main(argv=None):
