@@ -7,16 +7,14 @@
 
 Prints task, variant, episodes, success with a 95% Wilson interval, mean episode length
 and ms per action chunk; writes the table as JSON and Markdown and GIFs of both cameras
-for one success and one failure.
+for one success and one failure. The rollouts themselves (episodes in lockstep batches, the
+metrics, the gate profile) are rollout.py's; this file is the command line, the checks on a
+checkpoint, the plus suite and the reports.
 """
 import argparse
 import glob
 import json
-import math
 import os
-import sys
-import time
-from collections import deque
 from dataclasses import replace
 
 import numpy as np
@@ -25,109 +23,8 @@ import torch
 import sim_ur7e
 from checkpoint import load_policy
 from progress import Progress, machine_line
-
-TEST_SEED0 = sim_ur7e.TEST_SEED0
-
-
-def wilson(k, n, z=1.96):
-    """95% Wilson score interval for k successes out of n."""
-    if n == 0:
-        return 0.0, 0.0
-    p = k / n
-    c = (p + z * z / (2 * n)) / (1 + z * z / n)
-    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return max(0.0, c - h), min(1.0, c + h)
-
-
-@torch.no_grad()
-def rollout_group(policy, envs, seed0, keep_frames=False, on_step=None, z_source=None):
-    """Episodes on seeds seed0, seed0 + 1, ..., one per environment, side by side with batched
-    inference. The flow noise is seeded by seed0, so an episode's outcome depends on its group
-    only (not on the process or on the groups before it), and every suite condition draws the
-    same noise for the same episode, pairing the conditions further. The chunk queue is
-    CACPolicy.select_action's, kept here to profile each chunk's gates by task phase.
-    z_source: obs_list -> latents (B, K, C) that the expert reads instead of z_hat
-    (benchmarks/latent_closed_loop.py). Returns (per-episode infos, gate sums per phase,
-    {"success"/"failure": (seed, frames)})."""
-    torch.manual_seed(seed0)
-    n = len(envs)
-    obs = [e.reset(seed=seed0 + j)[0] for j, e in enumerate(envs)]
-    done, infos, movie, profile, queue = [False] * n, [None] * n, [[] for _ in envs], {}, deque()
-    for _ in range(envs[0].cfg.max_steps):
-        if not queue:
-            z = z_source(obs) if z_source else None
-            chunk, trace = policy.predict_action_chunk(policy.obs_to_batch(obs), return_stats=True, z=z)
-            queue.extend(chunk.cpu().numpy()[:, i] for i in range(policy.cfg.n_action_steps))   # (B, A) each
-            record_gates(profile, trace, [e.phase for e in envs], done)
-        acts = queue.popleft()
-        for j, e in enumerate(envs):
-            if not done[j]:
-                if keep_frames:
-                    movie[j].append(obs[j]["images"])
-                obs[j], _, term, trunc, infos[j] = e.step(acts[j])
-                done[j] = term or trunc
-        if on_step:
-            on_step(sum(done), sum(i["success"] for i in infos if i))
-        if all(done):
-            break
-    # How far the named block ended from where it belongs (xy, cm): with the final phase, this
-    # tells a failure that carried the block to the wrong place from one that never reached it.
-    goal_cm = [100 * float(np.linalg.norm(e.block_pose(e.target)[0][:2] - e.place_target()[:2])) for e in envs]
-    results = [{"seed": seed0 + j, **info, "goal_cm": round(cm, 2)} for j, (info, cm) in enumerate(zip(infos, goal_cm))]
-    frames = {}
-    for r, m in zip(results, movie if keep_frames else []):
-        frames.setdefault("success" if r["success"] else "failure", (r["seed"], m))
-    return results, profile, frames
-
-
-def run_groups(policy, task, perturb, grps, keep_frames=False, bar=None):
-    """rollout_group() on each (first seed, size) group, reusing the environments: a new one
-    pays for its renderer at its first reset (~0.25 s)."""
-    envs = [sim_ur7e.UR7eEnv(task, perturb=perturb) for _ in range(max(n for _, n in grps))]
-    parts = []
-    for s, n in grps:
-        before, wins = sum(len(p[0]) for p in parts), sum(r["success"] for p in parts for r in p[0])
-        on_step = bar and (lambda d, w: bar.update(before + d, f"{wins + w} successes"))
-        parts.append(rollout_group(policy, envs[:n], s, keep_frames, on_step))
-    for e in envs:
-        e.close()
-    return parts
-
-
-def summarise(parts, seed0):
-    """One condition's metrics from its groups' rollout_group() outputs, in any order."""
-    parts = sorted(parts, key=lambda part: part[0][0]["seed"])
-    results, profile, frames = [r for part in parts for r in part[0]], {}, {}
-    for _, prof, fr in parts:
-        for ph, d in prof.items():
-            acc = profile.setdefault(ph, {"gate": 0.0, "strength": 0.0, "n": 0})
-            for key in acc:
-                acc[key] = acc[key] + d[key]
-        for kind, f in fr.items():
-            frames.setdefault(kind, f)
-    k = sum(r["success"] for r in results)
-    lo, hi = wilson(k, len(results))
-    return {"episodes": len(results), "success": k / len(results), "ci95": [lo, hi], "seed0": seed0,
-            "task_score": float(np.mean([r["task_score"] for r in results])),
-            "mean_length": float(np.mean([r["steps"] for r in results])), "frames": frames,
-            "outcomes": [{k: r[k] for k in ("seed", "success", "task_score", "steps", "phase", "goal_cm")}
-                         for r in results],
-            "gate_profile": {ph: {"gate": (d["gate"] / d["n"]).tolist(), "strength": (d["strength"] / d["n"]).tolist(),
-                                  "chunks": d["n"]} for ph, d in profile.items()}}
-
-
-def groups(episodes, seed0, lockstep):
-    """(first seed, size) of each group of `lockstep` episodes."""
-    return [(seed0 + s, min(lockstep, episodes - s)) for s in range(0, episodes, lockstep)]
-
-
-def evaluate(policy, task, episodes=100, seed0=TEST_SEED0, perturb=None, lockstep=25, keep_frames=False,
-             progress=True):
-    """Roll `episodes` episodes on seeds seed0, seed0 + 1, ... in this process, `lockstep` at a
-    time (one inference batch). Returns aggregate metrics, per-episode outcomes and, if asked,
-    the frames of one success and one failure."""
-    bar = Progress(f"eval {task}", episodes, enabled=progress)
-    return summarise(run_groups(policy, task, perturb, groups(episodes, seed0, lockstep), keep_frames, bar), seed0)
+from rollout import TEST_SEED0, chunk_ms, evaluate, groups, run_groups, sensitivity, summarise
+from runtime import refuse
 
 
 def share_worker(job):
@@ -158,57 +55,6 @@ def evaluate_conditions(policy, task, path, args, conditions, keep_frames=False)
             parts[name] += part
             bar.update(i + 1, "jobs")
     return {name: summarise(p, args.seed) for name, p in parts.items()}
-
-
-def record_gates(profile, trace, phases, done):
-    """Accumulate gate mean and ||g*u||/||x|| per (phase, flow step, layer) (paper Figs. 4-5)."""
-    for j, ph in enumerate(phases):
-        if done[j]:
-            continue
-        d = profile.setdefault(ph, {"gate": 0.0, "strength": 0.0, "n": 0})
-        for key in ("gate", "strength"):
-            d[key] = d[key] + np.array([[s[key][j].item() for s in step] for step in trace])  # (steps, layers)
-        d["n"] += 1
-
-
-def chunk_ms(policy, task, reps=20):
-    """Wall-clock ms for one action chunk (VLM once + Euler steps with the KV cache), batch 1."""
-    env = sim_ur7e.UR7eEnv(task)
-    obs, _ = env.reset(seed=TEST_SEED0)
-    env.close()
-    batch = policy.obs_to_batch([obs])
-    for _ in range(3):
-        policy.predict_action_chunk(batch)
-    t0 = time.perf_counter()
-    for _ in range(reps):
-        policy.predict_action_chunk(batch)
-    return 1000 * (time.perf_counter() - t0) / reps
-
-
-@torch.no_grad()
-def sensitivity(policy, task, n=32, seed0=TEST_SEED0):
-    """Does the policy look? Mean shift (cm) of the first chunk's xy path on n held-out first
-    frames when one input is swapped with another episode's, next to the shift from a new
-    flow-noise seed. A policy that ignores its cameras moves more with the noise than with
-    the images (a low loss can hide exactly this: docs/EXPERIMENTS.md, the prototype)."""
-    env = sim_ur7e.UR7eEnv(task)
-    obs = [env.reset(seed=seed0 + i)[0] for i in range(n)]
-    env.close()
-    batch = policy.obs_to_batch(obs)
-    roll = torch.roll(torch.arange(n), 1)
-
-    def path(b, seed=0):
-        torch.manual_seed(seed)
-        return policy.predict_action_chunk(b)[..., :2]                         # (n, H, 2)
-    base, out = path(batch), {}
-    for name, cam in (("front", 0), ("wrist", 1)):
-        images = batch["images"].clone()
-        images[:, cam] = images[roll, cam]
-        out[name] = {**batch, "images": images}
-    out["instruction"] = {**batch, "text": batch["text"][roll]}
-    shift = {k: 100 * (path(b) - base).norm(dim=-1).mean().item() for k, b in out.items()}
-    shift["noise"] = 100 * (path(batch, seed=1) - base).norm(dim=-1).mean().item()
-    return shift
 
 
 def save_gif(frames, path):
@@ -260,12 +106,6 @@ def parse_args(argv=None):
     p.add_argument("--n-action-steps", type=int, default=None,
                    help="actions executed per chunk before replanning (default: the checkpoint's)")
     return p.parse_args(argv)
-
-
-def refuse(msg):
-    """Bad input at the command line: one plain line on stderr, exit status 2, no traceback."""
-    print(f"error: {msg}", file=sys.stderr)
-    raise SystemExit(2)
 
 
 def refuse_training_seeds(ck, seed0, episodes, path):

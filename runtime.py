@@ -1,19 +1,25 @@
 """The machine side of a training run, kept out of train.py's pipeline: the device and DDP,
 caches built by one rank, temp files an interrupted save left, several optimisers stepped as
-one, timing a step, and command-line ranges.
+one, timing a step, command-line ranges, and how bad input at the command line is refused.
 """
 import glob
 import os
+import sys
 import time
 
 import torch
 import torch.distributed as dist
 
 import sim_ur7e
-from eval import refuse
 from expert import CACPolicy, PolicyConfig
 from oat import OAT, OATConfig
 from vlm import VLMConfig
+
+
+def refuse(msg):
+    """Bad input at the command line: one plain line on stderr, exit status 2, no traceback."""
+    print(f"error: {msg}", file=sys.stderr)
+    raise SystemExit(2)
 
 
 def setup_device(args):

@@ -27,9 +27,9 @@ from torch.nn.parallel import DistributedDataParallel as DDP
 import sim_ur7e
 from demos import demo_cache, get_batch, load_or_make_demos, make_chunks, rewordings, training_tensors
 from chain_eval import evaluate_chains
-from eval import evaluate, refuse
 from progress import Progress, machine_line
-from runtime import (Optimizers, check_ranges, expected_success, forecast_minutes, on_rank0_first,
+from rollout import evaluate
+from runtime import (Optimizers, check_ranges, expected_success, forecast_minutes, on_rank0_first, refuse,
                      remove_stale_temp_files, setup_device, timed)
 from checkpoint import FORMAT, config_from_json, git_commit, load_policy, save_atomic
 from expert import VARIANTS, CACPolicy, PolicyConfig

@@ -29,7 +29,8 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from ablation import paired_difference  # noqa: E402
 import sim_ur7e  # noqa: E402
-from eval import SUITE, TEST_SEED0, checkpoint_record, groups, refuse_training_seeds, rollout_group, write_tables  # noqa: E402
+from eval import SUITE, checkpoint_record, refuse_training_seeds, write_tables  # noqa: E402
+from rollout import TEST_SEED0, groups, rollout_group  # noqa: E402
 from checkpoint import load_policy  # noqa: E402
 
 VISUAL = ("camera", "lighting", "background", "noise")     # a clean twin can render the same state

@@ -21,7 +21,8 @@ sys.path.insert(0, ROOT)
 import torch  # noqa: E402
 
 import sim_ur7e  # noqa: E402
-from eval import evaluate, refuse_training_seeds  # noqa: E402
+from eval import refuse_training_seeds  # noqa: E402
+from rollout import evaluate  # noqa: E402
 from checkpoint import load_policy  # noqa: E402
 
 

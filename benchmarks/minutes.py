@@ -28,7 +28,8 @@ import torch  # noqa: E402
 
 import sim_ur7e  # noqa: E402
 from checkpoint import git_commit, load_policy  # noqa: E402
-from eval import evaluate, refuse_training_seeds  # noqa: E402
+from eval import refuse_training_seeds  # noqa: E402
+from rollout import evaluate  # noqa: E402
 from progress import machine_line  # noqa: E402
 from runtime import recipe_of  # noqa: E402
 

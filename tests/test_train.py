@@ -11,6 +11,7 @@ import torch
 
 import demos
 import eval as E
+import rollout as R
 import train as T
 from checkpoint import load_policy
 from expert import CACPolicy
@@ -173,7 +174,7 @@ def test_outcomes_say_where_the_named_block_ended():
     envs = [E.sim_ur7e.UR7eEnv("stack")]
     policy = Scripted()
     policy.experts = [E.sim_ur7e.ScriptedExpert(envs[0])]
-    results, _, _ = E.rollout_group(policy, envs, E.TEST_SEED0)
+    results, _, _ = R.rollout_group(policy, envs, E.TEST_SEED0)
     assert results[0]["success"] and results[0]["phase"] == "drop" and results[0]["goal_cm"] < 2.5
     envs[0].close()
 
@@ -185,11 +186,11 @@ def test_sensitivity_catches_a_policy_that_ignores_its_cameras(data_dir, tmp_pat
     with torch.no_grad():
         for prm in policy.parameters():          # a policy whose every input path is open
             prm.add_(torch.randn_like(prm) * 0.1)
-    seeing = E.sensitivity(policy, "stack", n=4)
+    seeing = R.sensitivity(policy, "stack", n=4)
     assert min(seeing.values()) > 0
     with torch.no_grad():
         policy.vlm.stem.convs[0].weight[:, :3].zero_()  # cut the RGB input: every image gives the same tokens
-    blind = E.sensitivity(policy, "stack", n=4)
+    blind = R.sensitivity(policy, "stack", n=4)
     assert blind["front"] < 1e-6 and blind["wrist"] < 1e-6 and blind["noise"] > 0 and blind["instruction"] > 0
 
 
@@ -238,9 +239,9 @@ def test_bad_command_lines_end_in_one_plain_line_and_exit_2(tmp_path):
 
 
 def test_wilson_interval():
-    lo, hi = E.wilson(9, 10)
+    lo, hi = R.wilson(9, 10)
     assert 0.59 < lo < 0.61 and 0.98 < hi < 0.99
-    assert E.wilson(0, 10)[0] == 0.0
+    assert R.wilson(0, 10)[0] == 0.0
 
 
 def test_torchrun_two_cpu_processes(data_dir, tmp_path):
