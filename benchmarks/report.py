@@ -29,21 +29,26 @@ def load(name):
         return json.load(f)
 
 
+# The commit of each task's default run: pick_place's default changed after f763f09 (its
+# consistency weight), stack's did not.
+DEFAULT_AT = {"stack": "f763f09", "pick_place": "faaafff"}
+
+
 def clean_table():
-    """The default runs on 200 held-out test episodes each (results/eval_test_default.json)."""
-    # The same checkpoints' clean rows of the suite on validation seeds, where the recipe was chosen.
-    val = {r["checkpoint"]: r["conditions"]["Clean"] for f in ("stack", "pick_place")
-           for r in load(f"suite_plus_val_{f}_channel.json")}
-    lines = ["| task | variant | trained at | test episodes | success (95% Wilson CI) | task score | mean length | "
-             "validation |", "|---|---|---|---|---|---|---|---|"]
-    for r in sorted(load("eval_test_default.json"), key=lambda r: r["task"]):
-        k, v = round(r["success"] * r["episodes"]), val[r["checkpoint"]]
-        lines.append(f"| {r['task']} | {r['variant']} | {r['commit']} | {r['episodes']} | {METRIC[r['task']]} "
-                     f"{r['success']:.1%} [{r['ci95'][0]:.1%}, {r['ci95'][1]:.1%}] ({k}/{r['episodes']}) | "
-                     f"{r['task_score']:.2f} | {r['mean_length']:.1f} | {v['success']:.0%} of {v['episodes']} |")
-    return "\n".join(lines) + ("\n\n*`results/eval_test_default.json` (`python eval.py --episodes 200` on the two "
-                               "runs) and, for validation (seeds from 500000), the Clean rows of "
-                               "`results/suite_plus_val_*_channel.json`.*")
+    """Today's default from nothing, each task's run at DEFAULT_AT on 200 held-out test episodes
+    (results/pipeline.json; the newest record of that commit and task)."""
+    records = load("pipeline.json")
+    lines = ["| task | variant | trained at | train.py from nothing | test episodes | success (95% Wilson CI) |",
+             "|---|---|---|---|---|---|"]
+    for task in sorted(DEFAULT_AT):
+        r = [r for r in records if r["commit"] == DEFAULT_AT[task] and r["task"] == task][-1]
+        k = round(r["success"] * r["episodes"])
+        lines.append(f"| {task} | cac | {r['commit']} | {r['train_min']:.1f} min ({r['machine'].split(',')[0]}) | "
+                     f"{r['episodes']} | {METRIC[task]} {r['success']:.1%} [{r['ci95'][0]:.1%}, {r['ci95'][1]:.1%}] "
+                     f"({k}/{r['episodes']}) |")
+    return "\n".join(lines) + ("\n\n*`python benchmarks/pipeline.py --revs HEAD --tasks stack pick_place` (results/"
+                               "pipeline.json): a clean checkout, `python train.py --task T --eval-episodes 0`, then "
+                               "`python eval.py --episodes 200` on the test seeds.*")
 
 
 MATRIX_COMMIT = "5cb0408"      # the ablation matrix README reports; later comparisons add their own commit
@@ -95,20 +100,6 @@ def comparison_table():
     return "\n".join(lines)
 
 
-def gate_table():
-    """The gate by task phase and expert layer, and the conditioning strength over the flow steps
-    (results/eval_test_default.json, the default runs' 200 test episodes)."""
-    lines = ["| task | phase | chunks | gate g, layers 1 / 2 / 3 (mean over flow steps) | "
-             "\\|\\|g*u\\|\\|/\\|\\|x\\|\\|, first -> last flow step |", "|---|---|---|---|---|"]
-    for r in sorted(load("eval_test_default.json"), key=lambda r: r["task"]):
-        for ph in ("approach", "grasp", "move", "drop"):
-            p = r["gate_profile"][ph]
-            gate, st = np.array(p["gate"]), np.array(p["strength"]).mean(1)          # (steps, layers), (steps,)
-            lines.append(f"| {r['task']} | {ph} | {p['chunks']} | " + " / ".join(f"{g:.3f}" for g in gate.mean(0))
-                         + f" | {st[0]:.2f} -> {st[-1]:.2f} |")
-    return "\n".join(lines)
-
-
 def params_line():
     """Parameter counts of the default model, built here (no results file: the code is the source)."""
     import torch
@@ -133,7 +124,8 @@ def speed_table():
     """The default pipeline from nothing, before and after the recipe change, on one machine, one job at a
     time (results/pipeline.json)."""
     from pipeline import table as pipeline_table
-    records = load("pipeline.json")
+    # The commit before the change and today's default per task (EXPERIMENTS has the rest).
+    records = [r for r in load("pipeline.json") if r["commit"] in (SPEED_BEFORE, DEFAULT_AT[r["task"]])]
     cpu = lambda r: r["machine"].split(",")[0]
     ratios = []
     for r in records:
@@ -145,11 +137,6 @@ def speed_table():
     note = (f"*Machine: {machines}, 2 cores. `python benchmarks/pipeline.py --revs {SPEED_BEFORE} HEAD --tasks stack "
             f"pick_place` (minutes; held-out = 200 test episodes).*")
     return "\n\n".join([pipeline_table(records)] + (["\n".join(ratios)] if ratios else []) + [note])
-
-
-# The commit of each task's default run that the speed section's plus table reads: pick_place's
-# default changed after f763f09 (its consistency weight), stack's did not.
-DEFAULT_AT = {"stack": "f763f09", "pick_place": "faaafff"}
 
 
 def default_plus_table():
@@ -181,9 +168,8 @@ def default_plus_table():
                                "(test seeds, 100 episodes per condition); the range and seed 0: `results/ablation.json`.*")
 
 
-BLOCKS = {"clean": clean_table, "plus": plus_table, "comparison": comparison_table, "gate": gate_table,
-          "params": params_line, "speed": speed_table,
-          "default_plus": default_plus_table}
+BLOCKS = {"clean": clean_table, "plus": plus_table, "comparison": comparison_table, "params": params_line,
+          "speed": speed_table, "default_plus": default_plus_table}
 
 
 def render(text):

@@ -20,5 +20,5 @@ def test_readme_tables_are_the_rendering_of_results():
     text = open(os.path.join(ROOT, "README.md")).read()
     assert set(re.findall(r"<!-- report:(\w+) -->", text)) == set(report.BLOCKS)
     assert report.render(text) == text, "README differs from results/: run python benchmarks/report.py"
-    broken = text.replace("| pick_place | cac | 5e9a2ca | 200 |", "| pick_place | cac | 5e9a2ca | 100 |")
+    broken = text.replace("| pick_place | cac | faaafff | 19.2 min", "| pick_place | cac | faaafff | 9.2 min")
     assert broken != text and report.render(broken) == text          # the check can fail, and repairs
