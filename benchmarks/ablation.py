@@ -5,6 +5,8 @@
     python benchmarks/ablation.py --only stack/cac   # a subset (matches the run name's start)
     python benchmarks/ablation.py --compare A/eval_suite_plus.json B/eval_suite_plus.json   # B - A
     python benchmarks/ablation.py --code ../matrix   # train and evaluate a checkout of the recorded commit
+    python benchmarks/ablation.py --decisive --code ../pin --runs runs/decisive   # the 8-seed comparison, at 0e565cc
+    python benchmarks/ablation.py --analyse-only --commit 5cb0408                 # the matrix's count and chart
 
 Every run trains `python train.py --setting plus ...` into runs/<name>/ and evaluates it with
 `python eval.py --suite plus` on the held-out test seeds; the zero-shot rows train on clean
@@ -389,6 +391,9 @@ def main(argv=None):
                     help="the robust-latent comparison instead of the matrix: 8 seeds of cac and baseline per task, "
                          "5 of stack no_gate and no_latent, at the --code checkout's commit")
     ap.add_argument("--analyse-only", action="store_true", help="skip training; print the analysis")
+    ap.add_argument("--commit", dest="basis", default=None,
+                    help="the recorded commit whose runs the count and the chart speak for (default: the --code "
+                         "checkout's, or the only one on record), e.g. 5cb0408 for the matrix")
     ap.add_argument("--compare", nargs=2, metavar=("A", "B"),
                     help="two eval_suite_plus.json files: print B - A per condition, paired; nothing else runs")
     args = ap.parse_args(argv)
@@ -413,7 +418,8 @@ def main(argv=None):
             done.add(name)
     # Which commit the count and the figure speak for: this checkout's, or the one commit on record.
     commits = sorted({r.get("commit") for r in results}, key=lambda c: (c != args.commit, str(c)))   # this checkout first
-    basis = commits[0] if commits and (commits[0] == args.commit or len(commits) == 1) else args.commit
+    basis = args.basis or (commits[0] if commits and (commits[0] == args.commit or len(commits) == 1)
+                           else args.commit)
     done = {r["run"] for r in results if r.get("commit") == basis}
     required = [name for name, _, req in runs if req]
     left = [name for name in required if name not in done]
@@ -425,8 +431,8 @@ def main(argv=None):
     print(report)
     with open(os.path.splitext(args.results)[0] + ".md", "w") as f:
         f.write(report + "\n")
-    if any(r.get("commit") == basis for r in results):
-        plot([r for r in results if r.get("commit") == basis], os.path.splitext(args.results)[0] + "_dimensions.png")
+    if any(r.get("commit") == basis for r in results):      # one chart per commit: a new study keeps the old one's
+        plot([r for r in results if r.get("commit") == basis], f"{os.path.splitext(args.results)[0]}_dimensions_{basis}.png")
 
 
 if __name__ == "__main__":

@@ -114,7 +114,7 @@ def test_one_tiny_run_records_every_condition_and_is_skipped_next_time(tmp_path)
     assert (f"runs: 1 of the 30 the matrix requires (commit {recs[0]['commit']}); next: stack/no_gate/plus/s0"
             in (tmp_path / "ablation.md").read_text())
     import matplotlib.pyplot as plt
-    assert (tmp_path / "ablation_dimensions.png").exists()
+    assert (tmp_path / f"ablation_dimensions_{recs[0]['commit']}.png").exists()
     bars = [p.get_height() for p in plt.gcf().axes[0].patches]                 # the chart draws the records
     won = {r["condition"]: r["successes"] / r["episodes"] for r in recs}
     ticks = list(A.SUITE)[:8] + ["Avg."] + list(A.SUITE)[8:]
