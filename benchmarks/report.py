@@ -17,7 +17,7 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
-from ablation import paired_difference, reference, seed_outcomes, seed_t_interval, suite_averages, table  # noqa: E402
+from ablation import decisive, paired_difference, reference, seed_outcomes, seed_t_interval, suite_averages, table  # noqa: E402
 from eval import DIMENSIONS, SUITE  # noqa: E402
 
 README = os.path.join(ROOT, "README.md")
@@ -51,34 +51,55 @@ def clean_table():
                                "`python eval.py --episodes 200` on the test seeds.*")
 
 
-MATRIX_COMMIT = "5cb0408"      # the ablation matrix README reports; later comparisons add their own commit
+MATRIX_COMMIT = "5cb0408"      # the ablation matrix of the previous default shape
+DECISIVE_COMMIT = "0e565cc"    # the eight-seed comparison at today's recipe (ablation.py --decisive)
 
 
-def matrix():
-    records = [r for r in load("ablation.json") if r["commit"] == MATRIX_COMMIT]
+def matrix(commit=MATRIX_COMMIT):
+    records = [r for r in load("ablation.json") if r["commit"] == commit]
     per = {c: table(records, c) for c in SUITE}
     return per, sorted({k for t in per.values() for k in t})
 
 
-def plus_table():
-    """cac and baseline, plus-trained: the mean over training seeds (results/ablation.json)."""
-    per, rows = matrix()
+def planned_seeds():
+    """{(task, variant): seeds} that the decisive comparison fixed before its first result."""
+    out = {}
+    for name, _, _ in decisive():
+        task, variant, _, _ = name.split("/")
+        out[task, variant] = out.get((task, variant), 0) + 1
+    return out
+
+
+def plus_table(commit=MATRIX_COMMIT, variants=("cac", "baseline")):
+    """`variants`, plus-trained, at `commit`: the mean over training seeds (results/ablation.json)."""
+    per, rows = matrix(commit)
     cols = ["Clean", *DIMENSIONS]
+    planned = planned_seeds() if commit == DECISIVE_COMMIT else {}
     lines = ["| task | variant | seeds | " + " | ".join(cols) + " | Avg. |", "|---" * (len(cols) + 4) + "|"]
     for key in rows:
-        if key[1] not in ("cac", "baseline") or key[2] != "plus":
+        if key[1] not in variants or key[2] != "plus" or not seed_outcomes(per, key, "Avg."):
             continue
         cell = lambda c: f"{np.mean([v.mean() for v in per[c][key].values()]):.0%}"
         avg = np.mean([v.mean() for v in seed_outcomes(per, key, "Avg.").values()])
-        lines.append(f"| {key[0]} | {key[1]} | {len(per['Clean'][key])} | " + " | ".join(cell(c) for c in cols)
-                     + f" | **{avg:.1%}** |")
+        n = len(per["Clean"][key])
+        seeds = f"{n} of {planned[key[:2]]}" if planned.get(key[:2], n) != n else f"{n}"
+        lines.append(f"| {key[0]} | {key[1]} | {seeds} | " + " | ".join(cell(c) for c in cols) + f" | **{avg:.1%}** |")
     return "\n".join(lines) + ("\n\n*`results/ablation.json` (test seeds, 100 episodes per condition and training "
-                               "seed): `python benchmarks/ablation.py --analyse-only`.*")
+                               f"seed): `python benchmarks/ablation.py --analyse-only --commit {commit}`.*")
 
 
-def comparison_table():
-    """cac minus every other row of the matrix, paired by training seed."""
-    per, rows = matrix()
+def decisive_table():
+    """The comparison at DECISIVE_COMMIT, every variant; "k of n" while seeds are still to come."""
+    if not matrix(DECISIVE_COMMIT)[1]:
+        return f"*No run of the comparison at {DECISIVE_COMMIT} is recorded yet.*"
+    return plus_table(DECISIVE_COMMIT, ("cac", "no_gate", "no_latent", "baseline"))
+
+
+def comparison_table(commit=MATRIX_COMMIT):
+    """cac minus every other row at `commit`, paired by training seed. At DECISIVE_COMMIT a row
+    is marked as a verdict only once all its planned seeds are in."""
+    per, rows = matrix(commit)
+    planned = planned_seeds() if commit == DECISIVE_COMMIT else {}
     lines = ["| task | cac minus | setting | seeds | Avg. [seed-level t 95%] | bootstrap 95% | Clean [t 95%] | "
              "dimensions whose t-interval misses zero |", "|---|---|---|---|---|---|---|---|"]
     name = {"plus": "plus", "pure": "paper-pure", "zero-shot": "zero-shot", "hl20": "plus", "hl30": "plus"}
@@ -92,9 +113,13 @@ def comparison_table():
         miss = ", ".join(f"{d.lower()} {m:+.0%} [{lo:+.0%}, {hi:+.0%}]" for d, (m, lo, hi, _) in dims if lo > 0 or hi < 0)
         if avg[3] < 3:                      # one degree of freedom: an interval, but no verdict to mark
             miss = "- (too few seeds)"
-        strong = "**" if (avg[1] > 0 or avg[2] < 0) and avg[3] >= 3 else ""
+        waiting = avg[3] < planned.get(key[:2], 0)        # fewer seeds than fixed in advance: no verdict yet
+        if waiting and avg[3] >= 3:
+            miss = "- (seeds still to come)"
+        strong = "**" if (avg[1] > 0 or avg[2] < 0) and avg[3] >= 3 and not waiting else ""
         row = f"`{key[1]}`" + (f", H_l = {key[2][2:]}" if key[2].startswith("hl") else "")
-        lines.append(f"| {key[0]} | {row} | {name[key[2]]} | {avg[3]} | {strong}{avg[0]:+.1%} [{avg[1]:+.1%}, "
+        seeds = f"{avg[3]} of {planned[key[:2]]}" if waiting else f"{avg[3]}"
+        lines.append(f"| {key[0]} | {row} | {name[key[2]]} | {seeds} | {strong}{avg[0]:+.1%} [{avg[1]:+.1%}, "
                      f"{avg[2]:+.1%}]{strong} | [{boot[1]:+.1%}, {boot[2]:+.1%}] | {clean[0]:+.1%} [{clean[1]:+.1%}, "
                      f"{clean[2]:+.1%}] | {miss or 'none'} |")
     return "\n".join(lines)
@@ -168,8 +193,19 @@ def default_plus_table():
                                "(test seeds, 100 episodes per condition); the range and seed 0: `results/ablation.json`.*")
 
 
+def decisive_comparison_table():
+    """cac minus the other variants at DECISIVE_COMMIT (the README verdict's table)."""
+    runs = {r["run"] for r in load("ablation.json") if r["commit"] == DECISIVE_COMMIT}
+    if not runs:
+        return f"*No run of the comparison at {DECISIVE_COMMIT} is recorded yet.*"
+    return comparison_table(DECISIVE_COMMIT) + (f"\n\n*{len(runs)} of the {len(decisive())} runs recorded "
+                                                f"(`python benchmarks/ablation.py --decisive --analyse-only --commit "
+                                                f"{DECISIVE_COMMIT}`).*")
+
+
 BLOCKS = {"clean": clean_table, "plus": plus_table, "comparison": comparison_table, "params": params_line,
-          "speed": speed_table, "default_plus": default_plus_table}
+          "speed": speed_table, "default_plus": default_plus_table, "decisive": decisive_table,
+          "decisive_comparison": decisive_comparison_table}
 
 
 def render(text):

@@ -22,3 +22,31 @@ def test_readme_tables_are_the_rendering_of_results():
     assert report.render(text) == text, "README differs from results/: run python benchmarks/report.py"
     broken = text.replace("| pick_place | cac | faaafff | 19.2 min", "| pick_place | cac | faaafff | 9.2 min")
     assert broken != text and report.render(broken) == text          # the check can fail, and repairs
+
+
+def test_decisive_rows_wait_for_their_planned_seeds(monkeypatch):
+    """The comparison's tables say "k of n" and mark no verdict until every seed fixed in advance
+    is in; with all eight, a clear difference is marked."""
+    import sys
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import report
+    from eval import SUITE
+
+    def records(seeds):
+        out = []
+        for s in range(seeds):
+            for variant, rate in (("cac", 0.5 + 0.02 * s), ("baseline", 0.9)):
+                for cond in SUITE:
+                    hits = round(rate * 50)
+                    out.append({"run": f"stack/{variant}/plus/s{s}", "task": "stack", "variant": variant, "kind": "plus",
+                                "seed": s, "condition": cond, "commit": report.DECISIVE_COMMIT,
+                                "outcomes": [{"seed": e, "success": e < hits} for e in range(50)]})
+        return out
+
+    monkeypatch.setattr(report, "load", lambda name: records(4))
+    part = report.decisive_comparison_table()
+    assert "| stack | `baseline` | plus | 4 of 8 |" in part and "**" not in part and "seeds still to come" in part
+    assert "| stack | cac | 4 of 8 |" in report.decisive_table()
+    monkeypatch.setattr(report, "load", lambda name: records(8))
+    full = report.decisive_comparison_table()
+    assert "| stack | `baseline` | plus | 8 | **-" in full and "16 of the 42 runs recorded" in full
