@@ -214,3 +214,27 @@ def test_chain_study_pairs_seeds_on_the_average_length():
     assert lo > 0                                             # a real gain of ~0.8 clears zero at 5 seeds
     same = CS.analyse([dict(r, completed=recs[i - i % 2]["completed"]) for i, r in enumerate(recs)])
     assert "average length +0.000" in same
+
+
+def test_lever_table_pairs_by_seed_and_refuses_unpaired_files(tmp_path, monkeypatch):
+    """benchmarks/lever_table.py: the mean of the per-seed differences of the pooled seven
+    dimensions, and a ValueError for two files that ran different episodes."""
+    import lever_table as L
+
+    def suite(p, n):
+        return [{"conditions": {c: {"outcomes": [{"seed": 5 * 10**5 + i, "success": i < p * n} for i in range(n)]}
+                                for c in A.SUITE}}]
+    files = {"a0": suite(0.95, 20), "c0": suite(0.9, 20), "b0": suite(0.8, 20), "a1": suite(1.0, 20), "b1": suite(0.8, 20), "short": suite(0.5, 10)}
+    monkeypatch.setattr(L, "ROOT", str(tmp_path))
+    (tmp_path / "results").mkdir()
+    for name, rec in files.items():
+        (tmp_path / "results" / name).write_text(json.dumps(rec))
+    line = L.row("stack", "x", "y", {0: ("a0", "b0"), 1: ("a1", "b1")}, "out")
+    assert "+15.0%, +20.0%" in line and "**+17.5% [" in line and "| meets | out |" in line
+    low_clean = L.row("stack", "x", "y", {0: ("c0", "b0"), 1: ("a1", "b1")}, "out")     # clean 90% < the 94% bar
+    assert "**+15.0% [" in low_clean and "| fails | out |" in low_clean
+    try:
+        L.row("stack", "x", "y", {0: ("a0", "short")}, "out")
+        raise AssertionError("unpaired files were accepted")
+    except ValueError as e:
+        assert "different episodes" in str(e)
