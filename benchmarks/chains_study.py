@@ -8,7 +8,11 @@ Every run trains `python train.py --task all --variant V --seed S [--steps N] <-
 --runs/<name>/ and runs `python eval.py --chains --chains-n` on its seeds (test seeds from 10^6
 for the comparison, validation seeds from 5 * 10^5 for the curve), then
 `python eval.py --episodes` on each task's own test episodes (the comparison only). Each
-finished run adds one record to --results and is skipped next time. One run at a time.
+finished run adds one record to --results and is skipped next time at the same commit; a run
+of another commit (an older shape, say) neither counts as done nor pairs with this one. Runs
+train in --runs/<commit>/, so an old run's checkpoint is never resumed at a new commit. For a
+study that spans days, pin one commit: `git worktree add ../pin C`, then `--code ../pin`.
+One run at a time.
 
 The comparison follows the statistics protocol: the training seed is the unit, cac and
 baseline share each seed's demos, tokenizer and chain seeds, and the headline is the mean of
@@ -46,7 +50,7 @@ def runs(args):
 
 def run_one(name, flags, seed0, per_task, args, results):
     recipe = "_" + hashlib.sha1(args.extra.encode()).hexdigest()[:6] if args.extra else ""
-    out = os.path.join(args.runs, f"{flags[1]}_s{flags[3]}_steps{flags[5]}{recipe}")
+    out = os.path.join(args.runs, args.commit, f"{flags[1]}_s{flags[3]}_steps{flags[5]}{recipe}")
     train = [sys.executable, "train.py", "--task", "all", *flags, "--out", out, "--data", args.data,
              "--eval-episodes", "0", *args.extra.split()] + (["--resume"] if os.path.exists(out) else [])
     log = os.path.join(out, "train.log")
@@ -117,11 +121,21 @@ def main(argv=None):
     args.commit = git_commit(args.code)
     results = json.load(open(args.results)) if os.path.exists(args.results) else []
     if not args.analyse_only:
-        todo = [r for r in runs(args) if not any(x["run"] == r[0] and x["extra"] == args.extra for x in results)]
+        todo = [r for r in runs(args) if not any(x["run"] == r[0] and x["extra"] == args.extra
+                                                 and x.get("commit") == args.commit for x in results)]
         for name, flags, seed0, per_task in todo[:args.max_runs]:
-            print(f"== {name}", flush=True)
+            print(f"== {name} at {args.commit}", flush=True)
             run_one(name, flags, seed0, per_task, args, results)
-    print(analyse(results))
+    print(report(results))
+
+
+def report(results):
+    """analyse() per commit and recipe: records of different commits or --extra never pair."""
+    groups = {}
+    for r in results:
+        groups.setdefault((r.get("commit", "?"), r.get("extra", "")), []).append(r)
+    return "\n\n".join(f"## commit {c}" + (f", extra `{e}`" if e else "") + f"\n\n{analyse(rs)}"
+                       for (c, e), rs in groups.items())
 
 
 if __name__ == "__main__":

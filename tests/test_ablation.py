@@ -238,3 +238,16 @@ def test_lever_table_pairs_by_seed_and_refuses_unpaired_files(tmp_path, monkeypa
         raise AssertionError("unpaired files were accepted")
     except ValueError as e:
         assert "different episodes" in str(e)
+
+
+def test_chain_study_never_pairs_across_commits():
+    """A chain record of another commit is neither done at this one nor paired with it."""
+    import chains_study as CS
+    rec = lambda v, s, commit, done: {"run": f"all/{v}/s{s}", "variant": v, "seed": s, "extra": "", "commit": commit,
+                                      "rates": [float((np.array(done) >= k).mean()) for k in range(1, 6)],
+                                      "completed": done, "phases_min": {"policy": 9.0}, "machine": "CPU, 2 threads"}
+    recs = [rec("cac", 0, "old", [5, 5]), rec("baseline", 0, "new", [0, 0]), rec("cac", 1, "new", [1, 1]),
+            rec("baseline", 1, "new", [1, 1])]
+    text = CS.report(recs)
+    assert "## commit old" in text and "## commit new" in text
+    assert "over 1 paired seeds" in text.split("## commit new")[1]          # seed 1 only: seed 0's cac is old
