@@ -105,6 +105,10 @@ def decisive(seeds=8, other_seeds=5):
 def run_one(name, flags, args, results):
     """Train and evaluate one run; append its records to `results` (saved atomically)."""
     out = os.path.join(args.runs, name.replace("/", "_"))
+    trained_at = checkpoint_commits(out)
+    if trained_at - {args.commit}:        # resuming another commit's run would mix two codes in one record
+        raise SystemExit(f"{out} holds a checkpoint of commit {', '.join(sorted(trained_at))}, not {args.commit}: "
+                         "give this commit's study its own --runs folder")
     train = [sys.executable, "train.py", *flags, "--out", out, "--data", args.data, "--eval-episodes", "0",
              *args.train_args.split()]
     if os.path.exists(out):
@@ -125,6 +129,13 @@ def run_one(name, flags, args, results):
     with open(tmp, "w") as f:
         json.dump(results, f)
     os.replace(tmp, args.results)
+
+
+def checkpoint_commits(out):
+    """The commits that trained the checkpoints in run folder `out` (empty if none)."""
+    import torch
+    paths = [os.path.join(out, d, "ckpt.pt") for d in (os.listdir(out) if os.path.isdir(out) else [])]
+    return {torch.load(p, map_location="cpu", weights_only=True).get("commit", "?") for p in paths if os.path.exists(p)}
 
 
 def table(records, condition):

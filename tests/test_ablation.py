@@ -251,3 +251,19 @@ def test_chain_study_never_pairs_across_commits():
     text = CS.report(recs)
     assert "## commit old" in text and "## commit new" in text
     assert "over 1 paired seeds" in text.split("## commit new")[1]          # seed 1 only: seed 0's cac is old
+
+
+def test_a_run_folder_of_another_commit_is_refused(tmp_path):
+    """run_one will not resume a checkpoint another commit trained: one record, one code."""
+    import argparse
+    import torch
+    (tmp_path / "stack_cac_plus_s0" / "stack_cac").mkdir(parents=True)
+    torch.save({"commit": "aaaaaaa", "step": 3}, tmp_path / "stack_cac_plus_s0" / "stack_cac" / "ckpt.pt")
+    args = argparse.Namespace(runs=str(tmp_path), commit="bbbbbbb", data=str(tmp_path), train_args="", code=".")
+    try:
+        A.run_one("stack/cac/plus/s0", ["--task", "stack"], args, [])
+        raise AssertionError("another commit's checkpoint was resumed")
+    except SystemExit as e:
+        assert "commit aaaaaaa, not bbbbbbb" in str(e)
+    assert A.checkpoint_commits(str(tmp_path / "stack_cac_plus_s0")) == {"aaaaaaa"}
+    assert A.checkpoint_commits(str(tmp_path / "none")) == set()
