@@ -3,6 +3,7 @@
     python benchmarks/ablation.py                    # run what is missing, then analyse
     python benchmarks/ablation.py --analyse-only     # the tables from results/ablation.json
     python benchmarks/ablation.py --only stack/cac   # a subset (matches the run name's start)
+    python benchmarks/ablation.py --max-runs 1       # one more run, then the analysis
     python benchmarks/ablation.py --compare A/eval_suite_plus.json B/eval_suite_plus.json   # B - A
     python benchmarks/ablation.py --code ../matrix   # train and evaluate a checkout of the recorded commit
     python benchmarks/ablation.py --decisive --code ../pin --runs runs/decisive   # the 8-seed comparison, at 0e565cc
@@ -390,6 +391,7 @@ def main(argv=None):
     ap.add_argument("--seed0", type=int, default=None,
                     help="first episode seed (default: the test seeds, 10^6; with --levers the validation seeds, 5*10^5)")
     ap.add_argument("--only", default="", help="run only the runs whose name starts with this")
+    ap.add_argument("--max-runs", type=int, default=None, help="stop after this many new runs (the rest next time)")
     ap.add_argument("--extra", action="store_true",
                     help="also the fourth and fifth training seeds (s3, s4) of cac/baseline on both tasks (when intervals straddle 0)")
     ap.add_argument("--code", default=ROOT,
@@ -421,9 +423,9 @@ def main(argv=None):
     runs = levers(args.levers) if args.levers else decisive() if args.decisive else matrix()
     done = {r["run"] for r in results if r.get("commit") == args.commit}      # a run is done at this commit
     if not args.analyse_only:
-        for name, flags, required in runs:
-            if name in done or not name.startswith(args.only) or not (required or args.extra):
-                continue
+        todo = [(name, flags) for name, flags, required in runs
+                if name not in done and name.startswith(args.only) and (required or args.extra)]
+        for name, flags in todo[:args.max_runs]:
             print(f"ablation: {name} ({len(done)} runs done)", flush=True)
             run_one(name, flags, args, results)
             done.add(name)

@@ -103,13 +103,13 @@ def test_the_matrix_pairs_every_stack_variant_seed_by_seed():
 def test_one_tiny_run_records_every_condition_and_is_skipped_next_time(tmp_path):
     res = tmp_path / "ablation.json"
     argv = ["--results", str(res), "--runs", str(tmp_path / "runs"), "--data", str(tmp_path / "data"),
-            "--episodes", "1", "--only", "stack/cac/plus/s0", "--train-args", TINY_TRAIN]
-    A.main(argv)
+            "--episodes", "1", "--train-args", TINY_TRAIN]
+    A.main(argv + ["--only", "stack/cac/plus/s", "--max-runs", "1"])          # the first of them: s0
     recs = json.load(open(res))
     assert {r["condition"] for r in recs} == set(A.SUITE) and all(r["run"] == "stack/cac/plus/s0" for r in recs)
     assert all(len(r["outcomes"]) == 1 and r["commit"] and "GFLOP/s" in r["machine"] for r in recs)
     mtime = os.path.getmtime(res)
-    A.main(argv)                                               # finished runs are skipped
+    A.main(argv + ["--only", "stack/cac/plus/s0"])             # finished runs are skipped
     assert os.path.getmtime(res) == mtime and len(json.load(open(res))) == len(recs)
     assert (f"runs: 1 of the 30 the matrix requires (commit {recs[0]['commit']}); next: stack/no_gate/plus/s0"
             in (tmp_path / "ablation.md").read_text())
