@@ -47,82 +47,9 @@ CONSISTENCY = {"stack": 1.0, "pick_place": 3.0, "all": 1.0}
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.error = refuse                                   # a usage error, too, in one line (not the whole usage)
-    p.add_argument("--task", default="stack", choices=sim_ur7e.TASKS + ("all",),
-                   help="which sim task to learn; all: one policy for every subtask of the chain world (chains.py), "
-                        "on demos cut from the expert's chains (--demos counts subtasks)")
-    p.add_argument("--variant", default="cac", choices=tuple(VARIANTS), help="model variant (paper ablations)")
-    p.add_argument("--seed", type=int, default=0, help="seed for demos, init and sampling")
-    p.add_argument("--steps", type=int, default=6000, help="policy optimisation steps")
-    p.add_argument("--batch-size", type=int, default=64, help="global batch size (split across DDP ranks)")
-    p.add_argument("--lr", type=float, default=2.5e-3, help="peak learning rate (a 200-step warmup, then --schedule)")
-    p.add_argument("--schedule", default="cosine", choices=("cosine", "wsd"),
-                   help="LR after the warmup: cosine decay to 0, or warmup-stable-decay (flat, linear to 0 in the last 20%%)")
-    p.add_argument("--optimizer", default="adamw", choices=("adamw", "muon"),
-                   help="muon: torch.optim.Muon for the transformer blocks' 2-D weights, AdamW for the rest")
-    p.add_argument("--ema", type=float, default=0.999,
-                   help="the EMA decay's cap (it ramps up as (1 + step) / (10 + step)); 0.999 averages ~1000 steps")
-    p.add_argument("--minutes", type=float, default=0.0,
-                   help="a time budget for the whole run: --steps then follow from a training step timed here, after "
-                        "the demos and the tokenizer (0 = off: the fixed --steps, the same on every machine)")
-    p.add_argument("--demos", type=int, default=1000, help="scripted demonstrations to generate")
-    p.add_argument("--oat-steps", type=int, default=1500, help="OAT tokenizer training steps")
-    p.add_argument("--eval-episodes", type=int, default=20, help="held-out episodes at the end (0 = skip)")
-    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"), help="auto picks CUDA if present")
-    p.add_argument("--out", default="out", help="output folder (checkpoints, logs)")
-    p.add_argument("--data", default="data", help="cache folder for demos and the tokenizer")
-    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
-    p.add_argument("--width", type=int, default=VLMConfig.width, help="transformer width D")
-    p.add_argument("--layers", type=int, default=VLMConfig.layers, help="VLM transformer depth (the expert matches it)")
-    p.add_argument("--heads", type=int, default=VLMConfig.heads, help="attention heads (VLM, expert and CAC)")
-    p.add_argument("--mlp-ratio", type=int, default=VLMConfig.mlp_ratio, help="every transformer MLP is D -> ratio*D -> D")
-    p.add_argument("--patch", type=int, default=VLMConfig.patch,
-                   help="pixels per image patch side: (64 / patch)^2 tokens per camera, plus its global token")
-    p.add_argument("--stem", type=int, nargs="+", default=list(VLMConfig.stem),
-                   help="channels of the stride-2 stem convs (patch must be 2^len(stem) times a whole number)")
-    p.add_argument("--mem-self-frac", type=float, default=PolicyConfig.mem_self_frac,
-                   help="fraction of samples trained with the VLM's own z_hat (not z_oat) as the expert's memory")
-    p.add_argument("--ground-weight", type=float, default=PolicyConfig.ground_weight,
-                   help="weight of the VLM's grounding loss on the named objects' poses (0 = off, the paper's loss only)")
-    p.add_argument("--norm-quantile", type=float, default=PolicyConfig.norm_quantile,
-                   help="action normaliser range: the q / 1-q quantiles (openpi's q01/q99), or min/max with 0")
-    p.add_argument("--no-film", action="store_true", help="the instruction does not FiLM the conv stem (the paper's VLM)")
-    p.add_argument("--no-summary-adaln", action="store_true",
-                   help="the expert reads the VLM only through attention, not also its summary in adaLN (the paper's)")
-    p.add_argument("--latent-horizon", type=int, default=CHUNK,
-                   help="H_l: OAT encodes a[t:t+H_l] (the expert still predicts H_e = 10 actions; CAC-VLA Table 4)")
-    p.add_argument("--setting", default="plus", choices=("clean", "plus"),
-                   help="plus: demos in perturbed scenes drawn from the training ranges (sim_ur7e.PLUS_RANGES), "
-                        "LIBERO-Plus's supervised fine-tuning setting; clean: unperturbed scenes (zero-shot rows)")
-    p.add_argument("--image-norm", default=VLMConfig.image_norm, choices=("fixed", "channel"),
-                   help="VLM input scaling: channel = per-image, per-channel mean and spread (invariant to a light gain), "
-                        "or fixed grey levels to [-1, 1]")
-    p.add_argument("--plus-p", type=float, default=sim_ur7e.PLUS_P,
-                   help="plus setting: the chance each perturbation dimension is on in a demo scene")
-    p.add_argument("--consistency", type=float, default=None,
-                   help="weight of a loss pulling z_hat on a perturbed frame to a stop-gradient copy of its clean "
-                        f"twin's (SODA, arXiv 2011.13389; demos gain twins; 0 = off). Default, per --task: {CONSISTENCY} "
-                        "in the plus setting for a variant with latent queries, else 0")
-    p.add_argument("--align-twin", action="store_true", help="L_align on each frame's clean twin too (plus setting)")
-    p.add_argument("--summary-consistency", type=float, default=PolicyConfig.summary_consistency_weight,
-                   help="the same consistency on the VLM's pooled summary, which every variant reads (plus setting; 0 = off)")
-    p.add_argument("--word-pieces", type=int, default=VLMConfig.word_pieces,
-                   help="each word also reads up to this many of its character trigrams known from the training "
-                        "words, so an unseen word is more than <unk> (0 = whole words only)")
-    p.add_argument("--word-unk", type=float, default=0.0,
-                   help="word dropout: the chance that a training word is read as <unk> (its pieces stay)")
-    p.add_argument("--trust-gate", action="store_true",
-                   help="the VLM also predicts z_hat's log error variance, and the CAC gate reads it besides x "
-                        "(cac variant only; the paper's gate reads x alone)")
-    p.add_argument("--reword", type=float, default=0.0,
-                   help="chance that a training sample's instruction is swapped for another training wording of the "
-                        "same blocks (sim_ur7e.training_wordings; never a test wording; 0 = off)")
-    p.add_argument("--compile", action="store_true", help="torch.compile the training step (compiles for a minute first)")
-    p.add_argument("--save-every", type=int, default=500, help="checkpoint interval in steps")
-    p.add_argument("--keep-every", type=int, default=0,
-                   help="also keep the EMA weights as ckpt_stepN.pt at every N-th step, a multiple of --save-every "
-                        "(benchmarks/learning_curve.py; 0 = off)")
-    p.add_argument("--forecast", action="store_true",
-                   help="first time one demo and a few steps of each model here, and print the run's expected minutes")
+    run_arguments(p.add_argument_group("the run"))
+    recipe_arguments(p.add_argument_group("the model and its data (the paper's deviations: README)"))
+    lever_arguments(p.add_argument_group("levers for a robust latent (docs/EXPERIMENTS.md has what each measured)"))
     args = p.parse_args(argv)
     applies = args.setting == "plus" and VARIANTS[args.variant][1]
     if args.consistency is None:                     # the recipe's default, where it applies
@@ -138,6 +65,91 @@ def parse_args(argv=None):
     if args.keep_every % args.save_every:
         refuse(f"--keep-every {args.keep_every} must be a multiple of --save-every {args.save_every}")
     return args
+
+
+def run_arguments(g):
+    g.add_argument("--task", default="stack", choices=sim_ur7e.TASKS + ("all",),
+                   help="which sim task to learn; all: one policy for every subtask of the chain world (chains.py), "
+                        "on demos cut from the expert's chains (--demos counts subtasks)")
+    g.add_argument("--variant", default="cac", choices=tuple(VARIANTS), help="model variant (paper ablations)")
+    g.add_argument("--seed", type=int, default=0, help="seed for demos, init and sampling")
+    g.add_argument("--steps", type=int, default=6000, help="policy optimisation steps")
+    g.add_argument("--batch-size", type=int, default=64, help="global batch size (split across DDP ranks)")
+    g.add_argument("--lr", type=float, default=2.5e-3, help="peak learning rate (a 200-step warmup, then --schedule)")
+    g.add_argument("--schedule", default="cosine", choices=("cosine", "wsd"),
+                   help="LR after the warmup: cosine decay to 0, or warmup-stable-decay (flat, linear to 0 in the last 20%%)")
+    g.add_argument("--optimizer", default="adamw", choices=("adamw", "muon"),
+                   help="muon: torch.optim.Muon for the transformer blocks' 2-D weights, AdamW for the rest")
+    g.add_argument("--ema", type=float, default=0.999,
+                   help="the EMA decay's cap (it ramps up as (1 + step) / (10 + step)); 0.999 averages ~1000 steps")
+    g.add_argument("--minutes", type=float, default=0.0,
+                   help="a time budget for the whole run: --steps then follow from a training step timed here, after "
+                        "the demos and the tokenizer (0 = off: the fixed --steps, the same on every machine)")
+    g.add_argument("--demos", type=int, default=1000, help="scripted demonstrations to generate")
+    g.add_argument("--oat-steps", type=int, default=1500, help="OAT tokenizer training steps")
+    g.add_argument("--eval-episodes", type=int, default=20, help="held-out episodes at the end (0 = skip)")
+    g.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"), help="auto picks CUDA if present")
+    g.add_argument("--out", default="out", help="output folder (checkpoints, logs)")
+    g.add_argument("--data", default="data", help="cache folder for demos and the tokenizer")
+    g.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    g.add_argument("--compile", action="store_true", help="torch.compile the training step (compiles for a minute first)")
+    g.add_argument("--save-every", type=int, default=500, help="checkpoint interval in steps")
+    g.add_argument("--keep-every", type=int, default=0,
+                   help="also keep the EMA weights as ckpt_stepN.pt at every N-th step, a multiple of --save-every "
+                        "(benchmarks/learning_curve.py; 0 = off)")
+    g.add_argument("--forecast", action="store_true",
+                   help="first time one demo and a few steps of each model here, and print the run's expected minutes")
+
+
+def recipe_arguments(g):
+    g.add_argument("--width", type=int, default=VLMConfig.width, help="transformer width D")
+    g.add_argument("--layers", type=int, default=VLMConfig.layers, help="VLM transformer depth (the expert matches it)")
+    g.add_argument("--heads", type=int, default=VLMConfig.heads, help="attention heads (VLM, expert and CAC)")
+    g.add_argument("--mlp-ratio", type=int, default=VLMConfig.mlp_ratio, help="every transformer MLP is D -> ratio*D -> D")
+    g.add_argument("--patch", type=int, default=VLMConfig.patch,
+                   help="pixels per image patch side: (64 / patch)^2 tokens per camera, plus its global token")
+    g.add_argument("--stem", type=int, nargs="+", default=list(VLMConfig.stem),
+                   help="channels of the stride-2 stem convs (patch must be 2^len(stem) times a whole number)")
+    g.add_argument("--mem-self-frac", type=float, default=PolicyConfig.mem_self_frac,
+                   help="fraction of samples trained with the VLM's own z_hat (not z_oat) as the expert's memory")
+    g.add_argument("--ground-weight", type=float, default=PolicyConfig.ground_weight,
+                   help="weight of the VLM's grounding loss on the named objects' poses (0 = off, the paper's loss only)")
+    g.add_argument("--norm-quantile", type=float, default=PolicyConfig.norm_quantile,
+                   help="action normaliser range: the q / 1-q quantiles (openpi's q01/q99), or min/max with 0")
+    g.add_argument("--no-film", action="store_true", help="the instruction does not FiLM the conv stem (the paper's VLM)")
+    g.add_argument("--no-summary-adaln", action="store_true",
+                   help="the expert reads the VLM only through attention, not also its summary in adaLN (the paper's)")
+    g.add_argument("--latent-horizon", type=int, default=CHUNK,
+                   help="H_l: OAT encodes a[t:t+H_l] (the expert still predicts H_e = 10 actions; CAC-VLA Table 4)")
+    g.add_argument("--setting", default="plus", choices=("clean", "plus"),
+                   help="plus: demos in perturbed scenes drawn from the training ranges (sim_ur7e.PLUS_RANGES), "
+                        "LIBERO-Plus's supervised fine-tuning setting; clean: unperturbed scenes (zero-shot rows)")
+    g.add_argument("--image-norm", default=VLMConfig.image_norm, choices=("fixed", "channel"),
+                   help="VLM input scaling: channel = per-image, per-channel mean and spread (invariant to a light gain), "
+                        "or fixed grey levels to [-1, 1]")
+    g.add_argument("--plus-p", type=float, default=sim_ur7e.PLUS_P,
+                   help="plus setting: the chance each perturbation dimension is on in a demo scene")
+
+
+def lever_arguments(g):
+    g.add_argument("--consistency", type=float, default=None,
+                   help="weight of a loss pulling z_hat on a perturbed frame to a stop-gradient copy of its clean "
+                        f"twin's (SODA, arXiv 2011.13389; demos gain twins; 0 = off). Default, per --task: {CONSISTENCY} "
+                        "in the plus setting for a variant with latent queries, else 0")
+    g.add_argument("--align-twin", action="store_true", help="L_align on each frame's clean twin too (plus setting)")
+    g.add_argument("--summary-consistency", type=float, default=PolicyConfig.summary_consistency_weight,
+                   help="the same consistency on the VLM's pooled summary, which every variant reads (plus setting; 0 = off)")
+    g.add_argument("--word-pieces", type=int, default=VLMConfig.word_pieces,
+                   help="each word also reads up to this many of its character trigrams known from the training "
+                        "words, so an unseen word is more than <unk> (0 = whole words only)")
+    g.add_argument("--word-unk", type=float, default=0.0,
+                   help="word dropout: the chance that a training word is read as <unk> (its pieces stay)")
+    g.add_argument("--trust-gate", action="store_true",
+                   help="the VLM also predicts z_hat's log error variance, and the CAC gate reads it besides x "
+                        "(cac variant only; the paper's gate reads x alone)")
+    g.add_argument("--reword", type=float, default=0.0,
+                   help="chance that a training sample's instruction is swapped for another training wording of the "
+                        "same blocks (sim_ur7e.training_wordings; never a test wording; 0 = off)")
 
 
 # Numeric arguments and their ranges (low, high; None = unbounded), checked before any work.
