@@ -203,9 +203,43 @@ def decisive_comparison_table():
                                                 f"{DECISIVE_COMMIT}`).*")
 
 
+# CAC-VLA's CALVIN D-D table: success after 1..5 instructions, average length.
+PAPER_CALVIN = {"CAC-VLA": [0.915, 0.846, 0.783, 0.729, 0.671], "pi0.5": [0.898, 0.797, 0.722, 0.644, 0.578]}
+
+
+def chains_table():
+    """Chains of five on the test chains (results/chains.json, benchmarks/chains_study.py): the mean
+    over training seeds per commit and variant, the paired cac - baseline average length where both
+    ran, beside the paper's CALVIN rows."""
+    groups = {}
+    for r in load("chains.json"):
+        groups.setdefault((r["commit"], r["variant"]), []).append(r)
+    lines = ["| policy | trained at | seeds | 1 | 2 | 3 | 4 | 5 | Avg. Len. | own test episodes: pick_place / stack |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for (commit, variant), rs in sorted(groups.items()):
+        rates = np.mean([r["rates"] for r in rs], 0)
+        own = " / ".join(f"{np.mean([r['tasks'][t]['success'] for r in rs]):.0%}" for t in ("pick_place", "stack"))
+        lines.append(f"| {variant}, `--task all` | {commit} | {len(rs)} | " + " | ".join(f"{x:.1%}" for x in rates)
+                     + f" | **{rates.sum():.3f}** | {own} |")
+    for name, rates in PAPER_CALVIN.items():
+        lines.append(f"| paper: {name} (CALVIN D->D) | - | - | " + " | ".join(f"{x:.1%}" for x in rates)
+                     + f" | {sum(rates):.3f} | - |")
+    pairs = []
+    for commit in sorted({c for c, _ in groups}):
+        by = {v: {r["seed"]: np.array(r["completed"], float) for r in groups.get((commit, v), [])}
+              for v in ("cac", "baseline")}
+        if by["cac"] and by["baseline"] and seed_t_interval(by["cac"], by["baseline"])[3] >= 2:
+            m, lo, hi, n = seed_t_interval(by["cac"], by["baseline"])
+            pairs.append(f"At {commit}, cac minus baseline over {n} paired training seeds: average length "
+                         f"{m:+.3f} [{lo:+.3f}, {hi:+.3f}] (Student t, 95%).")
+    return "\n".join(lines) + "\n\n" + "".join(p + " " for p in pairs) + (
+        "*100 chains per run from test seed 10^6 (`python eval.py --chains 100`), and 100 of each task's own test "
+        "episodes; `python benchmarks/chains_study.py` (results/chains.json).*")
+
+
 BLOCKS = {"clean": clean_table, "plus": plus_table, "comparison": comparison_table, "params": params_line,
           "speed": speed_table, "default_plus": default_plus_table, "decisive": decisive_table,
-          "decisive_comparison": decisive_comparison_table}
+          "decisive_comparison": decisive_comparison_table, "chains": chains_table}
 
 
 def render(text):

@@ -50,3 +50,22 @@ def test_decisive_rows_wait_for_their_planned_seeds(monkeypatch):
     monkeypatch.setattr(report, "load", lambda name: records(8))
     full = report.decisive_comparison_table()
     assert "| stack | `baseline` | plus | 8 | **-" in full and "16 of the 42 runs recorded" in full
+
+
+def test_chains_table_pairs_variants_within_a_commit(monkeypatch):
+    """The chain table: one row per (commit, variant), the paper's rows beside, and cac minus
+    baseline only over seeds of one commit."""
+    import sys
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import report
+    tasks = {t: {"success": 0.5} for t in ("pick_place", "stack")}
+    rec = lambda v, s, commit, done: {"variant": v, "seed": s, "commit": commit, "completed": done, "tasks": tasks,
+                                      "rates": [sum(d >= k for d in done) / len(done) for k in range(1, 6)]}
+    recs = [rec("cac", s, "new", [3, 4, 5, 2 + s]) for s in range(3)] + \
+        [rec("baseline", s, "new", [1, 2, 3, 2]) for s in range(3)] + [rec("cac", 0, "old", [5, 5, 5, 5])]
+    monkeypatch.setattr(report, "load", lambda name: recs)
+    text = report.chains_table()
+    assert "| cac, `--task all` | new | 3 |" in text and "| cac, `--task all` | old | 1 |" in text
+    assert "paper: CAC-VLA (CALVIN D->D) | - | - | 91.5%" in text and "3.944" in text
+    assert "At new, cac minus baseline over 3 paired training seeds: average length +1.750 [" in text
+    assert "At old" not in text
