@@ -17,7 +17,7 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
-from ablation import decisive, paired_difference, reference, seed_outcomes, seed_t_interval, suite_averages, table  # noqa: E402
+from ablation import decisive, fmt_interval, paired_difference, reference, seed_outcomes, seed_t_interval, suite_averages, table  # noqa: E402
 from eval import DIMENSIONS, SUITE  # noqa: E402
 
 README = os.path.join(ROOT, "README.md")
@@ -119,9 +119,8 @@ def comparison_table(commit=MATRIX_COMMIT):
         strong = "**" if (avg[1] > 0 or avg[2] < 0) and avg[3] >= 3 and not waiting else ""
         row = f"`{key[1]}`" + (f", H_l = {key[2][2:]}" if key[2].startswith("hl") else "")
         seeds = f"{avg[3]} of {planned[key[:2]]}" if waiting else f"{avg[3]}"
-        lines.append(f"| {key[0]} | {row} | {name[key[2]]} | {seeds} | {strong}{avg[0]:+.1%} [{avg[1]:+.1%}, "
-                     f"{avg[2]:+.1%}]{strong} | [{boot[1]:+.1%}, {boot[2]:+.1%}] | {clean[0]:+.1%} [{clean[1]:+.1%}, "
-                     f"{clean[2]:+.1%}] | {miss or 'none'} |")
+        lines.append(f"| {key[0]} | {row} | {name[key[2]]} | {seeds} | {strong}{fmt_interval(avg)}{strong} | "
+                     f"[{boot[1]:+.1%}, {boot[2]:+.1%}] | {fmt_interval(clean)} | {miss or 'none'} |")
     return "\n".join(lines)
 
 
