@@ -1,7 +1,7 @@
 """One policy for every subtask, measured on chains of five (CALVIN's protocol), resumable.
 
     python benchmarks/chains_study.py --curve               # choose: chains by training steps (validation seeds)
-    python benchmarks/chains_study.py                        # the comparison: cac and baseline, 5 seeds each
+    python benchmarks/chains_study.py --steps N              # the comparison: cac and baseline, 5 seeds each
     python benchmarks/chains_study.py --analyse-only         # the tables from results/chains.json
 
 Every run trains `python train.py --task all --variant V --seed S [--steps N] <--extra>` into
@@ -36,7 +36,9 @@ from ablation import fmt_interval, seed_t_interval  # noqa: E402
 from checkpoint import git_commit  # noqa: E402
 from progress import machine_line  # noqa: E402
 
-SEEDS, VARIANTS, STEPS, CURVE_STEPS = 5, ("cac", "baseline"), 6000, (2000, 4000, 6000)
+# The curve's budgets at today's shape (a step costs ~0.4 of the old shape's, whose 6000 steps reached
+# 2.17); --steps picks the comparison's from it.
+SEEDS, VARIANTS, STEPS, CURVE_STEPS = 5, ("cac", "baseline"), 6000, (4000, 8000, 12000)
 
 
 def runs(args):
@@ -45,7 +47,7 @@ def runs(args):
     flags = lambda v, s, n: ["--variant", v, "--seed", str(s), "--steps", str(n)]
     if args.curve:
         return [(f"curve/cac/steps{n}", flags("cac", 0, n), 5 * 10**5, False) for n in CURVE_STEPS]
-    return [(f"all/{v}/s{s}", flags(v, s, STEPS), 10**6, True) for s in range(SEEDS) for v in VARIANTS]
+    return [(f"all/{v}/s{s}", flags(v, s, args.steps), 10**6, True) for s in range(SEEDS) for v in VARIANTS]
 
 
 def run_one(name, flags, seed0, per_task, args, results):
@@ -109,6 +111,7 @@ def main(argv=None):
     ap.add_argument("--curve", action="store_true", help=f"cac seed 0 at {CURVE_STEPS} steps, validation chains")
     ap.add_argument("--analyse-only", action="store_true", help="skip training; print the tables")
     ap.add_argument("--max-runs", type=int, default=None, help="stop after this many new runs (the rest next time)")
+    ap.add_argument("--steps", type=int, default=STEPS, help="policy steps of every comparison run (from the curve)")
     ap.add_argument("--chains", type=int, default=100, help="chains per run")
     ap.add_argument("--episodes", type=int, default=100, help="per-task test episodes per run (the comparison)")
     ap.add_argument("--extra", default="", help="more train.py flags for every run (the recipe), one string")
@@ -121,7 +124,7 @@ def main(argv=None):
     args.commit = git_commit(args.code)
     results = json.load(open(args.results)) if os.path.exists(args.results) else []
     if not args.analyse_only:
-        todo = [r for r in runs(args) if not any(x["run"] == r[0] and x["extra"] == args.extra
+        todo = [r for r in runs(args) if not any(x["run"] == r[0] and x["flags"] == r[1] and x["extra"] == args.extra
                                                  and x.get("commit") == args.commit for x in results)]
         for name, flags, seed0, per_task in todo[:args.max_runs]:
             print(f"== {name} at {args.commit}", flush=True)
@@ -130,12 +133,14 @@ def main(argv=None):
 
 
 def report(results):
-    """analyse() per commit and recipe: records of different commits or --extra never pair."""
+    """analyse() per commit and recipe: records of different commits, --extra or --steps never pair."""
     groups = {}
     for r in results:
-        groups.setdefault((r.get("commit", "?"), r.get("extra", "")), []).append(r)
-    return "\n\n".join(f"## commit {c}" + (f", extra `{e}`" if e else "") + f"\n\n{analyse(rs)}"
-                       for (c, e), rs in groups.items())
+        steps = r["flags"][5] if r["run"].startswith("all/") else "curve"
+        groups.setdefault((r.get("commit", "?"), r.get("extra", ""), steps), []).append(r)
+    return "\n\n".join(f"## commit {c}" + (f", extra `{e}`" if e else "") + (f", {n} steps" if n != "curve" else
+                                                                                ", the curve") + f"\n\n{analyse(rs)}"
+                       for (c, e, n), rs in groups.items())
 
 
 if __name__ == "__main__":

@@ -212,7 +212,7 @@ def chains_table():
     ran, beside the paper's CALVIN rows."""
     groups = {}
     for r in load("chains.json"):
-        groups.setdefault((r["commit"], r["variant"]), []).append(r)
+        groups.setdefault((f"{r['commit']}, {r['flags'][5]} steps", r["variant"]), []).append(r)
     lines = ["| policy | trained at | seeds | 1 | 2 | 3 | 4 | 5 | Avg. Len. | own test episodes: pick_place / stack |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for (commit, variant), rs in sorted(groups.items()):

@@ -244,6 +244,7 @@ def test_chain_study_never_pairs_across_commits():
     """A chain record of another commit is neither done at this one nor paired with it."""
     import chains_study as CS
     rec = lambda v, s, commit, done: {"run": f"all/{v}/s{s}", "variant": v, "seed": s, "extra": "", "commit": commit,
+                                      "flags": ["--variant", v, "--seed", str(s), "--steps", "6000"],
                                       "rates": [float((np.array(done) >= k).mean()) for k in range(1, 6)],
                                       "completed": done, "phases_min": {"policy": 9.0}, "machine": "CPU, 2 threads"}
     recs = [rec("cac", 0, "old", [5, 5]), rec("baseline", 0, "new", [0, 0]), rec("cac", 1, "new", [1, 1]),
@@ -251,6 +252,8 @@ def test_chain_study_never_pairs_across_commits():
     text = CS.report(recs)
     assert "## commit old" in text and "## commit new" in text
     assert "over 1 paired seeds" in text.split("## commit new")[1]          # seed 1 only: seed 0's cac is old
+    longer = [dict(r, flags=r["flags"][:5] + ["12000"]) if r["variant"] == "baseline" else r for r in recs]
+    assert "paired seeds" not in CS.report(longer)        # 6000-step cac never pairs with a 12000-step baseline
 
 
 def test_a_run_folder_of_another_commit_is_refused(tmp_path):

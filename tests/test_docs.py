@@ -60,12 +60,13 @@ def test_chains_table_pairs_variants_within_a_commit(monkeypatch):
     import report
     tasks = {t: {"success": 0.5} for t in ("pick_place", "stack")}
     rec = lambda v, s, commit, done: {"variant": v, "seed": s, "commit": commit, "completed": done, "tasks": tasks,
+                                      "flags": ["--variant", v, "--seed", str(s), "--steps", "6000"],
                                       "rates": [sum(d >= k for d in done) / len(done) for k in range(1, 6)]}
     recs = [rec("cac", s, "new", [3, 4, 5, 2 + s]) for s in range(3)] + \
         [rec("baseline", s, "new", [1, 2, 3, 2]) for s in range(3)] + [rec("cac", 0, "old", [5, 5, 5, 5])]
     monkeypatch.setattr(report, "load", lambda name: recs)
     text = report.chains_table()
-    assert "| cac, `--task all` | new | 3 |" in text and "| cac, `--task all` | old | 1 |" in text
+    assert "| cac, `--task all` | new, 6000 steps | 3 |" in text and "| cac, `--task all` | old, 6000 steps | 1 |" in text
     assert "paper: CAC-VLA (CALVIN D->D) | - | - | 91.5%" in text and "3.944" in text
-    assert "At new, cac minus baseline over 3 paired training seeds: average length +1.750 [" in text
+    assert "At new, 6000 steps, cac minus baseline over 3 paired training seeds: average length +1.750 [" in text
     assert "At old" not in text
