@@ -92,7 +92,31 @@ def decisive_table():
     """The comparison at DECISIVE_COMMIT, every variant; "k of n" while seeds are still to come."""
     if not matrix(DECISIVE_COMMIT)[1]:
         return f"*No run of the comparison at {DECISIVE_COMMIT} is recorded yet.*"
-    return plus_table(DECISIVE_COMMIT, ("cac", "no_gate", "no_latent", "baseline"))
+    return plus_table(DECISIVE_COMMIT, ("cac", "no_gate", "no_latent", "baseline")) + "\n\n" + targets_lines()
+
+
+def targets_lines():
+    """The robust-latent targets against cac's means at DECISIVE_COMMIT: every dimension >= 80%, the
+    average >= 90%, clean and grounding >= 95%, and cac - baseline's seed-level interval above -1 point."""
+    per, rows = matrix(DECISIVE_COMMIT)
+    mark = lambda ok: "met" if ok else "missed"
+    lines = []
+    for task in sorted({k[0] for k in rows}):
+        key = (task, "cac", "plus")
+        if key not in rows or not seed_outcomes(per, key, "Avg."):
+            continue
+        mean = lambda c: np.mean([v.mean() for v in per[c][key].values()])
+        low = min(DIMENSIONS, key=mean)
+        avg = np.mean(suite_averages(per, key))
+        gap = seed_t_interval(seed_outcomes(per, (task, "baseline", "plus"), "Avg."), seed_outcomes(per, key, "Avg."))
+        level = (f"cac - baseline's lower end {-gap[2]:+.1%} (> -1 point: {mark(-gap[2] > -0.01)})" if gap and gap[3] > 1
+                 else "cac - baseline: one seed, no interval")
+        bars = min(mean("Clean"), mean("Grounding")) >= 0.95
+        lines.append(f"- {task}, cac over {len(per['Clean'][key])} seed(s): average {avg:.1%} (>= 90%: "
+                     f"{mark(avg >= 0.9)}); lowest dimension {low.lower()} {mean(low):.0%} (>= 80%: "
+                     f"{mark(mean(low) >= 0.8)}); clean {mean('Clean'):.0%} and grounding {mean('Grounding'):.0%} "
+                     f"(>= 95%: {mark(bars)}); {level}.")
+    return "The targets, read from the same records:\n\n" + "\n".join(lines)
 
 
 def comparison_table(commit=MATRIX_COMMIT):
