@@ -190,6 +190,12 @@ def load_or_make_demos(args, log):
     return data, key
 
 
+def relative_chunks(data, policy, horizon):
+    """Chunks a[t:t+horizon] relative to the pose at t, and their masks."""
+    chunks, masks = make_chunks(data, horizon)
+    return policy.to_relative(chunks, policy.origin(torch.from_numpy(data["state"]))), masks
+
+
 def make_chunks(data, horizon):
     """Action chunk a[t:t+H] for every frame, padded with the episode's last action and masked."""
     ep, acts = data["episode"], data["actions"]

@@ -1,8 +1,10 @@
 """The machine side of a training run, kept out of train.py's pipeline: the device and DDP,
 caches built by one rank, temp files an interrupted save left, several optimisers stepped as
-one, timing a step, command-line ranges, and how bad input at the command line is refused.
+one, timing a step, the steps a --minutes budget buys, command-line ranges, and how bad input
+at the command line is refused.
 """
 import glob
+import json
 import os
 import sys
 import time
@@ -11,6 +13,7 @@ import torch
 import torch.distributed as dist
 
 import sim_ur7e
+from demos import get_batch
 from expert import CACPolicy, PolicyConfig
 from oat import OAT, OATConfig
 from vlm import VLMConfig
@@ -116,6 +119,34 @@ def forecast_minutes(args, device, demos_cached, oat_cached, chunk):
     return {"demos": 0 if demos_cached else args.demos * episode / 2 / 60,      # two worker processes
             "oat": 0 if oat_cached else args.oat_steps * oat_step / 60, "policy": args.steps * step / 60,
             "eval": args.eval_episodes * 2 * episode / 60}
+
+
+def budget_steps(policy, tensors, args, elapsed_s, ckpt_path, device, make_optimizer):
+    """--minutes: the steps that fill what the budget leaves after the demos, the tokenizer and the
+    final check, from a few training steps timed here on a throwaway copy (the run's RNG streams
+    untouched; make_optimizer(policy, args) is train.py's). A resumed run keeps the steps its
+    checkpoint was started with."""
+    if args.resume and os.path.exists(ckpt_path):
+        return json.loads(torch.load(ckpt_path, map_location="cpu", weights_only=True)["config"])["run"]["steps"], 0.0
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+        copy = CACPolicy(policy.cfg).to(device)
+        copy.load_state_dict(policy.state_dict())
+        opt, g = make_optimizer(copy, args), torch.Generator().manual_seed(1)
+
+        def step():
+            i = torch.randint(len(tensors["images"]), (args.batch_size,), generator=g)
+            loss = copy(get_batch(tensors, i, g, args, device))[1]
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        # Ten steps, not three: the twins in a batch vary in number, and a three-step mean read 98-123 ms
+        # for the same run, which left a 6-minute budget at 4.9 minutes of policy training.
+        step_s = timed(step, 10) * 1.05                               # + clipping, the EMA and checkpoints
+    left = args.minutes * 60 - elapsed_s - 1.5 * args.eval_episodes     # ~1.5 s an episode for the final check
+    if left < 10 * step_s:
+        refuse(f"--minutes {args.minutes} leaves no time to train: the demos and the tokenizer took "
+               f"{elapsed_s / 60:.1f} min and a step takes {step_s:.2f} s here")
+    return int(left / step_s), step_s
 
 
 def recipe_of(run):

@@ -25,12 +25,12 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel as DDP
 
 import sim_ur7e
-from demos import demo_cache, get_batch, load_or_make_demos, make_chunks, rewordings, training_tensors
+from demos import demo_cache, get_batch, load_or_make_demos, relative_chunks, rewordings, training_tensors
 from chain_eval import evaluate_chains
 from progress import Progress, machine_line
 from rollout import evaluate
-from runtime import (Optimizers, check_ranges, expected_success, forecast_minutes, on_rank0_first, refuse,
-                     remove_stale_temp_files, setup_device, timed)
+from runtime import (Optimizers, budget_steps, check_ranges, expected_success, forecast_minutes, on_rank0_first,
+                     refuse, remove_stale_temp_files, setup_device)
 from checkpoint import FORMAT, config_from_json, git_commit, load_policy, save_atomic
 from expert import VARIANTS, CACPolicy, PolicyConfig
 from oat import OAT, OATConfig
@@ -180,12 +180,6 @@ def build_policy(args, data, device):
     chunks, masks = relative_chunks(data, policy, CHUNK)
     policy.normalizer.fit(chunks[masks].to(device))          # stats of what the model predicts: relative chunks
     return policy, chunks, masks
-
-
-def relative_chunks(data, policy, horizon):
-    """Chunks a[t:t+horizon] relative to the pose at t, and their masks."""
-    chunks, masks = make_chunks(data, horizon)
-    return policy.to_relative(chunks, policy.origin(torch.from_numpy(data["state"]))), masks
 
 
 # ------------------------------------------------------------ 3. the frozen OAT tokenizer
@@ -358,33 +352,6 @@ def train_loop(trainer, model, tensors, args, log_f, log):
 
 
 # ---------------------------------------------------------- the pipeline (5: eval.evaluate)
-def budget_steps(policy, tensors, args, elapsed_s, ckpt_path, device):
-    """--minutes: the steps that fill what the budget leaves after the demos, the tokenizer and the
-    final check, from a few training steps timed here on a throwaway copy (the run's RNG streams
-    untouched). A resumed run keeps the steps its checkpoint was started with."""
-    if args.resume and os.path.exists(ckpt_path):
-        return json.loads(torch.load(ckpt_path, map_location="cpu", weights_only=True)["config"])["run"]["steps"], 0.0
-    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
-        copy = CACPolicy(policy.cfg).to(device)
-        copy.load_state_dict(policy.state_dict())
-        opt, g = make_optimizer(copy, args), torch.Generator().manual_seed(1)
-
-        def step():
-            i = torch.randint(len(tensors["images"]), (args.batch_size,), generator=g)
-            loss = copy(get_batch(tensors, i, g, args, device))[1]
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-        # Ten steps, not three: the twins in a batch vary in number, and a three-step mean read 98-123 ms
-        # for the same run, which left a 6-minute budget at 4.9 minutes of policy training.
-        step_s = timed(step, 10) * 1.05                               # + clipping, the EMA and checkpoints
-    left = args.minutes * 60 - elapsed_s - 1.5 * args.eval_episodes     # ~1.5 s an episode for the final check
-    if left < 10 * step_s:
-        refuse(f"--minutes {args.minutes} leaves no time to train: the demos and the tokenizer took "
-               f"{elapsed_s / 60:.1f} min and a step takes {step_s:.2f} s here")
-    return int(left / step_s), step_s
-
-
 def say_expected_success(args, log):
     """The success this many steps gave in the measured budget curve, if it covers this recipe."""
     got = expected_success(args.task, args.steps, run_key(args), defaults=run_key(parse_args(["--task", args.task])))
@@ -426,7 +393,8 @@ def main(argv=None):
     tensors.update(rewordings(data, policy.vlm.tokenizer, args))
     del oat, data
     if args.minutes > 0:
-        steps = [budget_steps(policy, tensors, args, time.time() - t_start, os.path.join(run_dir, "ckpt.pt"), device)]
+        steps = [budget_steps(policy, tensors, args, time.time() - t_start, os.path.join(run_dir, "ckpt.pt"), device,
+                              make_optimizer)]
         if world > 1:
             dist.broadcast_object_list(steps, src=0)                  # every rank trains as many steps
         args.steps, step_s = steps[0]
