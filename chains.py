@@ -9,10 +9,22 @@ A subtask is a tuple (kind, a, b):
   ("unstack", a, b)        put block a, now resting on block b, on the table
 Preconditions: a is clear (nothing on it) and not in the basket; for stack, b is clear, not in
 the basket, not a itself nor what a already rests on, and a tower holds at most three blocks.
-sim_ur7e.UR7eEnv(task="chain") builds the scene, reads this state back from the physics and
-judges a subtask by it; this file imports nothing from the project.
+
+The model's functions take and return plain dicts. Below them, three functions put the chain
+world into a sim_ur7e.UR7eEnv(task="chain"), as plus.py's perturbations do: build_scene (the
+start as towers, and the chain), begin (a subtask's goal) and read_scene (the state read back
+from the physics, by which a subtask is judged). This file imports the scene's geometry
+(scene_ur7e.py), never sim_ur7e.py.
 """
-import numpy as np
+import math
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported: offscreen rendering on CPU (Mesa)
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+import plus  # noqa: E402
+from scene_ur7e import BASKET_IN, BASKET_WALL, BLOCK_X, BLOCK_Y, COLOURS, HALF  # noqa: E402
 
 BLOCKS = ("red", "green", "blue", "yellow")       # sim_ur7e.COLOURS, in its order
 KINDS = ("pick_place", "stack", "unstack")
@@ -93,6 +105,66 @@ def towers(state):
                 tower.append(on(state, tower[-1]))
             out.append(tower)
     return out, [x for x in state if state[x] == "basket"]
+
+
+# ---------------------------------------------------------------- the chain world in the sim
+def build_scene(env, rng):
+    """Four blocks and the basket in env; the symbolic start (initial_state) built as towers;
+    the chain of five subtasks it allows; the first of them set."""
+    start = initial_state(rng)
+    env.active = [c for c in COLOURS if start[c] == "table"]     # _place_objects spreads what stands on the table
+    env._place_objects(rng)
+    env.active = list(COLOURS)
+    for c, below in start.items():
+        if below != "table":                  # a tower: on its base, nudged, turned a little
+            a, b = env._block_q[c], env._block_q[below]
+            xy = env.data.qpos[b:b + 2] + rng.uniform(-0.004, 0.004, 2)
+            yaw = rng.uniform(-0.3, 0.3)
+            env.data.qpos[a:a + 7] = [*xy, 3 * HALF, math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)]
+    env.symbolic, env._chain_rng = start, np.random.default_rng(rng.integers(2**32))
+    env.chain = sample_chain(rng, start)
+    begin(env, env.chain[0])
+
+
+def begin(env, sub):
+    """Set subtask sub = (kind, a, b) as env's one to do now (its wording comes after): its goal
+    state, and where the block should go (unstack: a free spot on the table; pick_place: the
+    basket's quarter farthest from what lies in it)."""
+    env.kind, env.target, env.base_block = sub
+    env.goal_state = apply(env.symbolic, sub)
+    env._start_z = env.block_pose(env.target)[0][2]
+    others = [env.block_pose(c)[0] for c in COLOURS if c != env.target]
+    rng = env._chain_rng
+    if env.kind == "unstack":
+        spots = [(o[:2], 0.03) for o in others] + [(env.basket_xy, BASKET_IN + 0.04)]
+        xy = plus.free_spot(rng, lambda: np.array([rng.uniform(*BLOCK_X), rng.uniform(*BLOCK_Y)]), spots)
+        env._goal_xy = xy if xy is not None else np.array([np.mean(BLOCK_X), np.mean(BLOCK_Y)])
+    elif env.kind == "pick_place":
+        corners = [env.basket_xy + 0.03 * np.array(c) for c in ((1, 1), (1, -1), (-1, 1), (-1, -1))]
+        inside = [o[:2] for o in others if np.all(np.abs(o[:2] - env.basket_xy) < BASKET_IN)]
+        env._goal_xy = max(corners, key=lambda q: min([np.linalg.norm(q - o) for o in inside] or [1.0]))
+
+
+def read_scene(env):
+    """What each block of env rests on, read from the physics as this file spells it: "table",
+    "basket", a block's colour, or None (held, tilted, fallen off)."""
+    pose = {c: env.block_pose(c)[0] for c in COLOURS}
+    out = {}
+    for c, p in pose.items():
+        a = env._block_q[c]
+        R = np.zeros(9)
+        mujoco.mju_quat2Mat(R, env.data.qpos[a + 3:a + 7])
+        upright = np.abs(R.reshape(3, 3)[2]).max() > 0.97          # some face within ~14 deg of up
+        if np.all(np.abs(p[:2] - env.basket_xy) < BASKET_IN) and p[2] < BASKET_WALL + HALF:
+            out[c] = "basket"
+        elif not upright:
+            out[c] = None
+        elif abs(p[2] - HALF) < 0.006:
+            out[c] = "table"
+        else:
+            out[c] = next((b for b, q in pose.items() if b != c and np.linalg.norm(p[:2] - q[:2]) < HALF
+                           and abs(p[2] - q[2] - 2 * HALF) < 0.006), None)
+    return out
 
 
 if __name__ == "__main__":

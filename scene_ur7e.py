@@ -1,6 +1,7 @@
 """The UR7e tabletop scene as MJCF, built from primitive geoms (no meshes, no downloads), and
-the arm's DH kinematics. sim_ur7e.py compiles it into the world it simulates; this file knows
-nothing of tasks, episodes or models.
+the arm's kinematics (DH forward, and the damped-least-squares IK the sim steps with).
+sim_ur7e.py compiles it into the world it simulates; this file knows nothing of episodes or
+models.
 
 The arm is the UR7e's exact kinematic chain (UR7e = UR5e kinematics with a 7.5 kg payload and
 850 mm reach; DH parameters below). A two-finger parallel gripper sits on the tool flange with
@@ -10,10 +11,13 @@ and the layout perturbation's distractors wait parked out of view until a reset 
     python scene_ur7e.py      # the model's size, and DH forward kinematics against MuJoCo's
 """
 import math
+import os
 
-import numpy as np
+os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported: offscreen rendering on CPU (Mesa)
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
 
-import plus  # the table textures and distractor shapes the perturbations need (plus.py imports no project file)
+import plus  # noqa: E402  (the table textures and distractor shapes the perturbations need; it imports no project file)
 
 COLOURS = {"red": (0.85, 0.1, 0.1), "green": (0.1, 0.7, 0.15), "blue": (0.1, 0.25, 0.9), "yellow": (0.95, 0.85, 0.1)}
 ARM_JOINTS = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint",
@@ -30,6 +34,7 @@ ACTION_LOW = np.array([0.25, -0.35, 0.005, -math.pi / 2, 0.0])
 ACTION_HIGH = np.array([0.75, 0.35, 0.45, math.pi / 2, 1.0])
 HOME_TCP = np.array([0.45, 0.0, 0.25])
 PARK = np.array([-2.0, 2.0, HALF])                   # unused blocks wait out of view
+BLOCK_X, BLOCK_Y = (0.35, 0.58), (-0.2, 0.12)      # training range of block centres
 
 
 def dh_forward(q):
@@ -41,6 +46,37 @@ def dh_forward(q):
         T = T @ np.array([[ct, -st * ca, st * sa, DH_A[i] * ct], [st, ct * ca, -ct * sa, DH_A[i] * st],
                           [0, sa, ca, DH_D[i]], [0, 0, 0, 1]])
     return T
+
+
+def solve_ik(m, d, arm_q, arm_v, site, q, pos, yaw, iters=8):
+    """Damped least squares on the 6-D pose error of `site` (position + tool-down orientation at
+    `yaw`), from arm joints q (qpos indices arm_q, dof indices arm_v), on scratch data d."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    R_des = np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])  # columns: x=(c,s,0), y=(s,-c,0), z=down
+    q = q.copy()
+    jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+    for _ in range(iters):
+        d.qpos[arm_q] = q
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        R = d.site_xmat[site].reshape(3, 3)
+        err = np.concatenate([pos - d.site_xpos[site], 0.5 * np.cross(R, R_des, axisb=0, axisa=0).sum(0)])
+        if np.abs(err).max() < 1e-5:
+            break
+        mujoco.mj_jacSite(m, d, jp, jr, site)
+        J = np.vstack([jp, jr])[:, arm_v]                                        # (6, 6)
+        q += J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(6), err)
+    return q
+
+
+def flange_in_base(m, d, arm_q, q):
+    """The model's forward kinematics: the tool flange pose (p (3,), R (3, 3)) in the `base` body's
+    frame for arm joints q (qpos indices arm_q), on scratch data d (compare with dh_forward)."""
+    d.qpos[arm_q] = q
+    mujoco.mj_kinematics(m, d)
+    b, f = m.body("base").id, m.site("flange").id
+    Rb = d.xmat[b].reshape(3, 3)
+    return Rb.T @ (d.site_xpos[f] - d.xpos[b]), Rb.T @ d.site_xmat[f].reshape(3, 3)
 
 
 def _block_xml(name, rgb):
@@ -123,20 +159,14 @@ def build_xml(image_size=64):
 </mujoco>"""
 
 if __name__ == "__main__":
-    import os
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    import mujoco
     m = mujoco.MjModel.from_xml_string(build_xml())
     d = mujoco.MjData(m)
     rng = np.random.default_rng(0)
     worst = 0.0
+    arm_q = [m.joint(j).qposadr[0] for j in ARM_JOINTS]
     for _ in range(100):                     # random arm poses: DH flange position vs the model's
         q = rng.uniform(-math.pi, math.pi, 6)
-        d.qpos[[m.joint(j).qposadr[0] for j in ARM_JOINTS]] = q
-        mujoco.mj_kinematics(m, d)
-        b, f = m.body("base").id, m.site("flange").id
-        Rb = d.xmat[b].reshape(3, 3)
-        worst = max(worst, np.abs(Rb.T @ (d.site_xpos[f] - d.xpos[b]) - dh_forward(q)[:3, 3]).max())
+        worst = max(worst, np.abs(flange_in_base(m, d, arm_q, q)[0] - dh_forward(q)[:3, 3]).max())
     print(f"scene: {m.nbody} bodies, {m.njnt} joints, {m.ngeom} geoms, {m.nu} actuators, cameras "
           f"{[m.camera(i).name for i in range(m.ncam)]}")
     print(f"DH forward kinematics against MuJoCo's over 100 random arm poses: worst flange error {worst:.1e} m")

@@ -37,13 +37,13 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering on CPU (Mesa)
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-import chains  # noqa: E402  (the chain world's symbolic model; it never imports this file)
+import chains  # noqa: E402  (the chain world, built and read in this one; it never imports this file)
 import plus  # noqa: E402  (the LIBERO-Plus perturbations; plus.py never imports this file)
 from plus import EVAL_ONLY, PERTURBATIONS, PLUS_P, PLUS_RANGES, plus_draw, random_unit  # noqa: E402,F401  (re-exported)
 # The scene's geometry and MJCF (scene_ur7e.py) and the scripted expert (scripted_ur7e.py) live in
 # their own files; the names below are re-exported, so `from sim_ur7e import ScriptedExpert` holds.
-from scene_ur7e import (ACTION_HIGH, ACTION_LOW, ARM_JOINTS, BASKET_IN, BASKET_WALL, COLOURS,  # noqa: E402
-                        FINGER_OPEN, HALF, HOME_TCP, PARK, build_xml)
+from scene_ur7e import (ACTION_HIGH, ACTION_LOW, ARM_JOINTS, BASKET_IN, BASKET_WALL, BLOCK_X, BLOCK_Y,  # noqa: E402
+                        COLOURS, FINGER_OPEN, HALF, HOME_TCP, PARK, build_xml, flange_in_base, solve_ik)
 from scripted_ur7e import ScriptedExpert, run_chain, run_episode  # noqa: E402,F401
 
 TASKS = ("pick_place", "stack")
@@ -58,7 +58,6 @@ TEMPLATES = {
     "unstack": ["put the {a} block on the table", "take the {a} block off the {b} block",
                 "place the {a} block back on the table"],
 }
-BLOCK_X, BLOCK_Y = (0.35, 0.58), (-0.2, 0.12)      # training range of block centres
 # Episode seeds (one seed, one scene and one expert trajectory) in three disjoint ranges:
 # training demos below 5 * 10^5 (training_seeds), choices made on validation seeds from
 # 5 * 10^5, results reported on test seeds from 10^6.
@@ -96,8 +95,6 @@ def training_wordings(task):
 def plus_wordings(task, split):
     """The plus grammar's `split` instructions for `task` (plus.plus_wordings)."""
     return plus.plus_wordings(task, split, TEMPLATES[task])
-
-
 
 
 @dataclass
@@ -152,34 +149,12 @@ class UR7eEnv:
 
     # ---------------------------------------------------------------- kinematics
     def _solve_ik(self, q, pos, yaw, iters=8):
-        """Damped least squares on the 6-D TCP pose error (position + tool-down orientation)."""
-        d, m = self._ik, self.model
-        c, s = math.cos(yaw), math.sin(yaw)
-        R_des = np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])  # columns: x=(c,s,0), y=(s,-c,0), z=down
-        q = q.copy()
-        jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
-        for _ in range(iters):
-            d.qpos[self._arm_q] = q
-            mujoco.mj_kinematics(m, d)
-            mujoco.mj_comPos(m, d)
-            R = d.site_xmat[self._tcp].reshape(3, 3)
-            err = np.concatenate([pos - d.site_xpos[self._tcp], 0.5 * np.cross(R, R_des, axisb=0, axisa=0).sum(0)])
-            if np.abs(err).max() < 1e-5:
-                break
-            mujoco.mj_jacSite(m, d, jp, jr, self._tcp)
-            J = np.vstack([jp, jr])[:, self._arm_v]                                   # (6, 6)
-            q += J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(6), err)
-        return q
+        """Joint angles that put the TCP at pos, yaw and pointing down (scene_ur7e.solve_ik)."""
+        return solve_ik(self.model, self._ik, self._arm_q, self._arm_v, self._tcp, q, pos, yaw, iters)
 
     def flange_in_base(self, q):
-        """Model forward kinematics: tool flange pose (p (3,), R (3, 3)) in the `base` body's
-        frame for arm joints q, computed on scratch data (compare with scene_ur7e.dh_forward)."""
-        m, d = self.model, self._ik
-        d.qpos[self._arm_q] = q
-        mujoco.mj_kinematics(m, d)
-        b, f = m.body("base").id, m.site("flange").id
-        Rb = d.xmat[b].reshape(3, 3)
-        return Rb.T @ (d.site_xpos[f] - d.xpos[b]), Rb.T @ d.site_xmat[f].reshape(3, 3)
+        """The tool flange pose in the `base` frame for arm joints q (scene_ur7e.flange_in_base)."""
+        return flange_in_base(self.model, self._ik, self._arm_q, q)
 
     def tcp_pose(self):
         R = self.data.site_xmat[self._tcp].reshape(3, 3)
@@ -212,7 +187,7 @@ class UR7eEnv:
         if self.task == "chain":
             p.pop("layout", None)                   # layout moves the named block: no sense in a chain
             self.perturbed.pop("layout", None)
-            self._reset_chain(rng)
+            chains.build_scene(self, rng)
         else:
             self._place_objects(rng)
         q0 = self.home_q + rng.uniform(-1, 1, 6) * 0.03
@@ -246,41 +221,7 @@ class UR7eEnv:
         self.canonical_instruction = canonical.format(a=self.target, b=self.base_block, c=other[0])
         self.slots = {"a": self.target, "b": self.base_block, "c": other[0]}     # what the wording's {a} {b} {c} name
 
-    # ---------------------------------------------------------------- the chain world (task="chain")
-    def _reset_chain(self, rng):
-        """Four blocks and the basket; the symbolic start (chains.initial_state) built as towers;
-        the chain of five subtasks it allows; the first of them set."""
-        start = chains.initial_state(rng)
-        on_table = [c for c in COLOURS if start[c] == "table"]
-        self.active = on_table                    # _place_objects spreads what stands on the table
-        self._place_objects(rng)
-        self.active = list(COLOURS)
-        for c, below in start.items():
-            if below != "table":                  # a tower: on its base, nudged, turned a little
-                a, b = self._block_q[c], self._block_q[below]
-                xy = self.data.qpos[b:b + 2] + rng.uniform(-0.004, 0.004, 2)
-                yaw = rng.uniform(-0.3, 0.3)
-                self.data.qpos[a:a + 7] = [*xy, 3 * HALF, math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)]
-        self.symbolic, self._chain_rng = start, np.random.default_rng(rng.integers(2**32))
-        self.chain = chains.sample_chain(rng, start)
-        self._begin(self.chain[0])
-
-    def _begin(self, sub):
-        """Set subtask sub = (kind, a, b) as the one to do now (its wording comes after)."""
-        self.kind, self.target, self.base_block = sub
-        self.goal_state = chains.apply(self.symbolic, sub)
-        self._start_z = self.block_pose(self.target)[0][2]
-        others = [self.block_pose(c)[0] for c in COLOURS if c != self.target]
-        if self.kind == "unstack":                # a free spot on the table, clear of blocks and basket
-            spots = [(o[:2], 0.03) for o in others] + [(self.basket_xy, BASKET_IN + 0.04)]
-            xy = plus.free_spot(self._chain_rng, lambda: np.array([self._chain_rng.uniform(*BLOCK_X),
-                                                                    self._chain_rng.uniform(*BLOCK_Y)]), spots)
-            self._goal_xy = xy if xy is not None else np.array([np.mean(BLOCK_X), np.mean(BLOCK_Y)])
-        elif self.kind == "pick_place":           # the basket's quarter farthest from what lies in it
-            corners = [self.basket_xy + 0.03 * np.array(c) for c in ((1, 1), (1, -1), (-1, 1), (-1, -1))]
-            inside = [o[:2] for o in others if np.all(np.abs(o[:2] - self.basket_xy) < BASKET_IN)]
-            self._goal_xy = max(corners, key=lambda q: min([np.linalg.norm(q - o) for o in inside] or [1.0]))
-
+    # ---------------------------------------------------------------- the chain world (task="chain": chains.py)
     def next_subtask(self):
         """After a finished subtask, go on to the chain's next one in the same scene: the robot
         is not reset. Returns the observation with the new instruction. IndexError past the
@@ -293,31 +234,14 @@ class UR7eEnv:
                              f"{self.read_state()}, not {self.goal_state}; a chain stops at its first failure")
         self.subtask += 1
         self.symbolic = self.goal_state
-        self._begin(self.chain[self.subtask])
+        chains.begin(self, self.chain[self.subtask])
         self._word(TEMPLATES[self.kind][self._chain_rng.integers(len(TEMPLATES[self.kind]))])
         self.steps, self._stable, self.lifted = 0, 0, False
         return self._obs(), self._info(False)
 
     def read_state(self):
-        """What each block rests on, read from the physics as chains.py spells it: "table",
-        "basket", a block's colour, or None (held, tilted, fallen off)."""
-        pose = {c: self.block_pose(c)[0] for c in COLOURS}
-        out = {}
-        for c, p in pose.items():
-            a = self._block_q[c]
-            R = np.zeros(9)
-            mujoco.mju_quat2Mat(R, self.data.qpos[a + 3:a + 7])
-            upright = np.abs(R.reshape(3, 3)[2]).max() > 0.97          # some face within ~14 deg of up
-            if np.all(np.abs(p[:2] - self.basket_xy) < BASKET_IN) and p[2] < BASKET_WALL + HALF:
-                out[c] = "basket"
-            elif not upright:
-                out[c] = None
-            elif abs(p[2] - HALF) < 0.006:
-                out[c] = "table"
-            else:
-                out[c] = next((b for b, q in pose.items() if b != c and np.linalg.norm(p[:2] - q[:2]) < HALF
-                               and abs(p[2] - q[2] - 2 * HALF) < 0.006), None)
-        return out
+        """What each block rests on, read from the physics as chains.py spells it (chains.read_scene)."""
+        return chains.read_scene(self)
 
     def clear_height(self):
         """How high a carried block must pass to clear every other block (-inf outside the chain
