@@ -187,35 +187,6 @@ def speed_table():
     return "\n\n".join([pipeline_table(records)] + (["\n".join(ratios)] if ratios else []) + [note])
 
 
-def default_plus_table():
-    """The current default's plus suite on the test seeds, one training seed per task
-    (results/suite_plus_test_<task>_<commit>_s0.json), beside the previous default's seed range
-    and paired with its seed 0 over the same episodes (results/ablation.json)."""
-    records = [r for r in load("ablation.json") if r["commit"] == MATRIX_COMMIT and r["variant"] == "cac"
-               and r["kind"] == "plus"]
-    per, _ = matrix()
-    cols = ["Clean", *DIMENSIONS]
-    lines = ["| task | trained at | seed | " + " | ".join(cols) + " | Avg. | previous default's cac seeds at "
-             f"{MATRIX_COMMIT} | minus its seed 0, same episodes (bootstrap 95%) |", "|---" * (len(cols) + 6) + "|"]
-    for task in ("pick_place", "stack"):
-        path = os.path.join(ROOT, "results", f"suite_plus_test_{task}_{DEFAULT_AT[task]}_s0.json")
-        if not os.path.exists(path):
-            continue
-        c = load(os.path.basename(path))[0]["conditions"]
-        old = suite_averages(per, (task, "cac", "plus"))
-        by_seed = lambda outcomes: {o["seed"]: float(o["success"]) for o in outcomes}
-        new_o = {d: by_seed(c[d]["outcomes"]) for d in DIMENSIONS}
-        old_o = {r["condition"]: by_seed(r["outcomes"]) for r in records if r["task"] == task and r["seed"] == 0}
-        shared = {d: sorted(set(new_o[d]) & set(old_o[d])) for d in DIMENSIONS}
-        vec = lambda o: np.array([o[d][e] for d in DIMENSIONS for e in shared[d]])
-        m, lo, hi, _ = paired_difference({0: vec(new_o)}, {0: vec(old_o)})
-        lines.append(f"| {task} | {DEFAULT_AT[task]} | 0 | " + " | ".join(f"{c[d]['success']:.0%}" for d in cols)
-                     + f" | **{np.mean([c[d]['success'] for d in DIMENSIONS]):.1%}** | {min(old):.1%} - "
-                     f"{max(old):.1%} ({len(old)} seeds) | {m:+.1%} [{lo:+.1%}, {hi:+.1%}] |")
-    return "\n".join(lines) + ("\n\n*`python eval.py --suite plus --checkpoint <the pipeline run's checkpoint>` "
-                               "(test seeds, 100 episodes per condition); the range and seed 0: `results/ablation.json`.*")
-
-
 def decisive_comparison_table():
     """cac minus the other variants at DECISIVE_COMMIT (the README verdict's table)."""
     runs = {r["run"] for r in load("ablation.json") if r["commit"] == DECISIVE_COMMIT}
@@ -260,8 +231,8 @@ def chains_table():
         "episodes; `python benchmarks/chains_study.py` (results/chains.json).*")
 
 
-BLOCKS = {"clean": clean_table, "plus": plus_table, "comparison": comparison_table, "params": params_line,
-          "speed": speed_table, "default_plus": default_plus_table, "decisive": decisive_table,
+BLOCKS = {"clean": clean_table, "comparison": comparison_table, "params": params_line,
+          "speed": speed_table, "decisive": decisive_table,
           "decisive_comparison": decisive_comparison_table, "chains": chains_table}
 
 
