@@ -429,7 +429,13 @@ def main(argv=None):
             print(f"ablation: {name} ({len(done)} runs done)", flush=True)
             run_one(name, flags, args, results)
             done.add(name)
-    # Which commit the count and the figure speak for: this checkout's, or the one commit on record.
+            write_report(args, results, runs, quiet=True)      # a study stopped half way still has its tables
+    write_report(args, results, runs)
+
+
+def write_report(args, results, runs, quiet=False):
+    """The analysis per commit (printed unless quiet), results/<name>.md and the chart of the
+    commit the count speaks for: this checkout's, or the one commit on record."""
     commits = sorted({r.get("commit") for r in results}, key=lambda c: (c != args.commit, str(c)))   # this checkout first
     basis = args.basis or (commits[0] if commits and (commits[0] == args.commit or len(commits) == 1)
                            else args.commit)
@@ -441,7 +447,8 @@ def main(argv=None):
     study = "lever study" if args.levers else "comparison" if args.decisive else "matrix"
     report += (f"\n\nruns: {len(required) - len(left)} of the {len(required)} the {study} requires (commit {basis}); "
                f"next: {', '.join(left[:4]) or 'none'}{' ...' * (len(left) > 4)}")
-    print(report)
+    if not quiet:
+        print(report)
     with open(os.path.splitext(args.results)[0] + ".md", "w") as f:
         f.write(report + "\n")
     if any(r.get("commit") == basis for r in results):      # one chart per commit: a new study keeps the old one's
