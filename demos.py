@@ -25,13 +25,14 @@ import plus
 import scene_ur7e
 import scripted_ur7e
 import sim_ur7e
+import tasks_ur7e
 from progress import Progress
 from vlm import random_shifts, shift_images
 
 DATA_VERSION = 9          # bump when the demo format changes (9: slots)
-# Every file whose code makes a demo: the world, its scene, its expert, its perturbations and the
-# chain world's symbolic model. Their source is part of the cache key (demo_cache).
-SIM_MODULES = (sim_ur7e, scene_ur7e, scripted_ur7e, plus, chains)
+# Every file whose code makes a demo: the world, its scene, its expert, its tasks' wordings and
+# seeds, its perturbations and the chain world's symbolic model. Their source is part of the cache key (demo_cache).
+SIM_MODULES = (sim_ur7e, scene_ur7e, scripted_ur7e, tasks_ur7e, plus, chains)
 
 
 def generate_demos(task, seeds, setting="clean", plus_p=sim_ur7e.PLUS_P, image_size=64, noise=0.005, counter=None,

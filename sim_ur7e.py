@@ -3,8 +3,9 @@
 Everything is built from primitive geoms (scene_ur7e.py: no meshes, no downloads). The arm
 is an exact UR7e kinematic chain (UR7e = UR5e kinematics, 7.5 kg payload); a two-finger
 parallel gripper sits on the tool flange; two cameras (front, wrist). This file is the world
-itself: resets, physics steps, renders, success and the seed ranges. The scripted expert that
-makes the demos is scripted_ur7e.py; both are re-exported here.
+itself: resets, physics steps, renders and success. The scripted expert that makes the demos
+is scripted_ur7e.py, what each task says and its seed ranges tasks_ur7e.py; both are
+re-exported here.
 
 Shapes: H, W image height/width; S state dim (11); A action dim (5).
 
@@ -45,56 +46,16 @@ from plus import EVAL_ONLY, PERTURBATIONS, PLUS_P, PLUS_RANGES, plus_draw, rando
 from scene_ur7e import (ACTION_HIGH, ACTION_LOW, ARM_JOINTS, BASKET_IN, BASKET_WALL, BLOCK_X, BLOCK_Y,  # noqa: E402
                         COLOURS, FINGER_OPEN, HALF, HOME_TCP, PARK, build_xml, flange_in_base, solve_ik)
 from scripted_ur7e import ScriptedExpert, run_chain, run_episode  # noqa: E402,F401
+# The task names, instruction templates, vocabulary and seed ranges (tasks_ur7e.py), re-exported.
+from tasks_ur7e import (MAX_DEMOS, TASKS, TEMPLATES, TEST_SEED0, TRAIN_SEED_STRIDE, TRAIN_SEEDS,  # noqa: E402,F401
+                        VAL_SEED0, WORLDS, instruction_vocabulary, plus_wordings, training_seeds,
+                        training_wordings)
 
-TASKS = ("pick_place", "stack")
-# task="chain": one scene of four blocks and the basket in which subtasks follow one another
-# (chains.py: put a block in the basket, stack one on another, put one back on the table).
-WORLDS = TASKS + ("chain",)
-TEMPLATES = {
-    "pick_place": ["put the {a} block in the basket", "place the {a} block into the basket",
-                   "pick up the {a} block and drop it in the basket"],
-    "stack": ["stack the {a} block on the {b} block", "put the {a} block on top of the {b} block",
-              "place the {a} block onto the {b} block"],
-    "unstack": ["put the {a} block on the table", "take the {a} block off the {b} block",
-                "place the {a} block back on the table"],
-}
-# Episode seeds (one seed, one scene and one expert trajectory) in three disjoint ranges:
-# training demos below 5 * 10^5 (training_seeds), choices made on validation seeds from
-# 5 * 10^5, results reported on test seeds from 10^6.
-TRAIN_SEED_STRIDE, VAL_SEED0, TEST_SEED0 = 100_000, 500_000, 1_000_000
-TRAIN_SEEDS, MAX_DEMOS = range(10), TRAIN_SEED_STRIDE // 2
-
-
-def training_seeds(seed, demos):
-    """The scene seeds of `demos` training demonstrations for training seed `seed`. Seeds 0-4
-    start at seed * 10^5 and seeds 5-9 halfway between, at (seed - 5) * 10^5 + 5 * 10^4, so
-    ten training seeds of up to 5 * 10^4 demos each stay disjoint and below the validation
-    seeds (an 8-seed comparison needs seeds 5-7). Anything else is a ValueError."""
-    if seed not in TRAIN_SEEDS or not 1 <= demos <= MAX_DEMOS:
-        raise ValueError(f"training seed must be in 0..{TRAIN_SEEDS[-1]} and demos in 1..{MAX_DEMOS}, "
-                         f"got seed {seed} and {demos} demos")
-    start = (seed % 5) * TRAIN_SEED_STRIDE + (seed // 5) * MAX_DEMOS
-    return range(start, start + demos)
-
-
-def instruction_vocabulary(task="stack"):
-    """Every word of the training instructions (the VLM tokenizer's vocabulary): both tasks'
-    for a per-task policy, and the unstacking subtask's too for the chain world's ("all")."""
-    kinds = TASKS + (("unstack",) if task in ("all", "chain") else ())
-    wordings = [t for k in kinds for t in TEMPLATES[k]] + [t for k in kinds for t in plus_wordings(k, "train")]
-    words = {w for t in wordings for w in t.split() if "{" not in w}
-    return sorted(words | set(COLOURS))
-
-
-def training_wordings(task):
-    """Every wording a training instruction of `task` may take: the clean templates and the plus
-    grammar's training split (never a test wording)."""
-    return sorted(set(TEMPLATES[task]) | set(plus_wordings(task, "train")))
-
-
-def plus_wordings(task, split):
-    """The plus grammar's `split` instructions for `task` (plus.plus_wordings)."""
-    return plus.plus_wordings(task, split, TEMPLATES[task])
+# The world and every name re-exported above, which tests and tools import from here.
+__all__ = ["UR7eEnv", "SimConfig", "ScriptedExpert", "run_chain", "run_episode", "EVAL_ONLY", "PERTURBATIONS",
+           "PLUS_P", "PLUS_RANGES", "COLOURS", "ACTION_HIGH", "ACTION_LOW", "MAX_DEMOS", "TASKS", "TEMPLATES",
+           "TEST_SEED0", "TRAIN_SEED_STRIDE", "TRAIN_SEEDS", "VAL_SEED0", "WORLDS", "instruction_vocabulary",
+           "plus_wordings", "training_seeds", "training_wordings"]
 
 
 @dataclass

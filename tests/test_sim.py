@@ -315,6 +315,6 @@ def test_the_demo_cache_key_reads_every_project_file_the_world_is_made_of():
         return seen
 
     made_of = project_modules(S, {S})
-    assert {m.__name__ for m in made_of} >= {"sim_ur7e", "scene_ur7e", "scripted_ur7e", "plus", "chains"}
+    assert {m.__name__ for m in made_of} >= {"sim_ur7e", "scene_ur7e", "scripted_ur7e", "tasks_ur7e", "plus", "chains"}
     missing = made_of - set(demos.SIM_MODULES)
     assert not missing, f"demos.SIM_MODULES does not hash {sorted(m.__name__ for m in missing)}"
