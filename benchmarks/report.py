@@ -1,7 +1,7 @@
-"""Render README's result tables from results/*.json, so that no figure there is typed by hand.
+"""Render the result tables of README (and of docs/EXPERIMENTS.md) from results/*.json, so that no figure there is typed by hand.
 
-    python benchmarks/report.py           # rewrite every block between its markers in README.md
-    python benchmarks/report.py --check   # exit 1 if README differs from the rendering (a test runs this)
+    python benchmarks/report.py           # rewrite every block between its markers in README.md and docs/EXPERIMENTS.md
+    python benchmarks/report.py --check   # exit 1 if either differs from the rendering (a test runs this)
 
 A block sits between `<!-- report:NAME -->` and `<!-- /report:NAME -->`; NAME is a key of
 BLOCKS below. Each block names the results file and the command behind it.
@@ -234,6 +234,10 @@ def chains_table():
 BLOCKS = {"clean": clean_table, "comparison": comparison_table, "params": params_line,
           "speed": speed_table, "decisive": decisive_table,
           "decisive_comparison": decisive_comparison_table, "chains": chains_table}
+# Which blocks each document must hold: README today's figures, EXPERIMENTS the tables of the
+# history that README only sums up (the first matrix, at 5cb0408).
+EXPERIMENTS = os.path.join(ROOT, "docs", "EXPERIMENTS.md")
+DOCS = {README: set(BLOCKS) - {"comparison"}, EXPERIMENTS: {"comparison"}}
 
 
 def render(text):
@@ -245,22 +249,28 @@ def render(text):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--check", action="store_true", help="do not write; exit 1 if README.md differs from the rendering")
-    ap.add_argument("--readme", default=README, help="the Markdown file whose blocks are rendered")
+    ap.add_argument("--check", action="store_true", help="do not write; exit 1 if a document differs from the rendering")
+    ap.add_argument("--readme", default=None, help="render only this Markdown file (default: README.md and "
+                                                   "docs/EXPERIMENTS.md)")
     args = ap.parse_args(argv)
-    text = open(args.readme).read()
-    out = render(text)
-    missing = set(BLOCKS) - set(re.findall(r"<!-- report:(\w+) -->", text))
-    if missing:
-        raise SystemExit(f"{args.readme} lacks the block(s) {sorted(missing)}")
+    stale = []
+    for path in [args.readme] if args.readme else list(DOCS):
+        text = open(path).read()
+        out = render(text)
+        missing = DOCS.get(path, set()) - set(re.findall(r"<!-- report:(\w+) -->", text))
+        if missing:
+            raise SystemExit(f"{path} lacks the block(s) {sorted(missing)}")
+        if out == text:
+            continue
+        stale.append(path)
+        if not args.check:
+            with open(path, "w") as f:
+                f.write(out)
     if args.check:
-        if out != text:
-            print(f"{args.readme}: a rendered block differs from results/; run python benchmarks/report.py")
-            return 1
-        return 0
-    with open(args.readme, "w") as f:
-        f.write(out)
-    print(f"rendered {len(BLOCKS)} blocks into {args.readme}")
+        for path in stale:
+            print(f"{path}: a rendered block differs from results/; run python benchmarks/report.py")
+        return 1 if stale else 0
+    print(f"rendered into {', '.join(os.path.relpath(p, ROOT) for p in stale) or 'nothing (all current)'}")
     return 0
 
 

@@ -18,8 +18,12 @@ def test_readme_tables_are_the_rendering_of_results():
     sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
     import report
     text = open(os.path.join(ROOT, "README.md")).read()
-    assert set(re.findall(r"<!-- report:(\w+) -->", text)) == set(report.BLOCKS)
+    assert set(re.findall(r"<!-- report:(\w+) -->", text)) == report.DOCS[report.README]
     assert report.render(text) == text, "README differs from results/: run python benchmarks/report.py"
+    history = open(report.EXPERIMENTS).read()        # the first matrix's table, which README only sums up
+    assert set(re.findall(r"<!-- report:(\w+) -->", history)) == report.DOCS[report.EXPERIMENTS]
+    assert report.render(history) == history, "docs/EXPERIMENTS.md differs from results/: run benchmarks/report.py"
+    assert set().union(*report.DOCS.values()) == set(report.BLOCKS)   # every block is shown somewhere
     broken = text.replace("| pick_place | cac | faaafff | 19.2 min", "| pick_place | cac | faaafff | 9.2 min")
     assert broken != text and report.render(broken) == text          # the check can fail, and repairs
 
