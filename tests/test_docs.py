@@ -77,3 +77,31 @@ def test_chains_table_pairs_variants_within_a_commit(monkeypatch):
     assert "paper: CAC-VLA (CALVIN D->D) | - | - | 91.5%" in text and "3.944" in text
     assert "At new, 6000 steps, cac minus baseline over 3 paired training seeds: average length +1.750 [" in text
     assert "At old" not in text
+
+
+def test_paired_figure_draws_one_dot_per_seed_and_the_seed_level_interval(monkeypatch, tmp_path):
+    """benchmarks/paired_figure.py: per training seed, cac minus the variant over the same episodes;
+    the interval is the seed-level t-interval, and the picture is written."""
+    import sys
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import paired_figure
+    import report
+    from eval import SUITE
+
+    def records():
+        out = []
+        for s, gain in enumerate((0.1, 0.2, 0.3)):
+            for variant, rate in (("cac", 0.5 + gain), ("baseline", 0.5)):
+                for cond in SUITE:
+                    out.append({"run": f"stack/{variant}/plus/s{s}", "task": "stack", "variant": variant, "kind": "plus",
+                                "seed": s, "condition": cond, "commit": "abc1234",
+                                "outcomes": [{"seed": e, "success": e < rate * 20} for e in range(20)]})
+        return out
+
+    monkeypatch.setattr(report, "load", lambda name: records())
+    rows = {(r[1], r[2]): r for r in paired_figure.pairs("abc1234")}
+    _, _, _, per_seed, (mean, lo, hi, n) = rows["baseline", "Avg."]
+    assert per_seed == {0: 0.1, 1: 0.2, 2: 0.3} and n == 3
+    assert abs(mean - 0.2) < 1e-9 and abs((hi - mean) - 4.303 * 0.1 / 3 ** 0.5) < 1e-3
+    paired_figure.draw("abc1234", str(tmp_path / "p.png"))
+    assert (tmp_path / "p.png").stat().st_size > 1000
