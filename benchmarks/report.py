@@ -109,10 +109,13 @@ def targets_lines():
         low = min(DIMENSIONS, key=mean)
         avg = np.mean(suite_averages(per, key))
         gap = seed_t_interval(seed_outcomes(per, (task, "baseline", "plus"), "Avg."), seed_outcomes(per, key, "Avg."))
-        level = (f"cac - baseline's lower end {-gap[2]:+.1%} (> -1 point: {mark(-gap[2] > -0.01)})" if gap and gap[3] > 1
+        level = (f"cac - baseline's lower end {-gap[2]:+.1%} (> -1 point: {mark(-gap[2] > -0.01)}"
+                 + ("; a gain whose interval clears zero" if -gap[2] > 0 else "") + ")" if gap and gap[3] > 1
                  else "cac - baseline: one seed, no interval")
         bars = min(mean("Clean"), mean("Grounding")) >= 0.95
-        lines.append(f"- {task}, cac over {len(per['Clean'][key])} seed(s): average {avg:.1%} (>= 90%: "
+        n, planned = len(per["Clean"][key]), planned_seeds()[task, "cac"]
+        status = f" (provisional: {n} of the {planned} seeds fixed in advance)" if n < planned else ""
+        lines.append(f"- {task}{status}, cac over {n} seed(s): average {avg:.1%} (>= 90%: "
                      f"{mark(avg >= 0.9)}); lowest dimension {low.lower()} {mean(low):.0%} (>= 80%: "
                      f"{mark(mean(low) >= 0.8)}); clean {mean('Clean'):.0%} and grounding {mean('Grounding'):.0%} "
                      f"(>= 95%: {mark(bars)}); {level}.")

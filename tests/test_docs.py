@@ -51,12 +51,14 @@ def test_decisive_rows_wait_for_their_planned_seeds(monkeypatch):
     part = report.decisive_comparison_table()
     assert "| stack | `baseline` | plus | 4 of 8 |" in part and "**" not in part and "seeds still to come" in part
     assert "| stack | cac | 4 of 8 |" in report.decisive_table()
+    assert "stack (provisional: 4 of the 8 seeds fixed in advance), cac over 4 seed(s)" in report.decisive_table()
     monkeypatch.setattr(report, "load", lambda name: records(8))
     full = report.decisive_comparison_table()
     assert "| stack | `baseline` | plus | 8 | **-" in full and "16 of the 42 runs recorded" in full
     targets = report.decisive_table()
     assert "stack, cac over 8 seed(s): average 57.0% (>= 90%: missed)" in targets
     assert "cac - baseline's lower end -3" in targets and "(> -1 point: missed)" in targets
+    assert "provisional" not in targets and "clears zero" not in targets
 
 
 def test_chains_table_pairs_variants_within_a_commit(monkeypatch):
