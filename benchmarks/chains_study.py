@@ -140,7 +140,19 @@ def report(results):
         groups.setdefault((r.get("commit", "?"), r.get("extra", ""), steps), []).append(r)
     return "\n\n".join(f"## commit {c}" + (f", extra `{e}`" if e else "") + (f", {n} steps" if n != "curve" else
                                                                                 ", the curve") + f"\n\n{analyse(rs)}"
-                       for (c, e, n), rs in groups.items())
+                       + (f"\n\n{budget_rule(rs)}" if n == "curve" else "") for (c, e, n), rs in groups.items())
+
+
+def budget_rule(curve):
+    """The plan's rule, fixed before the first run: the comparison trains for the fewest of the
+    curve's steps whose average length on the validation chains is within 0.2 of the best."""
+    length = {int(r["flags"][5]): sum(r["rates"]) for r in curve}
+    if set(length) < set(CURVE_STEPS):
+        return f"budget: waiting for the curve's {sorted(set(CURVE_STEPS) - set(length))} steps"
+    best = max(length.values())
+    n = min(s for s, v in length.items() if v >= best - 0.2)
+    return (f"budget by the plan's rule (fewest steps within 0.2 of the best {best:.3f}): {n} steps; "
+            f"`python benchmarks/chains_study.py --steps {n}`")
 
 
 if __name__ == "__main__":

@@ -256,6 +256,16 @@ def test_chain_study_never_pairs_across_commits():
     assert "paired seeds" not in CS.report(longer)        # 6000-step cac never pairs with a 12000-step baseline
 
 
+def test_chain_curve_picks_the_fewest_steps_within_0_2_of_the_best():
+    """The plan's budget rule, applied by the study itself once the curve's three points are in."""
+    import chains_study as CS
+    point = lambda n, length: {"run": f"curve/cac/steps{n}", "flags": ["--variant", "cac", "--seed", "0", "--steps", str(n)],
+                               "rates": [length / 5] * 5}
+    assert "waiting for the curve's [12000]" in CS.budget_rule([point(4000, 1.0), point(8000, 2.0)])
+    assert "2.000): 8000 steps" in CS.budget_rule([point(4000, 1.0), point(8000, 1.9), point(12000, 2.0)])
+    assert "): 4000 steps" in CS.budget_rule([point(4000, 2.3), point(8000, 2.1), point(12000, 2.45)])
+
+
 def test_a_run_folder_of_another_commit_is_refused(tmp_path):
     """run_one will not resume a checkpoint another commit trained: one record, one code."""
     import argparse
