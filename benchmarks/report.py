@@ -195,9 +195,14 @@ def decisive_comparison_table():
     runs = {r["run"] for r in load("ablation.json") if r["commit"] == DECISIVE_COMMIT}
     if not runs:
         return f"*No run of the comparison at {DECISIVE_COMMIT} is recorded yet.*"
-    return comparison_table(DECISIVE_COMMIT) + (f"\n\n*{len(runs)} of the {len(decisive())} runs recorded "
-                                                f"(`python benchmarks/ablation.py --decisive --analyse-only --commit "
-                                                f"{DECISIVE_COMMIT}`).*")
+    table = comparison_table(DECISIVE_COMMIT)
+    rows = len(table.splitlines()) - 2
+    # The protocol counts the intervals: one that misses zero among many is a lead, not a finding.
+    count = (f" The table holds {rows * (2 + len(DIMENSIONS))} intervals ({rows} comparisons x the average, clean "
+             f"and {len(DIMENSIONS)} dimensions): at 95% about one in twenty misses zero by chance, so a single "
+             f"dimension's miss is a lead, not a finding; the verdict is the average's row.")
+    return table + (f"\n\n*{len(runs)} of the {len(decisive())} runs recorded (`python benchmarks/ablation.py "
+                    f"--decisive --analyse-only --commit {DECISIVE_COMMIT}`).{count}*")
 
 
 # CAC-VLA's CALVIN D-D table: success after 1..5 instructions, average length.
