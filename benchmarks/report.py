@@ -198,7 +198,7 @@ def decisive_comparison_table():
     table = comparison_table(DECISIVE_COMMIT)
     rows = len(table.splitlines()) - 2
     # The protocol counts the intervals: one that misses zero among many is a lead, not a finding.
-    count = (f" The table holds {rows * (2 + len(DIMENSIONS))} intervals ({rows} comparisons x the average, clean "
+    count = (f" The table holds {rows * (2 + len(DIMENSIONS))} intervals ({rows} comparison{'s' * (rows != 1)} x the average, clean "
              f"and {len(DIMENSIONS)} dimensions): at 95% about one in twenty misses zero by chance, so a single "
              f"dimension's miss is a lead, not a finding; the verdict is the average's row.")
     return table + (f"\n\n*{len(runs)} of the {len(decisive())} runs recorded (`python benchmarks/ablation.py "

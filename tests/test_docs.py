@@ -55,7 +55,7 @@ def test_decisive_rows_wait_for_their_planned_seeds(monkeypatch):
     monkeypatch.setattr(report, "load", lambda name: records(8))
     full = report.decisive_comparison_table()
     assert "| stack | `baseline` | plus | 8 | **-" in full and "16 of the 42 runs recorded" in full
-    assert "The table holds 9 intervals (1 comparisons x" in full          # the protocol's count of comparisons
+    assert "The table holds 9 intervals (1 comparison x" in full          # the protocol's count of comparisons
     targets = report.decisive_table()
     assert "stack, cac over 8 seed(s): average 57.0% (>= 90%: missed)" in targets
     assert "cac - baseline's lower end -3" in targets and "(> -1 point: missed)" in targets
