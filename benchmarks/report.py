@@ -105,19 +105,20 @@ def targets_lines():
         key = (task, "cac", "plus")
         if key not in rows or not seed_outcomes(per, key, "Avg."):
             continue
-        mean = lambda c: np.mean([v.mean() for v in per[c][key].values()])
+        # rounded, so that rates of whole episodes meet a bar exactly (0.93, 0.97, 0.95 -> 0.95, not 0.9499...)
+        mean = lambda c: round(float(np.mean([v.mean() for v in per[c][key].values()])), 9)
         low = min(DIMENSIONS, key=mean)
-        avg = np.mean(suite_averages(per, key))
+        avg = round(float(np.mean(suite_averages(per, key))), 9)
         gap = seed_t_interval(seed_outcomes(per, (task, "baseline", "plus"), "Avg."), seed_outcomes(per, key, "Avg."))
         level = (f"cac - baseline's lower end {-gap[2]:+.1%} (> -1 point: {mark(-gap[2] > -0.01)}"
                  + ("; a gain whose interval clears zero" if -gap[2] > 0 else "") + ")" if gap and gap[3] > 1
                  else "cac - baseline: one seed, no interval")
-        bars = min(mean("Clean"), mean("Grounding")) >= 0.95
+        bars = min(mean("Clean"), mean("Grounding")) >= 0.95      # shown to 0.1%: 94.7% must not read as 95%
         n, planned = len(per["Clean"][key]), planned_seeds()[task, "cac"]
         status = f" (provisional: {n} of the {planned} seeds fixed in advance)" if n < planned else ""
         lines.append(f"- {task}{status}, cac over {n} seed(s): average {avg:.1%} (>= 90%: "
-                     f"{mark(avg >= 0.9)}); lowest dimension {low.lower()} {mean(low):.0%} (>= 80%: "
-                     f"{mark(mean(low) >= 0.8)}); clean {mean('Clean'):.0%} and grounding {mean('Grounding'):.0%} "
+                     f"{mark(avg >= 0.9)}); lowest dimension {low.lower()} {mean(low):.1%} (>= 80%: "
+                     f"{mark(mean(low) >= 0.8)}); clean {mean('Clean'):.1%} and grounding {mean('Grounding'):.1%} "
                      f"(>= 95%: {mark(bars)}); {level}.")
     return "The targets, read from the same records:\n\n" + "\n".join(lines)
 

@@ -62,6 +62,26 @@ def test_decisive_rows_wait_for_their_planned_seeds(monkeypatch):
     assert "provisional" not in targets and "clears zero" not in targets
 
 
+def test_target_bars_are_met_by_a_mean_exactly_on_them(monkeypatch):
+    """Clean 93, 97 and 95 of 100 over three seeds is 95.0%: the 95% bar is met, not missed by a
+    float's last digit; 94.7% is shown as such and misses it."""
+    import sys
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import report
+    from eval import SUITE
+
+    def records(clean):
+        return [{"run": f"stack/{v}/plus/s{s}", "task": "stack", "variant": v, "kind": "plus", "seed": s,
+                 "condition": c, "commit": report.DECISIVE_COMMIT,
+                 "outcomes": [{"seed": e, "success": e < (hits if c in ("Clean", "Grounding") else 90)}
+                              for e in range(100)]}
+                for s, hits in enumerate(clean) for v in ("cac", "baseline") for c in SUITE]
+    monkeypatch.setattr(report, "load", lambda name: records((93, 97, 95)))
+    assert "clean 95.0% and grounding 95.0% (>= 95%: met)" in report.targets_lines()
+    monkeypatch.setattr(report, "load", lambda name: records((93, 97, 94)))
+    assert "clean 94.7% and grounding 94.7% (>= 95%: missed)" in report.targets_lines()
+
+
 def test_chains_table_pairs_variants_within_a_commit(monkeypatch):
     """The chain table: one row per (commit, variant), the paper's rows beside, and cac minus
     baseline only over seeds of one commit."""
