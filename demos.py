@@ -142,9 +142,12 @@ def demo_cache(args):
     key = hashlib.sha1(json.dumps([DATA_VERSION, args.task, args.demos, args.seed, sim_src]
                                   + ([args.setting, args.plus_p] if args.setting != "clean" else [])).encode()).hexdigest()[:10]
     # The twins are extra arrays beside the same demos: their own file, and the same key, so the
-    # tokenizer cached for these demos serves both.
+    # tokenizer cached for these demos serves both, and a run without twins can read that file.
     twins = "_twins" if wants_twins(args) else ""
     return os.path.join(args.data, f"demos_{args.task}_{args.setting}_{args.demos}_{key}{twins}.npz"), key
+
+
+TWIN_KEYS = ("twin_of", "twin_images", "canonical")     # what generate_demos(twins=True) adds
 
 
 def wants_twins(args):
@@ -156,15 +159,18 @@ def wants_twins(args):
 def load_or_make_demos(args, log):
     """Demos from the cache, or made by the scripted expert on two worker processes; a bad cache is rebuilt."""
     path, key = demo_cache(args)
-    if os.path.exists(path):
+    # A run without twins may read the twins file of the same key: the same demos, three arrays more.
+    source = path if os.path.exists(path) or wants_twins(args) else path[:-len(".npz")] + "_twins.npz"
+    if os.path.exists(source):
         try:
-            with np.load(path) as f:
-                data = {k: f[k] for k in f.files}
+            with np.load(source) as f:
+                data = {k: f[k] for k in f.files if source == path or k not in TWIN_KEYS}
             assert len(data["images"]) == len(data["actions"]) == len(data["episode"]) > 0
-            log(f"demos: loaded {len(data['instructions'])} episodes from {path}")
+            log(f"demos: loaded {len(data['instructions'])} episodes from {source}"
+                + ("" if source == path else " (without its twins)"))
             return data, key
         except Exception as e:  # a partial or corrupt cache: rebuild rather than train on garbage
-            log(f"demos: cache {path} unreadable ({e!r}); rebuilding")
+            log(f"demos: cache {source} unreadable ({e!r}); rebuilding")
     seeds = demo_seeds(args.task, args.seed, args.demos)
     t0, ctx = time.time(), torch.multiprocessing.get_context("spawn")
     counter, bar = ctx.Value("i", 0), Progress("demos" if args.task != "all" else "demo chains", len(seeds))

@@ -525,6 +525,21 @@ def test_reword_swaps_instructions_for_training_wordings_of_the_same_blocks(data
     assert not torch.equal(b["text"], plain["text"])
 
 
+def test_a_run_without_twins_reads_the_same_demos_from_the_twins_file(tmp_path):
+    with_twins = T.parse_args(TINY + ["--plus-p", "1.0", "--consistency", "1.0", "--data", str(tmp_path)])
+    without = T.parse_args(TINY + ["--plus-p", "1.0", "--variant", "baseline", "--data", str(tmp_path)])
+    data, key = demos.load_or_make_demos(with_twins, print)
+    assert len(data["twin_images"]) > 0
+    said = []
+    plain, plain_key = demos.load_or_make_demos(without, said.append)
+    assert plain_key == key and "without its twins" in said[0]
+    assert not os.path.exists(demos.demo_cache(without)[0])                 # nothing rendered or written again
+    assert set(plain) == set(data) - set(demos.TWIN_KEYS)
+    # What makes this valid: rendering the twins leaves the demos as the expert makes them without.
+    fresh = demos.generate_demos("stack", demos.demo_seeds("stack", 0, 2), "plus", plus_p=1.0)
+    assert set(fresh) == set(plain) and all(np.array_equal(fresh[k], plain[k]) for k in fresh)
+
+
 def test_every_language_and_twin_lever_trains_together_and_word_unk_drops_words(data_dir, tmp_path):
     levers = ["--word-pieces", "3", "--word-unk", "0.3", "--reword", "0.5", "--summary-consistency", "1.0",
               "--consistency", "1.0", "--trust-gate", "--plus-p", "1.0"]
