@@ -8,6 +8,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks"))
 import ablation as A  # noqa: E402
+import failure_phases  # noqa: E402
 import gate_figure  # noqa: E402
 
 TINY_TRAIN = ("--demos 2 --oat-steps 5 --batch-size 4 --width 32 --layers 1 --steps 2 --save-every 2")
@@ -71,6 +72,18 @@ def test_failures_split_by_whether_the_block_was_lifted():
     report = A.failures(_records("cac", 0.0, n=10, lifted=0.5) + _records("baseline", 1.0, n=10))
     assert "| stack | cac | plus | 210 | 0.0% | 100.0% |" in report
     assert "| stack | baseline | plus | 210 | 0.0% | 0.0% |" in report
+
+
+def test_failure_phases_count_cac_on_the_seeds_each_variant_shares_with_it():
+    recs = _records("cac", 0.0, seeds=3, n=10) + _records("baseline", 1.0, seeds=2, n=10, rng=np.random.default_rng(1))
+    for r in recs:
+        r["commit"] = "c0ffee0"
+        for o in r["outcomes"]:
+            o["phase"] = "approach" if r["seed"] == 0 else "move"
+    rows = failure_phases.table(recs, "c0ffee0", "Clean")
+    assert "| stack | cac | 3 | 30 | 30 | - | 10 | 0 | 20 | 0 | 30 | 0 |" in rows      # every seed of its own
+    assert "| stack | baseline | 2 | 20 | 0 | 20 | 0 | 0 | 0 | 0 | 0 | 0 |" in rows   # cac on the 2 shared seeds
+    assert failure_phases.table(recs, "other", "Clean").count("\n") == 1          # another commit's: no rows
 
 
 def test_compare_pairs_two_suite_files_episode_by_episode(tmp_path):

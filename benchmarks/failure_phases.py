@@ -1,0 +1,58 @@
+"""Where the failed episodes of a recorded comparison ended: the final task phase and the task
+score, summed over the training seeds, per variant and condition; beside each other variant, cac's
+failures on the same training seeds and episodes (the pairing of the statistics protocol).
+
+    python benchmarks/failure_phases.py --commit 0e565cc --condition Clean
+    python benchmarks/failure_phases.py --commit 0e565cc --condition Light --task stack
+
+Reads results/ablation.json (benchmarks/ablation.py's records, one per run and condition, each
+with every episode's outcome). cac's own row counts all its seeds. A failure with task score 0 never lifted the
+named block (it ended in approach or grasp, or dropped it); 0.5 lifted it and did not finish.
+"""
+import argparse
+import collections
+import json
+import os
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+PHASES = ("approach", "grasp", "move", "drop")
+
+
+def table(records, commit, condition, task=None):
+    """Markdown rows: task, variant, seeds, episodes, failures, by final phase, by task score."""
+    recs = [r for r in records if r.get("commit") == commit and r["condition"] == condition
+            and (task is None or r["task"] == task)]
+    seeds = collections.defaultdict(set)
+    for r in recs:
+        seeds[(r["task"], r["variant"])].add(r["seed"])
+    fails = lambda t, v, keep: [o for r in recs if (r["task"], r["variant"]) == (t, v) and r["seed"] in keep
+                                for o in r["outcomes"] if not o["success"]]
+    lines = ["| task | variant | seeds | episodes | failures | cac's, same episodes | " + " | ".join(PHASES)
+             + " | score 0 | score 0.5 |", "|---|---|---|---|---|---|" + "---|" * len(PHASES) + "---|---|"]
+    for (t, v) in sorted(seeds, key=lambda k: (k[0], k[1] != "cac", k[1])):
+        shared = seeds[(t, v)] & seeds.get((t, "cac"), set())
+        failed, episodes = fails(t, v, shared), sum(r["episodes"] for r in recs if (r["task"], r["variant"]) == (t, v)
+                                                   and r["seed"] in shared)
+        phase = collections.Counter(o["phase"] for o in failed)
+        score = collections.Counter(float(o["task_score"]) for o in failed)
+        lines.append(f"| {t} | {v} | {len(shared)} | {episodes} | {len(failed)} | "
+                     + ("-" if v == "cac" else str(len(fails(t, "cac", shared)))) + " | "
+                     + " | ".join(str(phase[p]) for p in PHASES) + f" | {score[0.0]} | {score[0.5]} |")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--commit", required=True, help="the records' commit (e.g. 0e565cc)")
+    ap.add_argument("--condition", default="Clean", help="a suite condition, capitalised as recorded (Clean, Light, ...)")
+    ap.add_argument("--task", default=None, help="one task only (stack or pick_place)")
+    ap.add_argument("--results", default=os.path.join(ROOT, "results", "ablation.json"), help="the records")
+    args = ap.parse_args(argv)
+    records = json.load(open(args.results))
+    if not any(r.get("commit") == args.commit and r["condition"] == args.condition for r in records):
+        raise SystemExit(f"no records of condition {args.condition!r} at commit {args.commit} in {args.results}")
+    print(table(records, args.commit, args.condition, args.task))
+
+
+if __name__ == "__main__":
+    main()
