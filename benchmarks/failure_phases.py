@@ -24,20 +24,20 @@ def table(records, commit, condition, task=None):
             and (task is None or r["task"] == task)]
     seeds = collections.defaultdict(set)
     for r in recs:
-        seeds[(r["task"], r["variant"])].add(r["seed"])
-    fails = lambda t, v, keep: [o for r in recs if (r["task"], r["variant"]) == (t, v) and r["seed"] in keep
-                                for o in r["outcomes"] if not o["success"]]
-    lines = ["| task | variant | seeds | episodes | failures | cac's, same episodes | " + " | ".join(PHASES)
-             + " | score 0 | score 0.5 |", "|---|---|---|---|---|---|" + "---|" * len(PHASES) + "---|---|"]
-    for (t, v) in sorted(seeds, key=lambda k: (k[0], k[1] != "cac", k[1])):
-        shared = seeds[(t, v)] & seeds.get((t, "cac"), set())
-        failed, episodes = fails(t, v, shared), sum(r["episodes"] for r in recs if (r["task"], r["variant"]) == (t, v)
-                                                   and r["seed"] in shared)
-        phase = collections.Counter(o["phase"] for o in failed)
+        seeds[(r["task"], r["kind"], r["variant"])].add(r["seed"])
+    pick = lambda key, keep: [r for r in recs if (r["task"], r["kind"], r["variant"]) == key and r["seed"] in keep]
+    fails = lambda key, keep: [o for r in pick(key, keep) for o in r["outcomes"] if not o["success"]]
+    lines = ["| task | setting | variant | seeds | episodes | failures | cac's, same episodes | " + " | ".join(PHASES)
+             + " | score 0 | score 0.5 |", "|---|---|---|---|---|---|---|" + "---|" * len(PHASES) + "---|---|"]
+    for (t, k, v) in sorted(seeds, key=lambda key: (key[0], key[1], key[2] != "cac", key[2])):
+        shared = seeds[(t, k, v)] & seeds.get((t, k, "cac"), set())
+        failed = fails((t, k, v), shared)
+        phase = collections.Counter(o.get("phase") for o in failed)      # older records carry no phase: "-"
         score = collections.Counter(float(o["task_score"]) for o in failed)
-        lines.append(f"| {t} | {v} | {len(shared)} | {episodes} | {len(failed)} | "
-                     + ("-" if v == "cac" else str(len(fails(t, "cac", shared)))) + " | "
-                     + " | ".join(str(phase[p]) for p in PHASES) + f" | {score[0.0]} | {score[0.5]} |")
+        lines.append(f"| {t} | {k} | {v} | {len(shared)} | {sum(r['episodes'] for r in pick((t, k, v), shared))} | "
+                     f"{len(failed)} | " + ("-" if v == "cac" else str(len(fails((t, k, "cac"), shared)))) + " | "
+                     + " | ".join(str(phase[p]) if None not in phase else "-" for p in PHASES)
+                     + f" | {score[0.0]} | {score[0.5]} |")
     return "\n".join(lines)
 
 

@@ -81,8 +81,8 @@ def test_failure_phases_count_cac_on_the_seeds_each_variant_shares_with_it():
         for o in r["outcomes"]:
             o["phase"] = "approach" if r["seed"] == 0 else "move"
     rows = failure_phases.table(recs, "c0ffee0", "Clean")
-    assert "| stack | cac | 3 | 30 | 30 | - | 10 | 0 | 20 | 0 | 30 | 0 |" in rows      # every seed of its own
-    assert "| stack | baseline | 2 | 20 | 0 | 20 | 0 | 0 | 0 | 0 | 0 | 0 |" in rows   # cac on the 2 shared seeds
+    assert "| stack | plus | cac | 3 | 30 | 30 | - | 10 | 0 | 20 | 0 | 30 | 0 |" in rows      # every seed of its own
+    assert "| stack | plus | baseline | 2 | 20 | 0 | 20 | 0 | 0 | 0 | 0 | 0 | 0 |" in rows   # cac on the 2 shared seeds
     assert failure_phases.table(recs, "other", "Clean").count("\n") == 1          # another commit's: no rows
 
 
