@@ -19,7 +19,8 @@ PHASES = ("approach", "grasp", "move", "drop")
 
 
 def table(records, commit, condition, task=None):
-    """Markdown rows: task, variant, seeds, episodes, failures, by final phase, by task score."""
+    """Markdown rows per (task, setting, variant): seeds shared with cac, episodes, failures, cac's failures
+    on those seeds, the failures by final phase and by task score."""
     recs = [r for r in records if r.get("commit") == commit and r["condition"] == condition
             and (task is None or r["task"] == task)]
     seeds = collections.defaultdict(set)
