@@ -12,6 +12,11 @@ ranges) as deployed and with one intervention on its latent path at inference:
   renders it), while everything else sees the perturbed view. Visual dimensions only
   (camera, lighting, background, noise). A rise says that the latent path's sensitivity to
   the perturbation is what costs the episodes.
+- held-gate: every CAC layer's gate is replaced by its mean per Euler step (channel-wise), measured
+  on calibration episodes one at a time (seeds after the evaluated range, so no finished episode
+  of a lock-stepped batch counts). The gate keeps its schedule over flow time and no longer reads
+  the context x, which is what Sec. 3.3 says it is for. A rise says the context reading costs
+  episodes; no change says it does no work there.
 
     python benchmarks/latent_closed_loop.py --checkpoint out/stack_cac/ckpt.pt --conditions Background Camera
 
@@ -75,9 +80,43 @@ class LatentSource:
         return z.roll(1, 0) if self.mode == "swapped" else z
 
 
+class HeldGate:
+    """Stands in for one CAC layer's gate(xn, spread) (an instance attribute shadows the method):
+    while `hold` is False it returns the learned gate and sums it per Euler step; once held, it
+    returns the mean gate of that step, (D,) channel-wise, the same for every sample."""
+
+    def __init__(self, layer, steps):
+        self.learned, self.steps = layer.gate, steps
+        self.sum, self.n, self.calls, self.hold = torch.zeros(steps, layer.cfg.width), torch.zeros(steps), 0, False
+        layer.gate = self
+
+    def __call__(self, xn, spread=None):
+        i, self.calls = self.calls % self.steps, self.calls + 1          # the sampler calls it once per Euler step
+        if self.hold:
+            return (self.sum[i] / self.n[i]).expand(xn.shape[0], 1, -1)        # (B, 1, D)
+        g = self.learned(xn, spread)                                      # (B, 1, D)
+        self.sum[i] += g.sum((0, 1))
+        self.n[i] += g.shape[0]
+        return g
+
+
+def hold_gates(policy, task, perturb, episodes, seed0):
+    """`policy` with every CAC gate held at its per-step mean over `episodes` calibration episodes
+    from seed0 (batch 1: only live episodes count). Returns the policy and the held gates."""
+    gates = [HeldGate(layer.cac, policy.cfg.flow_steps) for layer in policy.expert.layers]
+    env = sim_ur7e.UR7eEnv(task, perturb=perturb)
+    for s in range(seed0, seed0 + episodes):
+        rollout_group(policy, [env], s)
+    env.close()
+    for g in gates:
+        g.hold, g.calls = True, 0
+    return policy, gates
+
+
 def rollouts(policy, task, perturb, episodes, seed0, intervention=None, lockstep=25):
     """Outcome records of `episodes` held-out episodes, grouped and seeded as eval.evaluate does,
-    with the policy deployed or under `intervention` ("cut" needs a cut copy: cut_latent_path)."""
+    with the policy deployed or under `intervention` ("cut" and "held-gate" need a changed copy:
+    cut_latent_path, hold_gates)."""
     envs = [sim_ur7e.UR7eEnv(task, perturb=perturb) for _ in range(min(lockstep, episodes))]
     source = LatentSource(policy, envs, intervention) if intervention in ("swapped", "clean-view") else None
     results = [r for s, n in groups(episodes, seed0, lockstep)
@@ -93,10 +132,13 @@ def main(argv=None):
     ap.add_argument("--conditions", nargs="+", default=["Clean", "Background"], choices=list(SUITE),
                     help="suite conditions to roll out")
     ap.add_argument("--interventions", nargs="+", default=["cut", "swapped", "clean-view"],
-                    choices=["cut", "swapped", "clean-view"],
-                    help="clean-view runs only where the condition is visual (camera, lighting, background, noise)")
+                    choices=["cut", "swapped", "clean-view", "held-gate"],
+                    help="clean-view runs only where the condition is visual (camera, lighting, background, "
+                         "noise), held-gate only for a gated variant")
     ap.add_argument("--episodes", type=int, default=100, help="held-out episodes per condition")
     ap.add_argument("--seed", type=int, default=TEST_SEED0, help="first episode seed (held out)")
+    ap.add_argument("--calibration", type=int, default=50,
+                    help="held-gate: episodes after the evaluated ones that measure each gate's mean")
     ap.add_argument("--out", default="results/latent_closed_loop", help="writes <out>.json and <out>.md")
     args = ap.parse_args(argv)
     lines = ["| checkpoint | variant | seed | condition | deployed | intervention | success | minus deployed (95% CI) |",
@@ -106,16 +148,20 @@ def main(argv=None):
         policy, ck = load_policy(path)
         if policy.mode == "none":
             raise SystemExit(f"{path}: variant {policy.cfg.variant} reads no latents; there is no path to intervene on")
-        refuse_training_seeds(ck, args.seed, args.episodes, path)
+        refuse_training_seeds(ck, args.seed, args.episodes + args.calibration, path)
         task, seed = ck["meta"]["task"], ck["meta"]["run"]["seed"]
         cut = cut_latent_path(load_policy(path)[0])
         for cond in args.conditions:
             perturb = SUITE[cond] or None
             visual = perturb is not None and set(perturb) <= set(VISUAL)
-            todo = [i for i in args.interventions if i != "clean-view" or visual]
+            todo = [i for i in args.interventions if (i != "clean-view" or visual) and (i != "held-gate" or policy.mode == "gated")]
             out = {"deployed": rollouts(policy, task, perturb, args.episodes, args.seed)}
             for i in todo:
-                out[i] = rollouts(cut if i == "cut" else policy, task, perturb, args.episodes, args.seed, i)
+                if i == "held-gate":                    # calibrated per condition, on the episodes after these
+                    changed = hold_gates(load_policy(path)[0], task, perturb, args.calibration, args.seed + args.episodes)[0]
+                else:
+                    changed = cut if i == "cut" else policy
+                out[i] = rollouts(changed, task, perturb, args.episodes, args.seed, i)
             ok = {k: np.array([o["success"] for o in v], float) for k, v in out.items()}
             for i in todo:
                 mean, lo, hi, _ = paired_difference({0: ok[i]}, {0: ok["deployed"]})

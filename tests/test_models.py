@@ -564,3 +564,25 @@ def test_trust_gate_reads_the_memorys_spread_and_treats_a_missing_one_as_exact()
     a1 = p.predict_action_chunk(b, noise=torch.zeros(4, 10, 5))
     a2 = p.predict_action_chunk(b, use_cache=False, noise=torch.zeros(4, 10, 5))
     assert torch.allclose(a1, a2, atol=1e-5)
+
+
+def test_held_gate_passes_the_learned_gate_through_then_returns_its_per_step_mean_for_any_input():
+    import os
+    import sys
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks"))
+    from latent_closed_loop import HeldGate
+    torch.manual_seed(0)
+    layer = CACLayer(CACConfig(width=16, heads=2))
+    torch.nn.init.normal_(layer.w_g.weight)                  # a gate that reads x
+    learned, held = layer.gate, HeldGate(layer, steps=2)
+    xs = [torch.randn(3, 5, 16) for _ in range(4)]           # two chunks of two Euler steps
+    assert all(torch.equal(layer.gate(x), learned(x)) for x in xs)
+    means = [torch.cat([learned(xs[i]), learned(xs[i + 2])]).mean((0, 1)) for i in (0, 1)]
+    held.hold, held.calls = True, 0
+    for step in (0, 1, 0):
+        g = layer.gate(torch.randn(4, 5, 16))
+        assert g.shape == (4, 1, 16) and torch.allclose(g, means[step].expand(4, 1, 16))
+    x = torch.randn(2, 5, 16)
+    kv = layer.memory_kv(torch.randn(2, 8, 16))
+    held.calls = 1                                           # the forward pass uses the held step-1 gate
+    assert torch.allclose(layer(x, kv)[0], x + means[1] * layer.cross_attn(layer.norm(x), kv))

@@ -376,6 +376,9 @@ def test_latent_probe_reads_the_oracle_code_only_where_the_variant_reads_latents
     clean_env = E.sim_ur7e.UR7eEnv("stack")
     clean, _ = clean_env.reset(seed=E.TEST_SEED0)               # the same scene, unperturbed
     assert np.array_equal(twin.clean_obs(1)[0]["images"], clean["images"]) and not np.array_equal(obs["images"], clean["images"])
+    C.main(["--checkpoint", paths["cac"], "--conditions", "Clean", "--interventions", "held-gate", "--episodes", "2",
+            "--calibration", "1", "--out", out + "_h"])
+    assert len(json.load(open(out + "_h.json"))["records"][0]["held-gate"]) == 2
     with pytest.raises(SystemExit, match="no path to intervene"):
         C.main(["--checkpoint", paths["baseline"], "--episodes", "1", "--out", out + "_c"])
 
