@@ -20,7 +20,8 @@ ranges) as deployed and with one intervention on its latent path at inference:
 
     python benchmarks/latent_closed_loop.py --checkpoint out/stack_cac/ckpt.pt --conditions Background Camera
 
-Writes <out>.json (per-episode outcomes) and <out>.md.
+Writes <out>.json (per-episode outcomes) and <out>.md; given checkpoints of two or more training
+seeds, the table ends with the seed-level t-interval of each intervention's change.
 """
 import argparse
 import os
@@ -32,7 +33,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from ablation import paired_difference  # noqa: E402
+from ablation import paired_difference, seed_t_interval  # noqa: E402
 import sim_ur7e  # noqa: E402
 from eval import SUITE, checkpoint_record, refuse_training_seeds, write_tables  # noqa: E402
 from rollout import TEST_SEED0, groups, rollout_group  # noqa: E402
@@ -126,6 +127,22 @@ def rollouts(policy, task, perturb, episodes, seed0, intervention=None, lockstep
     return [{k: r[k] for k in ("seed", "success", "task_score", "steps", "phase", "goal_cm")} for r in results]
 
 
+def seed_rows(records):
+    """Where checkpoints of one task and variant cover two or more training seeds: per condition and
+    intervention, the mean per-seed change in success with its t-interval (the seed is the unit)."""
+    rows, cells = [], {}
+    for r in records:
+        for i in set(r) & {"cut", "swapped", "clean-view", "held-gate"}:
+            cells.setdefault((r["task"], r["variant"], r["condition"], i), []).append(r)
+    for (task, variant, cond, i), rs in sorted(cells.items()):
+        ok = {k: {r["seed"]: np.array([o["success"] for o in r[k]], float) for r in rs} for k in ("deployed", i)}
+        if len(rs) > 1:
+            mean, lo, hi, n = seed_t_interval(ok[i], ok["deployed"])
+            rows.append(f"| {task} | {variant} | {n} seeds | {cond} | {np.mean([v.mean() for v in ok['deployed'].values()]):.1%} "
+                        f"| {i} | {np.mean([v.mean() for v in ok[i].values()]):.1%} | {mean:+.1%} [{lo:+.1%}, {hi:+.1%}] (t) |")
+    return rows
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", nargs="+", required=True, help="checkpoints of variants that read latents")
@@ -168,8 +185,9 @@ def main(argv=None):
                 lines.append(f"| {checkpoint_record(path, ck)['checkpoint']} | {policy.cfg.variant} | {seed} | {cond} | {ok['deployed'].mean():.0%} | {i} | "
                              f"{ok[i].mean():.0%} | {mean:+.1%} [{lo:+.1%}, {hi:+.1%}] |")
                 print(lines[-1], flush=True)
-            records.append({**checkpoint_record(path, ck), "variant": policy.cfg.variant, "seed": seed, "condition": cond, **out})
-    md = "\n".join(lines)
+            records.append({**checkpoint_record(path, ck), "task": task, "variant": policy.cfg.variant, "seed": seed,
+                            "condition": cond, **out})
+    md = "\n".join(lines + seed_rows(records))
     print(md)
     write_tables(os.path.dirname(args.out) or ".", os.path.basename(args.out),
                  {"seed0": args.seed, "episodes": args.episodes, "records": records}, md)

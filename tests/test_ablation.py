@@ -293,3 +293,14 @@ def test_a_run_folder_of_another_commit_is_refused(tmp_path):
         assert "commit aaaaaaa, not bbbbbbb" in str(e)
     assert A.checkpoint_commits(str(tmp_path / "stack_cac_plus_s0")) == {"aaaaaaa"}
     assert A.checkpoint_commits(str(tmp_path / "none")) == set()
+
+
+def test_closed_loop_seed_rows_pair_each_intervention_with_deployed_by_training_seed():
+    import latent_closed_loop as C
+
+    def rec(seed, deployed, held):
+        return {"task": "stack", "variant": "cac", "seed": seed, "condition": "Clean",
+                "deployed": [{"success": o} for o in deployed], "held-gate": [{"success": o} for o in held]}
+    rows = C.seed_rows([rec(0, [1, 1, 0, 0], [1, 1, 1, 0]), rec(1, [1, 0, 0, 0], [1, 1, 1, 0])])
+    assert len(rows) == 1 and "| stack | cac | 2 seeds | Clean | 37.5% | held-gate | 75.0% | +37.5% [" in rows[0]
+    assert C.seed_rows([rec(0, [1], [0])]) == []                 # one seed: no seed-level interval
