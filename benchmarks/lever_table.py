@@ -46,6 +46,8 @@ ROWS = [
      {s: (V + f"pick_place_cons3_s{s}.json", V + f"pick_place_baseline_s{s}.json") for s in (0, 1)}, "a measurement"),
     ("stack", "cac (weight 1)", "`--variant baseline`",
      {s: (V + f"stack_f763f09_s{s}.json", V + f"stack_baseline_s{s}.json") for s in (0, 1)}, "a measurement"),
+    ("pick_place", "`--align-twin`", "default (weight 3)",
+     {s: (V + f"pick_place_aligntwin_s{s}.json", V + f"pick_place_cons3_s{s}.json") for s in (0,)}, "seed 0 of 2"),
 ]
 
 
