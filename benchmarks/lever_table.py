@@ -47,7 +47,7 @@ ROWS = [
     ("stack", "cac (weight 1)", "`--variant baseline`",
      {s: (V + f"stack_f763f09_s{s}.json", V + f"stack_baseline_s{s}.json") for s in (0, 1)}, "a measurement"),
     ("pick_place", "`--align-twin`", "default (weight 3)",
-     {s: (V + f"pick_place_aligntwin_s{s}.json", V + f"pick_place_cons3_s{s}.json") for s in (0,)}, "seed 0 of 2"),
+     {s: (V + f"pick_place_aligntwin_s{s}.json", V + f"pick_place_cons3_s{s}.json") for s in (0, 1)}, "out"),
     ("pick_place", "`--word-pieces 6 --word-unk 0.1`", "default (weight 3)",
      {0: (V + "pick_place_wordpieces_s0.json", V + "pick_place_cons3_s0.json")}, "out after one seed (grounding)"),
 ]
