@@ -50,6 +50,8 @@ ROWS = [
      {s: (V + f"pick_place_aligntwin_s{s}.json", V + f"pick_place_cons3_s{s}.json") for s in (0, 1)}, "out"),
     ("pick_place", "`--word-pieces 6 --word-unk 0.1`", "default (weight 3)",
      {0: (V + "pick_place_wordpieces_s0.json", V + "pick_place_cons3_s0.json")}, "out after one seed (grounding)"),
+    ("pick_place", "`--plus-p 0.2` (with consistency 3)", "default (weight 3)",
+     {0: (V + "pick_place_p02_s0.json", V + "pick_place_cons3_s0.json")}, "out after one seed (clean, grounding)"),
 ]
 
 
