@@ -212,8 +212,10 @@ PAPER_CALVIN = {"CAC-VLA": [0.915, 0.846, 0.783, 0.729, 0.671], "pi0.5": [0.898,
 
 def chains_table():
     """Chains of five on the test chains (results/chains.json, benchmarks/chains_study.py): the mean
-    over training seeds per commit and variant, the paired cac - baseline average length where both
-    ran, beside the paper's CALVIN rows."""
+    over training seeds per commit and variant, beside the paper's CALVIN rows; where both variants
+    ran, cac - baseline paired by seed (Student t) on the average length and on the rate of finishing
+    all five, marked provisional until the seed count fixed in advance is in."""
+    from chains_study import SEEDS
     groups = {}
     for r in load("chains.json"):
         groups.setdefault((f"{r['commit']}, {r['flags'][5]} steps", r["variant"]), []).append(r)
@@ -222,19 +224,24 @@ def chains_table():
     for (commit, variant), rs in sorted(groups.items()):
         rates = np.mean([r["rates"] for r in rs], 0)
         own = " / ".join(f"{np.mean([r['tasks'][t]['success'] for r in rs]):.0%}" for t in ("pick_place", "stack"))
-        lines.append(f"| {variant}, `--task all` | {commit} | {len(rs)} | " + " | ".join(f"{x:.1%}" for x in rates)
+        seeds = f"{len(rs)}" + (f" of {SEEDS}" if len(rs) < SEEDS else "")
+        lines.append(f"| {variant}, `--task all` | {commit} | {seeds} | " + " | ".join(f"{x:.1%}" for x in rates)
                      + f" | **{rates.sum():.3f}** | {own} |")
     for name, rates in PAPER_CALVIN.items():
         lines.append(f"| paper: {name} (CALVIN D->D) | - | - | " + " | ".join(f"{x:.1%}" for x in rates)
                      + f" | {sum(rates):.3f} | - |")
     pairs = []
     for commit in sorted({c for c, _ in groups}):
-        by = {v: {r["seed"]: np.array(r["completed"], float) for r in groups.get((commit, v), [])}
-              for v in ("cac", "baseline")}
-        if by["cac"] and by["baseline"] and seed_t_interval(by["cac"], by["baseline"])[3] >= 2:
-            m, lo, hi, n = seed_t_interval(by["cac"], by["baseline"])
-            pairs.append(f"At {commit}, cac minus baseline over {n} paired training seeds: average length "
-                         f"{m:+.3f} [{lo:+.3f}, {hi:+.3f}] (Student t, 95%).")
+        done = {v: {r["seed"]: np.array(r["completed"], float) for r in groups.get((commit, v), [])}
+                for v in ("cac", "baseline")}
+        if not (done["cac"] and done["baseline"]) or seed_t_interval(done["cac"], done["baseline"])[3] < 2:
+            continue
+        length = seed_t_interval(done["cac"], done["baseline"])
+        five = seed_t_interval(*({s: (d >= 5).astype(float) for s, d in done[v].items()} for v in ("cac", "baseline")))
+        status = f" (provisional: {length[3]} of the {SEEDS} seeds fixed in advance)" if length[3] < SEEDS else ""
+        pairs.append(f"At {commit}, cac minus baseline over {length[3]} paired training seeds{status}: average "
+                     f"length {length[0]:+.3f} [{length[1]:+.3f}, {length[2]:+.3f}], all five done "
+                     f"{five[0]:+.1%} [{five[1]:+.1%}, {five[2]:+.1%}] (Student t, 95%).")
     return "\n".join(lines) + "\n\n" + "".join(p + " " for p in pairs) + (
         "*100 chains per run from test seed 10^6 (`python eval.py --chains 100`), and 100 of each task's own test "
         "episodes; `python benchmarks/chains_study.py` (results/chains.json).*")

@@ -96,10 +96,16 @@ def test_chains_table_pairs_variants_within_a_commit(monkeypatch):
         [rec("baseline", s, "new", [1, 2, 3, 2]) for s in range(3)] + [rec("cac", 0, "old", [5, 5, 5, 5])]
     monkeypatch.setattr(report, "load", lambda name: recs)
     text = report.chains_table()
-    assert "| cac, `--task all` | new, 6000 steps | 3 |" in text and "| cac, `--task all` | old, 6000 steps | 1 |" in text
+    assert "| cac, `--task all` | new, 6000 steps | 3 of 5 |" in text and "| cac, `--task all` | old, 6000 steps | 1 of 5 |" in text
     assert "paper: CAC-VLA (CALVIN D->D) | - | - | 91.5%" in text and "3.944" in text
-    assert "At new, 6000 steps, cac minus baseline over 3 paired training seeds: average length +1.750 [" in text
+    assert ("At new, 6000 steps, cac minus baseline over 3 paired training seeds (provisional: 3 of the 5 seeds fixed "
+            "in advance): average length +1.750 [") in text
+    assert "all five done +25.0% [+25.0%, +25.0%]" in text          # 1 of 4 chains at every seed, baseline none
     assert "At old" not in text
+    recs += [rec("cac", s, "new", [3, 4, 5, 5]) for s in (3, 4)] + [rec("baseline", s, "new", [1, 2, 3, 2]) for s in (3, 4)]
+    text = report.chains_table()
+    assert "| cac, `--task all` | new, 6000 steps | 5 |" in text and "provisional" not in text
+    assert "over 5 paired training seeds: average length" in text
 
 
 def test_paired_figure_draws_one_dot_per_seed_and_the_seed_level_interval(monkeypatch, tmp_path):
