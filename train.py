@@ -42,6 +42,9 @@ CHUNK = 10                # H_e: the chunk the expert predicts; OAT encodes H_l 
 # back pick_place's plus average at the small shape (+4.1), weight 3 +2.3 more over two seeds (inside the
 # noise, adopted by a rule fixed in advance); stack was not measured at 3.
 CONSISTENCY = {"stack": 1.0, "pick_place": 3.0, "all": 1.0}
+# Policy steps per task: one policy for every subtask needs more; 12000 is what the chain curve's rule
+# picked (fewest steps within 0.2 of the best average length at 4000, 8000, 12000; docs/EXPERIMENTS.md).
+STEPS = {"stack": 6000, "pick_place": 6000, "all": 12000}
 
 
 def parse_args(argv=None):
@@ -52,6 +55,7 @@ def parse_args(argv=None):
     lever_arguments(p.add_argument_group("levers for a robust latent (docs/EXPERIMENTS.md has what each measured)"))
     args = p.parse_args(argv)
     applies = args.setting == "plus" and VARIANTS[args.variant][1]
+    args.steps = STEPS[args.task] if args.steps is None else args.steps
     if args.consistency is None:                     # the recipe's default, where it applies
         args.consistency = CONSISTENCY[args.task] if applies else 0.0
     check_ranges(args, RANGES)
@@ -73,7 +77,8 @@ def run_arguments(g):
                         "on demos cut from the expert's chains (--demos counts subtasks)")
     g.add_argument("--variant", default="cac", choices=tuple(VARIANTS), help="model variant (paper ablations)")
     g.add_argument("--seed", type=int, default=0, help="seed for demos, init and sampling")
-    g.add_argument("--steps", type=int, default=6000, help="policy optimisation steps")
+    g.add_argument("--steps", type=int, default=None, help="policy optimisation steps (default: 6000 a task, "
+                                                                "12000 for --task all)")
     g.add_argument("--batch-size", type=int, default=64, help="global batch size (split across DDP ranks)")
     g.add_argument("--lr", type=float, default=2.5e-3, help="peak learning rate (a 200-step warmup, then --schedule)")
     g.add_argument("--schedule", default="cosine", choices=("cosine", "wsd"),

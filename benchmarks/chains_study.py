@@ -37,8 +37,8 @@ from checkpoint import git_commit  # noqa: E402
 from progress import machine_line  # noqa: E402
 
 # The curve's budgets at today's shape (a step costs ~0.4 of the old shape's, whose 6000 steps reached
-# 2.17); --steps picks the comparison's from it.
-SEEDS, VARIANTS, STEPS, CURVE_STEPS = 5, ("cac", "baseline"), 6000, (4000, 8000, 12000)
+# 2.17); the rule below picked 12000 from it at 0e565cc (docs/EXPERIMENTS.md), the comparison's default.
+SEEDS, VARIANTS, STEPS, CURVE_STEPS = 5, ("cac", "baseline"), 12000, (4000, 8000, 12000)
 
 
 def runs(args):
@@ -147,7 +147,7 @@ def budget_rule(curve):
     """The plan's rule, fixed before the first run: the comparison trains for the fewest of the
     curve's steps whose average length on the validation chains is within 0.2 of the best."""
     length = {int(r["flags"][5]): sum(r["rates"]) for r in curve}
-    if set(length) < set(CURVE_STEPS):
+    if not set(CURVE_STEPS) <= set(length):          # an unfinished curve, or an older plan's steps
         return f"budget: waiting for the curve's {sorted(set(CURVE_STEPS) - set(length))} steps"
     best = max(length.values())
     n = min(s for s, v in length.items() if v >= best - 0.2)

@@ -275,6 +275,7 @@ def test_chain_curve_picks_the_fewest_steps_within_0_2_of_the_best():
     point = lambda n, length: {"run": f"curve/cac/steps{n}", "flags": ["--variant", "cac", "--seed", "0", "--steps", str(n)],
                                "rates": [length / 5] * 5}
     assert "waiting for the curve's [12000]" in CS.budget_rule([point(4000, 1.0), point(8000, 2.0)])
+    assert "waiting for the curve's" in CS.budget_rule([point(2000, 0.6)])       # an older plan's steps: no budget
     assert "2.000): 8000 steps" in CS.budget_rule([point(4000, 1.0), point(8000, 1.9), point(12000, 2.0)])
     assert "): 4000 steps" in CS.budget_rule([point(4000, 2.3), point(8000, 2.1), point(12000, 2.45)])
 

@@ -205,6 +205,8 @@ def test_the_consistency_default_follows_the_task_and_applies_only_where_a_laten
     weight = lambda *flags: T.parse_args(list(flags)).consistency
     assert weight("--task", "pick_place") == T.CONSISTENCY["pick_place"] != weight("--task", "stack") > 0
     assert weight("--task", "all") == T.CONSISTENCY["all"]
+    assert [T.parse_args(["--task", t]).steps for t in ("stack", "pick_place", "all")] == [6000, 6000, 12000]
+    assert T.parse_args(["--task", "all", "--steps", "300"]).steps == 300
     assert weight("--task", "pick_place", "--variant", "baseline") == 0.0      # no latent queries to pull
     assert weight("--task", "pick_place", "--setting", "clean") == 0.0         # no twins without perturbed scenes
     assert weight("--task", "stack", "--consistency", "0.5") == 0.5
