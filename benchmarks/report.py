@@ -219,17 +219,19 @@ def chains_table():
     groups = {}
     for r in load("chains.json"):
         groups.setdefault((f"{r['commit']}, {r['flags'][5]} steps", r["variant"]), []).append(r)
-    lines = ["| policy | trained at | seeds | 1 | 2 | 3 | 4 | 5 | Avg. Len. | own test episodes: pick_place / stack |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| policy | trained at | seeds | 1 | 2 | 3 | 4 | 5 | Avg. Len. | subtasks in chains: basket / "
+             "onto a block / table | own test episodes: pick_place / stack |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for (commit, variant), rs in sorted(groups.items()):
         rates = np.mean([r["rates"] for r in rs], 0)
         own = " / ".join(f"{np.mean([r['tasks'][t]['success'] for r in rs]):.0%}" for t in ("pick_place", "stack"))
+        kinds = " / ".join(f"{np.mean([r['by_kind'][k][0] for r in rs]):.0%}" if all(k in r.get("by_kind", {}) for r in rs)
+                           else "-" for k in ("pick_place", "stack", "unstack"))     # each kind's successes over its tries
         seeds = f"{len(rs)}" + (f" of {SEEDS}" if len(rs) < SEEDS else "")
         lines.append(f"| {variant}, `--task all` | {commit} | {seeds} | " + " | ".join(f"{x:.1%}" for x in rates)
-                     + f" | **{rates.sum():.3f}** | {own} |")
+                     + f" | **{rates.sum():.3f}** | {kinds} | {own} |")
     for name, rates in PAPER_CALVIN.items():
         lines.append(f"| paper: {name} (CALVIN D->D) | - | - | " + " | ".join(f"{x:.1%}" for x in rates)
-                     + f" | {sum(rates):.3f} | - |")
+                     + f" | {sum(rates):.3f} | - | - |")
     pairs = []
     for commit in sorted({c for c, _ in groups}):
         done = {v: {r["seed"]: np.array(r["completed"], float) for r in groups.get((commit, v), [])}

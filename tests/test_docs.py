@@ -94,10 +94,13 @@ def test_chains_table_pairs_variants_within_a_commit(monkeypatch):
                                       "rates": [sum(d >= k for d in done) / len(done) for k in range(1, 6)]}
     recs = [rec("cac", s, "new", [3, 4, 5, 2 + s]) for s in range(3)] + \
         [rec("baseline", s, "new", [1, 2, 3, 2]) for s in range(3)] + [rec("cac", 0, "old", [5, 5, 5, 5])]
+    for s, r in enumerate(recs[3:6]):                            # baseline's subtask rates (successes / tries)
+        r["by_kind"] = {"pick_place": [0.5, 4], "stack": [0.1 * s, 3], "unstack": [1.0, 1]}
     monkeypatch.setattr(report, "load", lambda name: recs)
     text = report.chains_table()
     assert "| cac, `--task all` | new, 6000 steps | 3 of 5 |" in text and "| cac, `--task all` | old, 6000 steps | 1 of 5 |" in text
     assert "paper: CAC-VLA (CALVIN D->D) | - | - | 91.5%" in text and "3.944" in text
+    assert "| **2.000** | 50% / 10% / 100% | 50% / 50% |" in text and "| **5.000** | - / - / - |" in text
     assert ("At new, 6000 steps, cac minus baseline over 3 paired training seeds (provisional: 3 of the 5 seeds fixed "
             "in advance): average length +1.750 [") in text
     assert "all five done +25.0% [+25.0%, +25.0%]" in text          # 1 of 4 chains at every seed, baseline none
