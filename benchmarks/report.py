@@ -236,9 +236,9 @@ def chains_table():
     for commit in sorted({c for c, _ in groups}):
         done = {v: {r["seed"]: np.array(r["completed"], float) for r in groups.get((commit, v), [])}
                 for v in ("cac", "baseline")}
-        if not (done["cac"] and done["baseline"]) or seed_t_interval(done["cac"], done["baseline"])[3] < 2:
+        length = seed_t_interval(done["cac"], done["baseline"])            # None where no seed is shared
+        if length is None or length[3] < 2:
             continue
-        length = seed_t_interval(done["cac"], done["baseline"])
         five = seed_t_interval(*({s: (d >= 5).astype(float) for s, d in done[v].items()} for v in ("cac", "baseline")))
         status = f" (provisional: {length[3]} of the {SEEDS} seeds fixed in advance)" if length[3] < SEEDS else ""
         pairs.append(f"At {commit}, cac minus baseline over {length[3]} paired training seeds{status}: average "
