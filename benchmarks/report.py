@@ -210,6 +210,21 @@ def decisive_comparison_table():
 PAPER_CALVIN = {"CAC-VLA": [0.915, 0.846, 0.783, 0.729, 0.671], "pi0.5": [0.898, 0.797, 0.722, 0.644, 0.578]}
 
 
+def chains_verdict(length, five):
+    """Which claim the finished comparison supports: the paper's CALVIN lead of CAC-VLA over pi0.5
+    (average length and fifth-instruction rate) against the seed-level intervals of cac - baseline."""
+    paper = (sum(PAPER_CALVIN["CAC-VLA"]) - sum(PAPER_CALVIN["pi0.5"]),
+             PAPER_CALVIN["CAC-VLA"][4] - PAPER_CALVIN["pi0.5"][4])
+    words = []
+    for (mean, lo, hi, _), gain, what, f in ((length, paper[0], "average length", "{:+.3f}"),
+                                            (five, paper[1], "rate of finishing all five", "{:+.1%}")):
+        side = ("above zero: cac leads" if lo > 0 else "below zero: cac trails" if hi < 0
+                else "across zero: no difference is resolved")
+        fits = "holds" if lo <= gain <= hi else "excludes"
+        words.append(f"on the {what} the interval lies {side}, and it {fits} the paper's lead of {f.format(gain)}")
+    return ("The paper's claim, measured here: " + "; ".join(words) + ".")
+
+
 def chains_table():
     """Chains of five on the test chains (results/chains.json, benchmarks/chains_study.py): the mean
     over training seeds per commit and variant, beside the paper's CALVIN rows; where both variants
@@ -241,9 +256,12 @@ def chains_table():
             continue
         five = seed_t_interval(*({s: (d >= 5).astype(float) for s, d in done[v].items()} for v in ("cac", "baseline")))
         status = f" (provisional: {length[3]} of the {SEEDS} seeds fixed in advance)" if length[3] < SEEDS else ""
+        by_seed = ", ".join(f"{(done['cac'][s] - done['baseline'][s]).mean():+.2f}"
+                            for s in sorted(set(done["cac"]) & set(done["baseline"])))
         pairs.append(f"At {commit}, cac minus baseline over {length[3]} paired training seeds{status}: average "
-                     f"length {length[0]:+.3f} [{length[1]:+.3f}, {length[2]:+.3f}], all five done "
-                     f"{five[0]:+.1%} [{five[1]:+.1%}, {five[2]:+.1%}] (Student t, 95%).")
+                     f"length {length[0]:+.3f} [{length[1]:+.3f}, {length[2]:+.3f}] (by seed {by_seed}), all five "
+                     f"done {five[0]:+.1%} [{five[1]:+.1%}, {five[2]:+.1%}] (Student t, 95%)."
+                     + ("" if status else " " + chains_verdict(length, five)))
     return "\n".join(lines) + "\n\n" + "".join(p + " " for p in pairs) + (
         "*100 chains per run from test seed 10^6 (`python eval.py --chains 100`), and 100 of each task's own test "
         "episodes; `python benchmarks/chains_study.py` (results/chains.json).*")

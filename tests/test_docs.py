@@ -109,6 +109,12 @@ def test_chains_table_pairs_variants_within_a_commit(monkeypatch):
     text = report.chains_table()
     assert "| cac, `--task all` | new, 6000 steps | 5 |" in text and "provisional" not in text
     assert "over 5 paired training seeds: average length" in text
+    assert "(by seed +1.50, +1.75, +2.00, +2.25, +2.25)" in text
+    assert ("on the average length the interval lies above zero: cac leads, and it excludes the paper's lead of "
+            "+0.305; on the rate of finishing all five the interval lies above zero") in text
+    recs[:] = [rec(v, s, "new", [2, 3, 4, 2 + (v == "cac") * (s % 2) * 2 - (v == "cac") * (1 - s % 2)])
+               for s in range(5) for v in ("cac", "baseline")]
+    assert "across zero: no difference is resolved, and it holds the paper's lead of +0.305" in report.chains_table()
 
 
 def test_paired_figure_draws_one_dot_per_seed_and_the_seed_level_interval(monkeypatch, tmp_path):
