@@ -260,7 +260,10 @@ def chains_table():
                             for s in sorted(set(done["cac"]) & set(done["baseline"])))
         pairs.append(f"At {commit}, cac minus baseline over {length[3]} paired training seeds{status}: average "
                      f"length {length[0]:+.3f} [{length[1]:+.3f}, {length[2]:+.3f}] (by seed {by_seed}), all five "
-                     f"done {five[0]:+.1%} [{five[1]:+.1%}, {five[2]:+.1%}] (Student t, 95%)."
+                     f"done {five[0]:+.1%} [{five[1]:+.1%}, {five[2]:+.1%}] (Student t, 95%). Seed to seed the "
+                     "average length spans " + " and ".join(
+                         f"{min(d.mean() for d in done[v].values()):.2f}-{max(d.mean() for d in done[v].values()):.2f}"
+                         f" for {v}" for v in ("cac", "baseline")) + "."
                      + ("" if status else " " + chains_verdict(length, five)))
     return "\n".join(lines) + "\n\n" + "".join(p + " " for p in pairs) + (
         "*100 chains per run from test seed 10^6 (`python eval.py --chains 100`), and 100 of each task's own test "

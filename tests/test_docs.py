@@ -110,6 +110,7 @@ def test_chains_table_pairs_variants_within_a_commit(monkeypatch):
     assert "| cac, `--task all` | new, 6000 steps | 5 |" in text and "provisional" not in text
     assert "over 5 paired training seeds: average length" in text
     assert "(by seed +1.50, +1.75, +2.00, +2.25, +2.25)" in text
+    assert "Seed to seed the average length spans 3.50-4.25 for cac and 2.00-2.00 for baseline." in text
     assert ("on the average length the interval lies above zero: cac leads, and it excludes the paper's lead of "
             "+0.305; on the rate of finishing all five the interval lies above zero") in text
     recs[:] = [rec(v, s, "new", [2, 3, 4, 2 + (v == "cac") * (s % 2) * 2 - (v == "cac") * (1 - s % 2)])
