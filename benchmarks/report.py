@@ -258,13 +258,12 @@ def chains_table():
         status = f" (provisional: {length[3]} of the {SEEDS} seeds fixed in advance)" if length[3] < SEEDS else ""
         by_seed = ", ".join(f"{(done['cac'][s] - done['baseline'][s]).mean():+.2f}"
                             for s in sorted(set(done["cac"]) & set(done["baseline"])))
+        means = {v: [d.mean() for d in done[v].values()] for v in ("cac", "baseline")}    # per-seed lengths
+        spans = " and ".join(f"{min(m):.2f}-{max(m):.2f} for {v}" for v, m in means.items())
         pairs.append(f"At {commit}, cac minus baseline over {length[3]} paired training seeds{status}: average "
                      f"length {length[0]:+.3f} [{length[1]:+.3f}, {length[2]:+.3f}] (by seed {by_seed}), all five "
                      f"done {five[0]:+.1%} [{five[1]:+.1%}, {five[2]:+.1%}] (Student t, 95%). Seed to seed the "
-                     "average length spans " + " and ".join(
-                         f"{min(d.mean() for d in done[v].values()):.2f}-{max(d.mean() for d in done[v].values()):.2f}"
-                         f" for {v}" for v in ("cac", "baseline")) + "."
-                     + ("" if status else " " + chains_verdict(length, five)))
+                     f"average length spans {spans}." + ("" if status else " " + chains_verdict(length, five)))
     return "\n".join(lines) + "\n\n" + "".join(p + " " for p in pairs) + (
         "*100 chains per run from test seed 10^6 (`python eval.py --chains 100`), and 100 of each task's own test "
         "episodes; `python benchmarks/chains_study.py` (results/chains.json).*")
