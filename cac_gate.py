@@ -3,7 +3,6 @@
     c = phi_c(z)                            latent actions -> expert-width tokens
     u = CrossAttn(Q = Norm(x), K = V = c)   retrieve guidance for the current action states
     g = sigmoid(W_g tanh(W_x AvgPool(Norm(x))))   one channel-wise gate per sample, (B, 1, D)
-      (trust: + W_t s inside the tanh, s the memory's predicted log error variance per token)
     x <- x + g * u
 
 Retrieval (cross-attention) is separate from injection (the gate), so the expert can
@@ -29,13 +28,6 @@ class CACConfig:
     heads: int = 4          # the policy passes the VLM's
     mode: str = "gated"
     gate_bias: float = -5.0
-    # A lever beyond the paper (whose gate reads only x): the gate also reads how far the memory
-    # can be trusted, its latents' log error variance per token (B, K), which the VLM predicts
-    # for z_hat (vlm.VLMConfig.spread). Without a spread given, the memory counts as exact.
-    trust: bool = False
-
-
-EXACT_LOG_VAR = -9.0      # the spread of a memory known to be exact (z_oat in training)
 
 
 class LatentProjector(nn.Module):
@@ -65,7 +57,6 @@ class CACLayer(nn.Module):
         self.w_g = nn.Linear(D, D)
         nn.init.zeros_(self.w_g.weight)
         nn.init.constant_(self.w_g.bias, cfg.gate_bias)
-        self.w_t = nn.Linear(cfg.n_tokens, D) if cfg.trust else None
 
     def memory_kv(self, c):
         """c (B, K, D) -> (k, v), each (B, h, K, d). c is fixed for a whole chunk, so the
@@ -79,27 +70,20 @@ class CACLayer(nn.Module):
         q = self.q(xn).reshape(B, H, self.cfg.heads, D // self.cfg.heads).transpose(1, 2)  # (B, h, H, d)
         return self.out(F.scaled_dot_product_attention(q, *kv).transpose(1, 2).reshape(B, H, D))
 
-    def gate(self, xn, spread=None):
-        """xn (B, H, D), spread (B, K) or None -> g (B, 1, D): pooled over action tokens, shared
-        by all of them; with cfg.trust it reads the memory's spread too (scaled to about [-2, 0])."""
-        h = self.w_x(xn.mean(1, keepdim=True))                                         # (B, 1, D)
-        if self.w_t is not None:
-            s = torch.full(xn.shape[:1] + (self.cfg.n_tokens,), EXACT_LOG_VAR, device=xn.device) \
-                if spread is None else spread.clamp(EXACT_LOG_VAR, 2.0)
-            h = h + self.w_t(s / 5.0)[:, None]
-        return torch.sigmoid(self.w_g(torch.tanh(h)))
+    def gate(self, xn):
+        """xn (B, H, D) -> g (B, 1, D): pooled over action tokens, one gate shared by all of them."""
+        return torch.sigmoid(self.w_g(torch.tanh(self.w_x(xn.mean(1, keepdim=True)))))   # (B, 1, D)
 
-    def forward(self, x, kv, spread=None):
+    def forward(self, x, kv):
         """x (B, H, D) action hidden states; kv = memory_kv(c) of the conditioning tokens c, or
-        None (no latents; mode 'none' ignores them too); spread (B, K): the memory's log error
-        variance (read by a trust gate only). Returns x+ (B, H, D) and stats {gate (B,),
-        strength (B,) = ||g*u|| / ||x||}."""
+        None (no latents; mode 'none' ignores them too). Returns x+ (B, H, D) and stats
+        {gate (B,), strength (B,) = ||g*u|| / ||x||}."""
         if self.cfg.mode == "none" or kv is None:
             zero = x.new_zeros(x.shape[0])
             return x, {"gate": zero, "strength": zero}
         xn = self.norm(x)
         u = self.cross_attn(xn, kv)
-        g = self.gate(xn, spread) if self.cfg.mode == "gated" else torch.ones_like(u[:, :1])
+        g = self.gate(xn) if self.cfg.mode == "gated" else torch.ones_like(u[:, :1])
         update = g * u
         strength = update.flatten(1).norm(dim=1) / x.flatten(1).norm(dim=1).clamp(min=1e-8)
         return x + update, {"gate": g.mean((1, 2)).detach(), "strength": strength.detach()}

@@ -15,7 +15,25 @@ import torch
 from expert import CACPolicy, PolicyConfig, resolved
 from vlm import VLMConfig
 
-FORMAT = "nanovla-2"      # 2: the flow-draw tiling left the config (nanovla-1: before 2026-12-18)
+FORMAT = "nanovla-2"      # checkpoints of another format are refused, with the reason
+
+# Settings that have left the code, with the value the code now fixes: levers that their rule
+# rejected (docs/EXPERIMENTS.md names the commit that runs each) and shape details that left
+# the command line. A checkpoint or a results record holding one at that value reads as made by
+# this code; any other value was made by code this is not.
+RETIRED_CONFIG = {"PolicyConfig": {"align_twin": False, "summary_consistency_weight": 0.0},
+                  "VLMConfig": {"spread": False, "word_pieces": 0}}
+RETIRED_FLAGS = {"align_twin": False, "summary_consistency": 0.0, "word_pieces": 0, "word_unk": 0.0,
+                 "trust_gate": False, "reword": 0.0, "optimizer": "adamw", "schedule": "cosine", "ema": 0.999,
+                 "heads": 4, "mlp_ratio": 2, "stem": [8, 16, 32]}
+
+
+def without_retired(d, retired):
+    """d less the retired settings it holds at their fixed value; ValueError naming any other."""
+    other = {k: d[k] for k in retired if k in d and json.dumps(d[k]) != json.dumps(retired[k])}
+    if other:
+        raise ValueError(f"made with {other}, which this code no longer has")
+    return {k: v for k, v in d.items() if k not in retired}
 
 
 def save_atomic(obj, path):
@@ -41,9 +59,10 @@ def git_commit(code=os.path.dirname(os.path.abspath(__file__))):
 def config_from_json(text):
     """A checkpoint's stored config -> PolicyConfig. Every field must be there, and no other:
     a config from other code would otherwise load under today's defaults, silently changed."""
-    d = json.loads(text)["policy"]
+    d = without_retired(json.loads(text)["policy"], RETIRED_CONFIG["PolicyConfig"])
+    d["vlm"] = without_retired(d.get("vlm", {}), RETIRED_CONFIG["VLMConfig"])
     tup = lambda x: {k: tuple(v) if isinstance(v, list) else v for k, v in x.items()}
-    for cls, got in ((PolicyConfig, d), (VLMConfig, d.get("vlm", {}))):
+    for cls, got in ((PolicyConfig, d), (VLMConfig, d["vlm"])):
         want = set(cls.__dataclass_fields__)
         if set(got) != want:
             raise ValueError(f"its {cls.__name__} differs from this code's (missing {sorted(want - set(got))}, "
@@ -66,10 +85,15 @@ def load_policy(path, device="cpu", expect_run=None, expect_policy=None):
         raise ValueError(f"{path} is not a {FORMAT} checkpoint" + (f" (its format is {got}: evaluate it at the "
                          "commit that trained it)" if got else ""))
     meta = ck["meta"] = json.loads(ck["config"])
-    if expect_run is not None and meta["run"] != json.loads(json.dumps(expect_run)):
-        diff = sorted(k for k in set(meta["run"]) | set(expect_run) if meta["run"].get(k) != expect_run.get(k))
-        raise ValueError(f"checkpoint {path} was made with other settings ({', '.join(diff)}): "
-                         f"{ {k: meta['run'].get(k) for k in diff} } vs { {k: expect_run.get(k) for k in diff} }")
+    if expect_run is not None:
+        try:
+            theirs = without_retired(meta["run"], RETIRED_FLAGS)
+        except ValueError as e:
+            raise ValueError(f"checkpoint {path} was {e}") from None
+        if theirs != json.loads(json.dumps(expect_run)):
+            diff = sorted(k for k in set(theirs) | set(expect_run) if theirs.get(k) != expect_run.get(k))
+            raise ValueError(f"checkpoint {path} was made with other settings ({', '.join(diff)}): "
+                             f"{ {k: theirs.get(k) for k in diff} } vs { {k: expect_run.get(k) for k in diff} }")
     try:
         policy = CACPolicy(config_from_json(ck["config"])).to(device)
     except (ValueError, TypeError) as e:

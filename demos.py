@@ -6,7 +6,7 @@ The expert reads the sim's true state (sim_ur7e.ScriptedExpert); a policy learns
 cameras, words and gripper opening only. Demos are made on two worker processes (the sim
 renders and steps on one core), kept only where the episode succeeded, and cached under
 data/ by a key of every setting that makes them, the sim's source included. Below them: the
-tensors a training batch is cut from (actions, tokens, OAT latents, clean twins, rewordings)
+tensors a training batch is cut from (actions, tokens, OAT latents, clean twins)
 and one batch (get_batch, with its augmentation), which train.py's loop draws.
 
 Shapes: N frames, E episodes, V cameras (2), S image size (64), H chunk, A action dim (5).
@@ -43,7 +43,7 @@ def generate_demos(task, seeds, setting="clean", plus_p=sim_ur7e.PLUS_P, image_s
     camera, light, background or noise perturbation: twin_images (M, V, S, S, 3) and twin_of
     (N,), the row of a frame's twin or -1 where the frame is its own; and every episode's
     instruction in its clean wording, canonical (E,). The demos themselves do not change.
-    slots (E, 3): the blocks an instruction's {a} {b} {c} name ("" for none), for rewording;
+    slots (E, 3): the blocks an instruction's {a} {b} {c} name ("" for none);
     kinds (E,): the episode's subtask kind (its task, or in the chain world's "all" chains.KINDS).
     task "all": each seed is a chain of the chain world (sim_ur7e, task="chain"), and each
     subtask the expert finishes is one episode with its own instruction, CALVIN style, until the
@@ -151,9 +151,8 @@ TWIN_KEYS = ("twin_of", "twin_images", "canonical")     # what generate_demos(tw
 
 
 def wants_twins(args):
-    """Whether a run's losses read the clean twins (the consistency losses, L_align on both views)."""
-    return (getattr(args, "consistency", 0) > 0 or getattr(args, "align_twin", False)
-            or getattr(args, "summary_consistency", 0) > 0)
+    """Whether a run's losses read the clean twins (the consistency loss)."""
+    return getattr(args, "consistency", 0) > 0
 
 
 def load_or_make_demos(args, log):
@@ -230,19 +229,6 @@ def training_tensors(data, policy, oat, chunks, masks, z_chunks, device):
             "objects": ((objects - objects.mean(0)) / objects.std(0).clamp(min=1e-3)).to(device), **twins(data, policy)}
 
 
-def rewordings(data, tokenizer, args):
-    """--reword: every episode's instruction in each training wording of its task, (E, W, L)."""
-    if args.reword == 0:
-        return {}
-    kinds = data["kinds"] if "kinds" in data else [args.task] * len(data["slots"])
-    if len({len(sim_ur7e.training_wordings(k)) for k in kinds}) > 1:
-        raise ValueError("--reword needs the same number of training wordings for every subtask kind")
-    texts = [w.format(a=a, b=b or None, c=c) for (a, b, c), k in zip(data["slots"], kinds)
-             for w in sim_ur7e.training_wordings(k)]
-    return {"episode": torch.from_numpy(data["episode"]).long(),
-            "rewordings": tokenizer(texts).unflatten(0, (len(kinds), len(texts) // len(kinds)))}   # (E, W, L(, 1 + G))
-
-
 def twins(data, policy):
     """The clean twins, where the demos have them: per frame, the row of its twin image (-1: its
     own), the canonical instruction, and whether the twin differs at all."""
@@ -274,17 +260,6 @@ def get_batch(tensors, i, g, args, device):
         twin_shifts = shifts.view(2, *raw.shape[:2])[:, rows].reshape(2, -1)       # (2, M*V): the frames' own
         batch.update(twin_rows=rows.to(device), twin_images=shift_images(twin, twin_shifts).to(device),
                      twin_text=tensors["twin_text"][src].to(device))
-    if "rewordings" in tensors:                     # drawn last: the images' shifts stay those of a plain run
-        swap = torch.rand(len(i), generator=g) < args.reword
-        w = torch.randint(tensors["rewordings"].shape[1], (len(i),), generator=g)
-        swap = swap.view(-1, *[1] * (tensors["text"].dim() - 1))
-        text = torch.where(swap, tensors["rewordings"][tensors["episode"][i], w], tensors["text"][i])
-        batch["text"] = text.to(device)
-    if args.word_unk > 0:                           # word dropout: a word becomes <unk>, its pieces stay
-        text = batch["text"].clone()
-        ids = text[..., 0] if text.dim() == 3 else text
-        ids[(torch.rand(ids.shape, generator=g) < args.word_unk).to(device) & (ids > 1)] = 1
-        batch["text"] = text
     return batch
 
 

@@ -18,9 +18,9 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from cac_gate import EXACT_LOG_VAR, CACConfig, CACLayer, LatentProjector
+from cac_gate import CACConfig, CACLayer, LatentProjector
 from oat import Normalizer
-from vlm import MLP, VLM, Attention, VLMConfig, align_loss, consistency_loss, spread_loss, summary_consistency_loss
+from vlm import MLP, VLM, Attention, VLMConfig
 
 VARIANTS = {  # variant -> (CAC mode, latent queries + alignment loss)
     "cac": ("gated", True), "no_gate": ("ungated", True), "no_latent": ("none", True), "baseline": ("none", False)}
@@ -40,14 +40,10 @@ class PolicyConfig:
     # z_oat (the paper: z_oat always). Trained from scratch, z_hat is a worse guess of z_oat
     # than a pretrained VLM's, and an expert that only ever saw z_oat leant on it.
     mem_self_frac: float = 0.5
-    # Invariance of z_hat to what the clean twin of a frame undoes (camera, light, background,
-    # noise, the wording): a consistency loss to the twin's latents (weight; 0 = off), and
-    # L_align on the twin's view as well. Training only; both need demos with twins.
+    # Weight of the consistency loss (consistency_loss; 0 = off): z_hat of a perturbed frame is
+    # pulled to z_hat of its clean twin, the same state rendered without the camera, light,
+    # background or noise perturbation and worded canonically. Training only; needs demos with twins.
     consistency_weight: float = 0.0
-    align_twin: bool = False
-    # The same consistency on the VLM's pooled summary, a feature every variant reads (the
-    # baseline too, so a comparison with it stays about the latent path).
-    summary_consistency_weight: float = 0.0
     n_action_steps: int = 2      # actions executed per chunk before replanning
     summary_adaln: bool = True   # the VLM summary joins the flow time in adaLN (False: the paper's expert)
     state_indices: tuple = (4,)  # which sim state entries the policy sees: the gripper opening only
@@ -62,6 +58,21 @@ class PolicyConfig:
     norm_quantile: float = 0.01
     variant: str = "cac"
     vlm: VLMConfig = field(default_factory=VLMConfig)
+
+
+def align_loss(z_hat, z_target, mask=None):
+    """L_align (CAC-VLA Eq. 6): token-wise SmoothL1 (beta 1) over the latent dim, averaged with
+    per-token weights m_i. z (B, K, C), mask (B, K)."""
+    per_token = F.smooth_l1_loss(z_hat, z_target, beta=1.0, reduction="none").mean(-1)   # (B, K)
+    mask = torch.ones_like(per_token) if mask is None else mask.float()
+    return (per_token * mask).sum() / mask.sum().clamp(min=1)
+
+
+def consistency_loss(z_hat, z_clean):
+    """SODA's consistency (arXiv 2011.13389), with exact pairs: the perturbed view's latents
+    regress to a stop-gradient copy of its clean twin's, so the twin is only ever a target
+    and the gradient moves the perturbed view alone. z (B, K, C)."""
+    return F.smooth_l1_loss(z_hat, z_clean.detach(), beta=1.0)
 
 
 def time_embedding(t, dim, min_period=4e-3, max_period=4.0):
@@ -99,12 +110,11 @@ class ExpertLayer(nn.Module):
         nn.init.zeros_(self.ada.bias)
         self.attn, self.cac, self.mlp = Attention(D, heads), CACLayer(cac), MLP(D, gelu, mlp_ratio)
 
-    def forward(self, x, mod, prefix_kv, mask, mem_kv, spread=None):
-        """mod: this layer's (s1, b1, s2, b2), each (B, 1, D); mem_kv: the CAC K/V of c or None;
-        spread (B, K): the memory's log error variance, for a trust gate."""
+    def forward(self, x, mod, prefix_kv, mask, mem_kv):
+        """mod: this layer's (s1, b1, s2, b2), each (B, 1, D); mem_kv: the CAC K/V of c or None."""
         s1, b1, s2, b2 = mod
         a, _ = self.attn(self.ln1(x) * (1 + s1) + b1, mask, prefix_kv)
-        x, stats = self.cac(x + a, mem_kv, spread)
+        x, stats = self.cac(x + a, mem_kv)
         return x + self.mlp(self.ln2(x) * (1 + s2) + b2), stats
 
 
@@ -113,8 +123,7 @@ class ActionExpert(nn.Module):
         super().__init__()
         v = cfg.vlm
         D, mode = v.width, VARIANTS[cfg.variant][0]
-        cac = CACConfig(width=D, latent_dim=v.latent_dim, n_tokens=max(v.n_queries, 1), heads=v.heads, mode=mode,
-                        trust=v.spread)
+        cac = CACConfig(width=D, latent_dim=v.latent_dim, n_tokens=max(v.n_queries, 1), heads=v.heads, mode=mode)
         self.act_in = nn.Linear(cfg.action_dim, D)
         self.act_pos = nn.Parameter(torch.randn(cfg.horizon, D) * 0.02)
         self.time_mlp = nn.Sequential(nn.Linear(D, D), nn.SiLU(), nn.Linear(D, D))
@@ -140,8 +149,7 @@ class ActionExpert(nn.Module):
 
     def forward(self, x_t, t, prefix, c, cache=None):
         """x_t (B, H, A), t (B,), prefix: the VLM's output {prefix_kv [(k, v) (B, h, N, d)] per layer,
-        prefix_valid (B, N), summary (B, 3D), optional mem_spread (B, K): the log error variance of
-        the latents behind c}, c (B, K, D) or None -> velocity (B, H, A), per-layer gate stats.
+        prefix_valid (B, N), summary (B, 3D)}, c (B, K, D) or None -> velocity (B, H, A), per-layer gate stats.
         cache: precomputed (modulation, memory_kv(c)) for sampling; t and c unread."""
         B, H, _ = x_t.shape
         prefix_kv, prefix_valid = prefix["prefix_kv"], prefix["prefix_valid"]
@@ -150,7 +158,7 @@ class ActionExpert(nn.Module):
         mask = torch.cat([prefix_valid, prefix_valid.new_ones(B, H)], 1)[:, None, None, :]  # (B, 1, 1, N+H)
         stats = []
         for layer, kv, mod, m in zip(self.layers, prefix_kv, mods, mem):
-            x, s = layer(x, mod, kv, mask, m, prefix.get("mem_spread"))
+            x, s = layer(x, mod, kv, mask, m)
             stats.append(s)
         return self.out(x), stats
 
@@ -175,77 +183,61 @@ class CACPolicy(nn.Module):
         """c = phi_c(z) (CAC-VLA Eq. 7): latent actions (B, K, C) -> conditioning tokens (B, K, D)."""
         return None if (self.mode == "none" or z is None) else self.phi_c(z)
 
-    def training_memory(self, z_oat, z_hat, z_spread=None):
+    def training_memory(self, z_oat, z_hat):
         """Which latents the expert reads in training (Eq. 7's training branch, and ours): z_oat,
         plus small noise on mem_noise_frac of the samples (the authors' code), and on
-        mem_self_frac of them the VLM's own detached z_hat, as at inference. (B, K, C) each.
-        Returns (z, its log error variance (B, K) for a trust gate: exact for z_oat, the noise's
-        for noisy z_oat, the VLM's detached prediction z_spread for z_hat; None without z_spread)."""
+        mem_self_frac of them the VLM's own detached z_hat, as at inference. (B, K, C) each."""
         if z_oat is None or not self.training:
-            return z_oat, (None if z_oat is None or z_spread is None else torch.full_like(z_spread, EXACT_LOG_VAR))
+            return z_oat
         B, z = z_oat.shape[0], z_oat
-        spread = None if z_spread is None else torch.full_like(z_spread, EXACT_LOG_VAR)
         if self.cfg.mem_noise_std > 0:
             noisy = (torch.rand(B, 1, 1, device=z.device) < self.cfg.mem_noise_frac).float()
             z = z + noisy * self.cfg.mem_noise_std * torch.randn_like(z)
-            if spread is not None:
-                spread = torch.where(noisy[:, :, 0] > 0, math.log(self.cfg.mem_noise_std ** 2), spread)
         if self.cfg.mem_self_frac > 0:
             own = (torch.rand(B, 1, 1, device=z.device) < self.cfg.mem_self_frac).float()
             z = own * z_hat.detach() + (1 - own) * z
-            if spread is not None:
-                spread = torch.where(own[:, :, 0] > 0, z_spread.detach(), spread)
-        return z, spread
+        return z
 
     def forward(self, batch):
-        """batch: images u8 (B, V, H, W, 3), text (B, L), state (B, S'), actions (B, H, A) normalised,
-        action_mask (B, H), z_oat (B, K, C), optional objects (B, ground_dim) normalised grounding
-        targets. Returns ({l_act, l_align, l_ground, gate (layers,)}, loss)."""
-        a, mask = batch["actions"], batch["action_mask"].float()
+        """One training step's loss. batch: images u8 (B, V, H, W, 3), text (B, L), state (B, S'),
+        actions (B, H, A) normalised, action_mask (B, H), z_oat (B, K, C); optional objects
+        (B, ground_dim) normalised grounding targets, and the clean twins of get_batch (twin_rows
+        (M,), twin_images (M, V, H, W, 3), twin_text (M, L)).
+        Returns ({l_act, l_align, l_ground, l_cons (None where off), gate (layers,)}, loss)."""
+        cfg, a, mask = self.cfg, batch["actions"], batch["action_mask"].float()
         z_oat = batch.get("z_oat") if self.latent else None
         out = self.vlm(batch["images"], batch["text"], batch["state"])
-        z_mem, out["mem_spread"] = self.training_memory(z_oat, out["z_hat"], out["z_spread"])
-        c = self.memory(z_mem)
+        c = self.memory(self.training_memory(z_oat, out["z_hat"]))
         # Flow matching: the expert regresses the velocity u = eps - a at x_t = t*eps + (1-t)*a.
         t = sample_time(a.shape[0], a.device)
         eps = torch.randn_like(a)
         x_t = t[:, None, None] * eps + (1 - t[:, None, None]) * a
         v, stats = self.expert(x_t, t, out, c)
-        # The losses side by side: L = L_act + lambda_align * L_align (Eq. 12) + our grounding term.
         l_act = (((v - (eps - a)) ** 2).mean(-1) * mask).sum() / mask.sum().clamp(min=1)     # real steps only
         l_align = align_loss(out["z_hat"], z_oat) if z_oat is not None else None             # Eq. 6
-        use_ground = out["ground"] is not None and "objects" in batch and self.cfg.ground_weight > 0
+        use_ground = out["ground"] is not None and "objects" in batch and cfg.ground_weight > 0
         l_ground = F.smooth_l1_loss(out["ground"], batch["objects"]) if use_ground else None
-        loss = l_act if l_align is None else l_act + self.cfg.align_weight * l_align
-        loss = loss if l_ground is None else loss + self.cfg.ground_weight * l_ground
-        use_spread = out["z_spread"] is not None and z_oat is not None    # the trust gate's input learns z_hat's error
-        l_spread = spread_loss(out["z_spread"], out["z_hat"], z_oat) if use_spread else None
-        loss = loss if l_spread is None else loss + self.cfg.align_weight * l_spread
-        l_cons, l_align_twin, l_summ = self.twin_losses(batch, out, z_oat)
-        loss = loss if l_cons is None else loss + self.cfg.consistency_weight * l_cons
-        loss = loss if l_align_twin is None else loss + self.cfg.align_weight * l_align_twin
-        loss = loss if l_summ is None else loss + self.cfg.summary_consistency_weight * l_summ
+        l_cons = self.consistency(batch, out) if cfg.consistency_weight > 0 and z_oat is not None else None
+        # CAC-VLA Eq. 12, L = L_act + lambda_align * L_align, plus the two terms of our deviations
+        # (README): grounding the named objects, and the consistency of z_hat with the clean twin's.
+        # A term that is off adds an exact zero.
+        term = lambda x: l_act.new_zeros(()) if x is None else x
+        loss = (l_act + cfg.align_weight * term(l_align) + cfg.ground_weight * term(l_ground)
+                + cfg.consistency_weight * term(l_cons))
         detach = lambda x: None if x is None else x.detach()
         info = {"l_act": l_act.detach(), "l_align": detach(l_align), "l_ground": detach(l_ground),
-                "l_cons": detach(l_cons), "l_spread": detach(l_spread),
-                "gate": torch.stack([s["gate"].mean() for s in stats]).detach()}      # (layers,), no host sync
+                "l_cons": detach(l_cons), "gate": torch.stack([s["gate"].mean() for s in stats]).detach()}  # no host sync
         return info, loss
 
-    def twin_losses(self, batch, out, z_oat):
-        """(consistency of z_hat, L_align on the twin's view, consistency of the summary) over the
-        samples whose frame has a clean twin (batch["twin_rows"] (M,), their twin_images (M, V, H, W, 3)
-        and twin_text (M, L)); None where off, or where no sample has a twin."""
-        cons = self.cfg.consistency_weight > 0 and z_oat is not None
-        both = self.cfg.align_twin and z_oat is not None
-        summ = self.cfg.summary_consistency_weight > 0
-        if not (cons or both or summ) or len(batch.get("twin_rows", ())) == 0:
-            return None, None, None
+    def consistency(self, batch, out):
+        """consistency_loss over the M samples whose frame has a clean twin that differs from it
+        (batch["twin_rows"]); None where no sample has one. The twin's pass is a target only."""
+        if len(batch.get("twin_rows", ())) == 0:
+            return None
         m = batch["twin_rows"]
-        with torch.set_grad_enabled(both and torch.is_grad_enabled()):   # a target only, unless L_align reads it
+        with torch.no_grad():
             twin = self.vlm(batch["twin_images"], batch["twin_text"], batch["state"][m])
-        return (consistency_loss(out["z_hat"][m], twin["z_hat"]) if cons else None,
-                align_loss(twin["z_hat"], z_oat[m]) if both else None,
-                summary_consistency_loss(out["summary"][m], twin["summary"]) if summ else None)
+        return consistency_loss(out["z_hat"][m], twin["z_hat"])
 
     # ------------------------------------------------------------------ action frames
     def origin(self, state):
@@ -279,7 +271,6 @@ class CACPolicy(nn.Module):
         are computed once for all 10 steps.
         noise (B, H, A), z None or (B, K, C) -> (x_0 (B, H, A), per step the per-layer gate stats)."""
         out = self.vlm(images, text, state)
-        out["mem_spread"] = out["z_spread"] if z is None else None            # stand-in latents count as exact
         B, S = noise.shape[0], self.cfg.flow_steps
         times = 1.0 - torch.arange(S, device=noise.device).repeat_interleave(B) / S            # (S*B,)
         mods = self.expert.modulation(times, out["summary"].repeat(S, 1))    # per layer 4 x (S*B, 1, D)
@@ -301,25 +292,13 @@ class CACPolicy(nn.Module):
         return self
 
     @torch.no_grad()
-    def predict_action_chunk(self, batch, use_cache=True, return_stats=False, noise=None, z=None):
-        """images/text/state/origin -> absolute actions (B, H, A) in env units. use_cache=False reruns
-        the VLM at every Euler step (the slow path the benchmark compares against). z (B, K, C):
-        latents the expert reads instead of z_hat (benchmarks/latent_probe.py: the demo's own code)."""
+    def predict_action_chunk(self, batch, return_stats=False, noise=None, z=None):
+        """images/text/state/origin -> absolute actions (B, H, A) in env units. z (B, K, C): latents
+        the expert reads instead of z_hat (benchmarks/latent_probe.py: the demo's own code)."""
         B = batch["images"].shape[0]
         if noise is None:
             noise = torch.randn(B, self.cfg.horizon, self.cfg.action_dim, device=batch["images"].device)
-        if use_cache:
-            x, trace = self.sample(batch["images"], batch["text"], batch["state"], noise, z)
-        else:
-            trace = []
-
-            def velocity(x, t):
-                o = self.vlm(batch["images"], batch["text"], batch["state"])
-                o["mem_spread"] = o["z_spread"] if z is None else None
-                v, stats = self.expert(x, t, o, self.memory(o["z_hat"] if z is None else z))
-                trace.append(stats)
-                return v
-            x = euler_sample(velocity, noise, self.cfg.flow_steps)
+        x, trace = self.sample(batch["images"], batch["text"], batch["state"], noise, z)
         actions = self.to_absolute(self.normalizer.unnormalize(x), batch["origin"])
         return (actions, trace) if return_stats else actions
 

@@ -1,7 +1,6 @@
 """The machine side of a training run, kept out of train.py's pipeline: the device and DDP,
-caches built by one rank, temp files an interrupted save left, several optimisers stepped as
-one, timing a step, the steps a --minutes budget buys, command-line ranges, and how bad input
-at the command line is refused.
+caches built by one rank, temp files an interrupted save left, timing a step, the steps a
+--minutes budget buys, command-line ranges, and how bad input at the command line is refused.
 """
 import glob
 import json
@@ -13,6 +12,7 @@ import torch
 import torch.distributed as dist
 
 import sim_ur7e
+from checkpoint import RETIRED_FLAGS, without_retired
 from demos import get_batch
 from expert import CACPolicy, PolicyConfig
 from oat import OAT, OATConfig
@@ -57,29 +57,6 @@ def remove_stale_temp_files(*folders, log):
             log(f"removed {path}, left by an interrupted save")
 
 
-class Optimizers:
-    """Several optimisers stepped as one (Muon for the hidden matrices, AdamW for the rest)."""
-
-    def __init__(self, *opts):
-        self.opts = opts
-        self.param_groups = [g for o in opts for g in o.param_groups]
-
-    def zero_grad(self, set_to_none=True):
-        for o in self.opts:
-            o.zero_grad(set_to_none=set_to_none)
-
-    def step(self):
-        for o in self.opts:
-            o.step()
-
-    def state_dict(self):
-        return {"optimizers": [o.state_dict() for o in self.opts]}
-
-    def load_state_dict(self, sd):
-        for o, s in zip(self.opts, sd["optimizers"]):
-            o.load_state_dict(s)
-
-
 def timed(fn, n=2):
     """Seconds per call of fn, after one call that pays for allocation and caches."""
     fn()
@@ -112,8 +89,8 @@ def forecast_minutes(args, device, demos_cached, oat_cached, chunk):
                  "z_oat": torch.rand(B, 8, 4, **dev)}
         oat = OAT(OATConfig()).to(device)
         oat_step = timed(lambda: oat(batch["actions"][:1].expand(128, -1, -1))[1].backward())
-        vlm = VLMConfig(width=args.width, layers=args.layers, heads=args.heads, mlp_ratio=args.mlp_ratio, patch=args.patch,
-                        stem=tuple(args.stem), vocab=sim_ur7e.instruction_vocabulary(args.task))
+        vlm = VLMConfig(width=args.width, layers=args.layers, patch=args.patch,
+                        vocab=sim_ur7e.instruction_vocabulary(args.task))
         policy = CACPolicy(PolicyConfig(variant=args.variant, vlm=vlm)).to(device)
         step = timed(lambda: policy(batch)[1].backward()) * 1.1       # + the optimiser and the EMA
     return {"demos": 0 if demos_cached else args.demos * episode / 2 / 60,      # two worker processes
@@ -127,7 +104,10 @@ def budget_steps(policy, tensors, args, elapsed_s, ckpt_path, device, make_optim
     untouched; make_optimizer(policy, args) is train.py's). A resumed run keeps the steps its
     checkpoint was started with."""
     if args.resume and os.path.exists(ckpt_path):
-        return json.loads(torch.load(ckpt_path, map_location="cpu", weights_only=True)["config"])["run"]["steps"], 0.0
+        try:
+            return json.loads(torch.load(ckpt_path, map_location="cpu", weights_only=True)["config"])["run"]["steps"], 0.0
+        except Exception:
+            refuse(f"--resume: {ckpt_path} is not a torch checkpoint, or it is damaged")
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
         copy = CACPolicy(policy.cfg).to(device)
         copy.load_state_dict(policy.state_dict())
@@ -165,10 +145,16 @@ def expected_success(task, steps, run, path=os.path.join(os.path.dirname(os.path
     Returns (success, the curve's machine), or None without a curve or outside its range of steps."""
     if not os.path.exists(path):
         return None
-    import json
     recipe, defaults = json.loads(json.dumps(recipe_of(run))), json.loads(json.dumps(defaults or {}))
     same = lambda r: all(r.get(k, defaults.get(k)) == recipe.get(k, defaults.get(k)) for k in set(r) | set(recipe))
-    rows = [r for r in json.load(open(path)) if r["task"] == task and same(r["recipe"])]
+
+    def current(r):              # a record's recipe as this code reads it; None if it used a retired lever
+        try:
+            return without_retired(r, RETIRED_FLAGS)
+        except ValueError:
+            return None
+    rows = [r for r in json.load(open(path)) if r["task"] == task and current(r["recipe"]) is not None
+            and same(current(r["recipe"]))]
     # One curve is one machine's (the file is appended to, so the last is the newest): an older
     # record that lacks a setting reads as at today's default even where its commit had another
     # (the consistency loss's, before f763f09), and another machine's budgets buy other steps.

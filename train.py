@@ -25,11 +25,11 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel as DDP
 
 import sim_ur7e
-from demos import demo_cache, get_batch, load_or_make_demos, relative_chunks, rewordings, training_tensors
+from demos import demo_cache, get_batch, load_or_make_demos, relative_chunks, training_tensors
 from chain_eval import evaluate_chains
 from progress import Progress, machine_line
 from rollout import evaluate
-from runtime import (Optimizers, budget_steps, check_ranges, expected_success, forecast_minutes, on_rank0_first,
+from runtime import (budget_steps, check_ranges, expected_success, forecast_minutes, on_rank0_first,
                      refuse, remove_stale_temp_files, setup_device)
 from checkpoint import FORMAT, config_from_json, git_commit, load_policy, save_atomic
 from expert import VARIANTS, CACPolicy, PolicyConfig
@@ -45,6 +45,9 @@ CONSISTENCY = {"stack": 1.0, "pick_place": 3.0, "all": 1.0}
 # Policy steps per task: one policy for every subtask needs more; 12000 is what the chain curve's rule
 # picked (fewest steps within 0.2 of the best average length at 4000, 8000, 12000; docs/EXPERIMENTS.md).
 STEPS = {"stack": 6000, "pick_place": 6000, "all": 12000}
+# The EMA of the weights that checkpoints keep and eval reads: its decay ramps up as (1 + step) / (10 + step),
+# so the first steps are not averaged with the random init, to this cap (~1000 steps averaged).
+EMA = 0.999
 
 
 def parse_args(argv=None):
@@ -52,22 +55,17 @@ def parse_args(argv=None):
     p.error = refuse                                   # a usage error, too, in one line (not the whole usage)
     run_arguments(p.add_argument_group("the run"))
     recipe_arguments(p.add_argument_group("the model and its data (the paper's deviations: README)"))
-    lever_arguments(p.add_argument_group("levers for a robust latent (docs/EXPERIMENTS.md has what each measured)"))
     args = p.parse_args(argv)
     applies = args.setting == "plus" and VARIANTS[args.variant][1]
     args.steps = STEPS[args.task] if args.steps is None else args.steps
     if args.consistency is None:                     # the recipe's default, where it applies
         args.consistency = CONSISTENCY[args.task] if applies else 0.0
     check_ranges(args, RANGES)
-    if (args.consistency > 0 or args.align_twin) and not applies:
-        refuse("--consistency and --align-twin act on z_hat in the plus setting: they need --setting plus and a "
-               "variant with latent queries (cac, no_gate, no_latent)")
-    if args.summary_consistency > 0 and args.setting != "plus":
-        refuse("--summary-consistency needs the clean twins of perturbed scenes: --setting plus")
-    if args.trust_gate and args.variant != "cac":
-        refuse(f"--trust-gate changes the CAC gate, which only --variant cac has (got {args.variant})")
-    if args.keep_every % args.save_every:
-        refuse(f"--keep-every {args.keep_every} must be a multiple of --save-every {args.save_every}")
+    if args.consistency > 0 and not applies:
+        refuse("--consistency acts on z_hat in the plus setting: it needs --setting plus and a variant with "
+               "latent queries (cac, no_gate, no_latent)")
+    if args.resume and args.overwrite:
+        refuse("--resume continues the run in --out and --overwrite starts it again: choose one")
     return args
 
 
@@ -80,13 +78,7 @@ def run_arguments(g):
     g.add_argument("--steps", type=int, default=None, help="policy optimisation steps (default: 6000 a task, "
                                                                 "12000 for --task all)")
     g.add_argument("--batch-size", type=int, default=64, help="global batch size (split across DDP ranks)")
-    g.add_argument("--lr", type=float, default=2.5e-3, help="peak learning rate (a 200-step warmup, then --schedule)")
-    g.add_argument("--schedule", default="cosine", choices=("cosine", "wsd"),
-                   help="LR after the warmup: cosine decay to 0, or warmup-stable-decay (flat, linear to 0 in the last 20%%)")
-    g.add_argument("--optimizer", default="adamw", choices=("adamw", "muon"),
-                   help="muon: torch.optim.Muon for the transformer blocks' 2-D weights, AdamW for the rest")
-    g.add_argument("--ema", type=float, default=0.999,
-                   help="the EMA decay's cap (it ramps up as (1 + step) / (10 + step)); 0.999 averages ~1000 steps")
+    g.add_argument("--lr", type=float, default=2.5e-3, help="peak learning rate (a 200-step warmup, then cosine decay)")
     g.add_argument("--minutes", type=float, default=0.0,
                    help="a time budget for the whole run: --steps then follow from a training step timed here, after "
                         "the demos and the tokenizer (0 = off: the fixed --steps, the same on every machine)")
@@ -97,11 +89,9 @@ def run_arguments(g):
     g.add_argument("--out", default="out", help="output folder (checkpoints, logs)")
     g.add_argument("--data", default="data", help="cache folder for demos and the tokenizer")
     g.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
-    g.add_argument("--compile", action="store_true", help="torch.compile the training step (compiles for a minute first)")
+    g.add_argument("--overwrite", action="store_true",
+                   help="start again over a run already in --out (its checkpoint and log are replaced)")
     g.add_argument("--save-every", type=int, default=500, help="checkpoint interval in steps")
-    g.add_argument("--keep-every", type=int, default=0,
-                   help="also keep the EMA weights as ckpt_stepN.pt at every N-th step, a multiple of --save-every "
-                        "(benchmarks/learning_curve.py; 0 = off)")
     g.add_argument("--forecast", action="store_true",
                    help="first time one demo and a few steps of each model here, and print the run's expected minutes")
 
@@ -109,12 +99,8 @@ def run_arguments(g):
 def recipe_arguments(g):
     g.add_argument("--width", type=int, default=VLMConfig.width, help="transformer width D")
     g.add_argument("--layers", type=int, default=VLMConfig.layers, help="VLM transformer depth (the expert matches it)")
-    g.add_argument("--heads", type=int, default=VLMConfig.heads, help="attention heads (VLM, expert and CAC)")
-    g.add_argument("--mlp-ratio", type=int, default=VLMConfig.mlp_ratio, help="every transformer MLP is D -> ratio*D -> D")
     g.add_argument("--patch", type=int, default=VLMConfig.patch,
                    help="pixels per image patch side: (64 / patch)^2 tokens per camera, plus its global token")
-    g.add_argument("--stem", type=int, nargs="+", default=list(VLMConfig.stem),
-                   help="channels of the stride-2 stem convs (patch must be 2^len(stem) times a whole number)")
     g.add_argument("--mem-self-frac", type=float, default=PolicyConfig.mem_self_frac,
                    help="fraction of samples trained with the VLM's own z_hat (not z_oat) as the expert's memory")
     g.add_argument("--ground-weight", type=float, default=PolicyConfig.ground_weight,
@@ -134,52 +120,31 @@ def recipe_arguments(g):
                         "or fixed grey levels to [-1, 1]")
     g.add_argument("--plus-p", type=float, default=sim_ur7e.PLUS_P,
                    help="plus setting: the chance each perturbation dimension is on in a demo scene")
-
-
-def lever_arguments(g):
     g.add_argument("--consistency", type=float, default=None,
                    help="weight of a loss pulling z_hat on a perturbed frame to a stop-gradient copy of its clean "
-                        f"twin's (SODA, arXiv 2011.13389; demos gain twins; 0 = off). Default, per --task: {CONSISTENCY} "
-                        "in the plus setting for a variant with latent queries, else 0")
-    g.add_argument("--align-twin", action="store_true", help="L_align on each frame's clean twin too (plus setting)")
-    g.add_argument("--summary-consistency", type=float, default=PolicyConfig.summary_consistency_weight,
-                   help="the same consistency on the VLM's pooled summary, which every variant reads (plus setting; 0 = off)")
-    g.add_argument("--word-pieces", type=int, default=VLMConfig.word_pieces,
-                   help="each word also reads up to this many of its character trigrams known from the training "
-                        "words, so an unseen word is more than <unk> (0 = whole words only)")
-    g.add_argument("--word-unk", type=float, default=0.0,
-                   help="word dropout: the chance that a training word is read as <unk> (its pieces stay)")
-    g.add_argument("--trust-gate", action="store_true",
-                   help="the VLM also predicts z_hat's log error variance, and the CAC gate reads it besides x "
-                        "(cac variant only; the paper's gate reads x alone)")
-    g.add_argument("--reword", type=float, default=0.0,
-                   help="chance that a training sample's instruction is swapped for another training wording of the "
-                        "same blocks (sim_ur7e.training_wordings; never a test wording; 0 = off)")
+                        f"twin's (SODA, arXiv 2011.13389; demos gain twins; 0 = off). Default in the plus setting for a "
+                        f"variant with latent queries, by task: {CONSISTENCY}; else 0")
 
 
 # Numeric arguments and their ranges (low, high; None = unbounded), checked before any work.
 RANGES = {"seed": (0, None), "steps": (1, None), "batch_size": (1, None), "lr": (1e-8, 1.0), "demos": (1, None),
           "oat_steps": (1, None), "eval_episodes": (0, None), "width": (8, None), "layers": (1, None),
-          "heads": (1, None), "mem_self_frac": (0.0, 1.0), "ground_weight": (0.0, None), "norm_quantile": (0.0, 0.49),
-          "latent_horizon": (1, None), "plus_p": (0.0, 1.0), "save_every": (1, None), "keep_every": (0, None),
-          "ema": (0.0, 0.99999), "minutes": (0.0, None), "mlp_ratio": (1, None), "patch": (1, 64),
-          "consistency": (0.0, None), "reword": (0.0, 1.0), "summary_consistency": (0.0, None),
-          "word_pieces": (0, 12), "word_unk": (0.0, 1.0)}
+          "mem_self_frac": (0.0, 1.0), "ground_weight": (0.0, None), "norm_quantile": (0.0, 0.49),
+          "latent_horizon": (1, None), "plus_p": (0.0, 1.0), "save_every": (1, None),
+          "minutes": (0.0, None), "patch": (1, 64),
+          "consistency": (0.0, None)}
 
 
 # --------------------------------------- 2. the policy and its action normaliser (1: demos.py)
 def build_policy(args, data, device):
     """The policy, its config and its action normaliser, fitted on relative chunks."""
-    vlm_cfg = VLMConfig(width=args.width, layers=args.layers, heads=args.heads, film=not args.no_film,
-                        mlp_ratio=args.mlp_ratio, patch=args.patch, stem=tuple(args.stem),
-                        image_norm=args.image_norm, vocab=tuple(sim_ur7e.instruction_vocabulary(args.task)), spread=args.trust_gate,
-                        word_pieces=args.word_pieces,
+    vlm_cfg = VLMConfig(width=args.width, layers=args.layers, film=not args.no_film, patch=args.patch,
+                        image_norm=args.image_norm, vocab=tuple(sim_ur7e.instruction_vocabulary(args.task)),
                         ground_dim=data["objects"].shape[1] if args.ground_weight > 0 else 0)
     cfg = PolicyConfig(variant=args.variant, vlm=vlm_cfg, action_dim=data["actions"].shape[-1],
                        mem_self_frac=args.mem_self_frac, ground_weight=args.ground_weight,
                        norm_quantile=args.norm_quantile, horizon=CHUNK, summary_adaln=not args.no_summary_adaln,
-                       consistency_weight=args.consistency, align_twin=args.align_twin,
-                       summary_consistency_weight=args.summary_consistency)
+                       consistency_weight=args.consistency)
     torch.manual_seed(args.seed)
     policy = CACPolicy(cfg).to(device)
     chunks, masks = relative_chunks(data, policy, CHUNK)
@@ -243,39 +208,26 @@ def fit_oat(oat, x, m, args, log):
 
 
 # -------------------------------------- 4. policy training (its tensors and batches: demos.py)
-def lr_at(step, args):
-    """The peak LR times the schedule: a linear warmup, then cosine decay to 0, or (wsd:
-    warmup-stable-decay, arXiv 2404.06395) flat until the last fifth and linear to 0 there."""
-    warm = 200 if args.schedule == "cosine" else min(200, args.steps // 10)
+def lr_at(step, args, warm=200):
+    """The peak LR times the schedule: a linear warmup, then cosine decay to 0."""
     if step < warm:
         return args.lr * (step + 1) / warm
-    if args.schedule == "wsd":
-        return args.lr * min(1.0, (args.steps - step) / max(1, 0.2 * args.steps))
     return args.lr * 0.5 * (1 + math.cos(math.pi * (step - warm) / max(1, args.steps - warm)))
 
 
 def run_key(args):
     """The settings a checkpoint must share with the run that resumes it."""
-    skip = {"resume", "save_every", "keep_every", "eval_episodes", "device", "out", "data", "compile", "forecast"}
+    skip = {"resume", "overwrite", "save_every", "eval_episodes", "device", "out", "data", "forecast"}
     return {k: v for k, v in sorted(vars(args).items()) if k not in skip}
 
 
 def make_optimizer(policy, args):
-    """AdamW; no weight decay on norms, biases, position tables, queries and slot embeddings.
-    --optimizer muon: Muon (torch.optim.Muon, as in the NanoGPT speedrun) for the 2-D weights
-    of the transformer blocks (VLM, ViT, expert), AdamW for the rest (stem, embeddings, heads)."""
-    hidden = lambda n, p: p.ndim == 2 and n.startswith(("vlm.blocks.", "vlm.vit.", "expert.layers."))
-    muon = [p for n, p in policy.named_parameters() if args.optimizer == "muon" and hidden(n, p)]
-    decay, no_decay, in_muon = [], [], {id(p) for p in muon}
+    """AdamW; no weight decay on norms, biases, position tables, queries and slot embeddings."""
+    decay, no_decay = [], []
     for n, p in policy.named_parameters():
-        if id(p) not in in_muon:
-            (no_decay if p.ndim < 2 or "pos" in n or "queries" in n or "slot" in n else decay).append(p)
-    adamw = torch.optim.AdamW([{"params": decay, "weight_decay": 0.01}, {"params": no_decay, "weight_decay": 0.0}],
-                              lr=args.lr, betas=(0.9, 0.95), fused=True)  # fused: the optimiser step ~5x faster
-    if not muon:
-        return adamw
-    # match_rms_adamw scales each update to AdamW's RMS, so the one schedule of --lr drives both.
-    return Optimizers(adamw, torch.optim.Muon(muon, lr=args.lr, weight_decay=0.01, adjust_lr_fn="match_rms_adamw"))
+        (no_decay if p.ndim < 2 or "pos" in n or "queries" in n or "slot" in n else decay).append(p)
+    return torch.optim.AdamW([{"params": decay, "weight_decay": 0.01}, {"params": no_decay, "weight_decay": 0.0}],
+                             lr=args.lr, betas=(0.9, 0.95), fused=True)  # fused: the optimiser step ~5x faster
 
 
 class Trainer:
@@ -311,13 +263,10 @@ class Trainer:
                          "optimizer": self.opt.state_dict(), "step": self.step, "rng": rngs,
                          "torch_rng": torch.get_rng_state(), "config": self.config_json, "format": FORMAT,
                          "commit": self.commit}, self.path)
-            if self.args.keep_every and self.step % self.args.keep_every == 0:
-                save_atomic({"model": self.ema.state_dict(), "step": self.step, "config": self.config_json,
-                             "format": FORMAT, "commit": self.commit}, self.path.replace("ckpt.pt", f"ckpt_step{self.step}.pt"))
 
     def update_ema(self):
         with torch.no_grad():
-            d = min(self.args.ema, (1 + self.step) / (10 + self.step))
+            d = min(EMA, (1 + self.step) / (10 + self.step))
             torch._foreach_lerp_(list(self.ema.parameters()), list(self.policy.parameters()), 1 - d)
 
 
@@ -341,8 +290,7 @@ def train_loop(trainer, model, tensors, args, log_f, log):
         if log_f is not None and (step % 50 == 0 or step == args.steps):
             num = lambda v: None if v is None else v.item()
             rec = {"step": step, "loss": loss.item(), "l_act": num(info["l_act"]), "l_align": num(info["l_align"]),
-                   "l_ground": num(info["l_ground"]), "l_cons": num(info["l_cons"]),
-                   "l_spread": num(info["l_spread"]), "lr": lr_at(step - 1, args), "gate": info["gate"].tolist(),
+                   "l_ground": num(info["l_ground"]), "l_cons": num(info["l_cons"]), "lr": lr_at(step - 1, args), "gate": info["gate"].tolist(),
                    "step_ms": 1000 * (time.time() - t0) / max(1, step - step0)}
             log_f.write(json.dumps(rec) + "\n")
             log_f.flush()
@@ -365,11 +313,23 @@ def say_expected_success(args, log):
         f"expected: no budget curve in results/minutes.json covers {args.task} at this recipe and {args.steps} steps")
 
 
+def refuse_to_replace(run_dir, args):
+    """A second `train.py` over a run in --out would truncate its log and overwrite its
+    checkpoint: refuse, before anything is written, unless --resume or --overwrite says which."""
+    found = [f for f in ("ckpt.pt", "log.jsonl") if os.path.exists(os.path.join(run_dir, f))]
+    if found and not (args.resume or args.overwrite):
+        refuse(f"{run_dir} already holds a run ({', '.join(found)}): add --resume to continue it, --overwrite to "
+               f"start it again, or give another --out")
+
+
 def main(argv=None):
     args = parse_args(argv)
     device, rank, world = setup_device(args)
     run_dir = os.path.join(args.out, f"{args.task}_{args.variant}")
+    refuse_to_replace(run_dir, args)
     os.makedirs(run_dir, exist_ok=True)
+    if args.overwrite and rank == 0 and os.path.exists(os.path.join(run_dir, "ckpt.pt")):
+        os.remove(os.path.join(run_dir, "ckpt.pt"))     # never resumed by mistake, should this run stop early
     log = (lambda msg: print(msg, flush=True)) if rank == 0 else (lambda msg: None)
     if args.batch_size % world:
         refuse(f"--batch-size {args.batch_size} must divide by the {world} DDP processes")
@@ -395,7 +355,6 @@ def main(argv=None):
                          else relative_chunks(data, policy, args.latent_horizon))
     oat = on_rank0_first(rank, world, lambda: train_oat(z_chunks, z_masks, policy.normalizer, args, key, device, log))
     tensors = training_tensors(data, policy, oat, chunks, masks, z_chunks, device)
-    tensors.update(rewordings(data, policy.vlm.tokenizer, args))
     del oat, data
     if args.minutes > 0:
         steps = [budget_steps(policy, tensors, args, time.time() - t_start, os.path.join(run_dir, "ckpt.pt"), device,
@@ -409,9 +368,11 @@ def main(argv=None):
     # 4. Train the policy (resumable), 5. a short held-out evaluation of the EMA weights.
     trainer = Trainer(policy, args, args.task, rank, world, os.path.join(run_dir, "ckpt.pt"))
     if args.resume and os.path.exists(trainer.path):
-        trainer.resume(log)
+        try:
+            trainer.resume(log)
+        except ValueError as e:                       # damaged, or made by other settings or code
+            refuse(f"--resume: {e}")
     model = DDP(policy, find_unused_parameters=policy.mode == "none") if world > 1 else policy  # gate unused
-    model = torch.compile(model) if args.compile else model
     log_f = open(os.path.join(run_dir, "log.jsonl"), "a" if args.resume else "w") if rank == 0 else None
     log(f"policy: {args.variant}, {sum(p.numel() for p in policy.parameters()) / 1e6:.2f}M params, "
         f"{len(tensors['images'])} frames, batch {args.batch_size} on {world} x {device}, {args.steps} steps")

@@ -19,10 +19,8 @@ import torch.nn.functional as F
 @dataclass
 class VLMConfig:
     image_size: int = 64
-    # 4 tokens per 64 px camera, plus its global token. This and the thin stem, width 96, two
-    # layers and MLP ratio 2 below make a step ~0.4 of patch 16 / (16, 32, 64) / 128 / 3 / 4's,
-    # and trained with the consistency loss (train.py) they keep its clean success and its
-    # robustness on validation seeds (docs/EXPERIMENTS.md, "A recipe at half the minutes").
+    # Pixels per patch side: (64 / 32)^2 = 4 tokens per camera, plus its global token. With the
+    # stem below doing most of the patchify, so few tokens still see a block a few pixels wide.
     patch: int = 32
     # Conv stem (Xiao et al., arXiv 2106.14881): stride-2 3x3 convs with these channels do most
     # of the patchify. A block is a few pixels in the front view, and one linear 32x32 patch
@@ -59,52 +57,24 @@ class VLMConfig:
     gelu: str = "none"
     # Input scaling. "channel": each image's channels to zero mean and unit spread over its own
     # pixels (instance normalisation of the input), so a brighter, dimmer or tinted light -- a
-    # gain per colour channel -- reaches the stem unchanged: plus-trained stack success under
-    # the light test range 26% -> 55% (docs/EXPERIMENTS.md). "fixed": grey levels to [-1, 1].
+    # gain per colour channel -- reaches the stem unchanged. "fixed": grey levels to [-1, 1].
     image_norm: str = "channel"
-    # A head that predicts each latent token's log error variance, log |z_hat - z_oat|^2, for a
-    # gate that reads how far z_hat can be trusted (cac_gate.CACConfig.trust). Off: the paper's.
-    spread: bool = False
-    # Word pieces: each word also reads up to this many of its character trigrams ("<cu", "cub",
-    # "ube", "be>" for "cube"), those that occur in the training words; an unseen word is then
-    # <unk> plus the known pieces it shares, not <unk> alone. 0: whole words only.
-    word_pieces: int = 0
 
 
 class WordTokenizer:
-    """Lower-case words -> ids; 0 = <pad>, 1 = <unk> (paraphrases with new words still run).
-    pieces > 0: per word also the ids of up to `pieces` of its character trigrams that occur in
-    the vocabulary's words (0 = none), after the word's own id: (B, L, 1 + pieces)."""
+    """Lower-case words -> ids; 0 = <pad>, 1 = <unk> (paraphrases with new words still run)."""
 
-    def __init__(self, vocab, max_len, pieces=0):
+    def __init__(self, vocab, max_len):
         self.itos = ["<pad>", "<unk>"] + sorted(set(vocab))
         self.stoi = {w: i for i, w in enumerate(self.itos)}
-        self.max_len, self.pieces = max_len, pieces
-        self.piece_itos = ["<pad>"] + sorted({g for w in set(vocab) for g in trigrams(w)}) if pieces else ["<pad>"]
-        self.piece_stoi = {g: i for i, g in enumerate(self.piece_itos)}
+        self.max_len = max_len
 
     def __call__(self, texts):
-        ids = torch.zeros(len(texts), self.max_len, 1 + self.pieces, dtype=torch.long)
+        ids = torch.zeros(len(texts), self.max_len, dtype=torch.long)                 # (B, L)
         for i, t in enumerate(texts):
             for j, w in enumerate(re.findall(r"[a-z]+", t.lower())[:self.max_len]):
-                known = [self.piece_stoi[g] for g in trigrams(w) if g in self.piece_stoi][:self.pieces]
-                ids[i, j, :1 + len(known)] = torch.tensor([self.stoi.get(w, 1)] + known, dtype=torch.long)
-        return ids if self.pieces else ids[..., 0]                                # (B, L, 1 + pieces) or (B, L)
-
-
-def trigrams(word):
-    """Character trigrams of a word with its boundaries marked: "cube" -> <cu, cub, ube, be>."""
-    w = f"<{word}>"
-    return [w[i:i + 3] for i in range(len(w) - 2)]
-
-
-def word_vectors(words, pieces, text):
-    """Token ids (B, L), or with word pieces (B, L, 1 + pieces) -> vectors (B, L, dim): the word's
-    embedding (nn.Embedding `words`) plus the mean of its known pieces' (`pieces`)."""
-    if text.dim() == 2:
-        return words(text)
-    have = (text[..., 1:] != 0).float()[..., None]                                       # (B, L, G, 1)
-    return words(text[..., 0]) + (pieces(text[..., 1:]) * have).sum(2) / have.sum(2).clamp(min=1)
+                ids[i, j] = self.stoi.get(w, 1)
+        return ids
 
 
 class Attention(nn.Module):
@@ -145,45 +115,11 @@ class Block(nn.Module):
         return x + self.mlp(self.ln2(x)), kv
 
 
-def align_loss(z_hat, z_target, mask=None):
-    """Token-wise SmoothL1 (beta 1) over the latent dim, averaged with per-token weights m_i
-    (CAC-VLA Eq. 6). z (B, K, C), mask (B, K)."""
-    per_token = F.smooth_l1_loss(z_hat, z_target, beta=1.0, reduction="none").mean(-1)   # (B, K)
-    mask = torch.ones_like(per_token) if mask is None else mask.float()
-    return (per_token * mask).sum() / mask.sum().clamp(min=1)
-
-
-def spread_loss(log_var, z_hat, z_target):
-    """The Gaussian negative log-likelihood of z_target under N(z_hat, exp(log_var)) per token,
-    with z_hat detached: the head learns how wrong z_hat is, and z_hat is not pulled towards
-    being easy to predict. Its minimum is log_var = log of the mean squared error.
-    log_var (B, K), z (B, K, C)."""
-    err = ((z_hat.detach() - z_target) ** 2).mean(-1)                                  # (B, K)
-    return 0.5 * (err * torch.exp(-log_var) + log_var).mean()
-
-
-def consistency_loss(z_hat, z_clean):
-    """SODA's consistency (arXiv 2011.13389), with exact pairs: the perturbed view's latents
-    regress to a stop-gradient copy of its clean twin's, so the twin is only ever a target
-    and the gradient moves the perturbed view alone. z (B, K, C), or any features (B, ...)."""
-    return F.smooth_l1_loss(z_hat, z_clean.detach(), beta=1.0)
-
-
-def summary_consistency_loss(summary, summary_clean):
-    """The same consistency on the pooled summary (B, 3D), each side layer-normed first. The
-    summary is raw residual stream, unbounded: regressed as it is, the perturbed view chased a
-    target that the shared weights moved with it, and on pick_place the loss grew to 2e9 within
-    800 steps (the clipped gradient then starved every other loss). Normed, the pull acts on
-    its direction and pattern, never on its scale."""
-    norm = lambda x: F.layer_norm(x, x.shape[-1:])
-    return consistency_loss(norm(summary), norm(summary_clean))
-
-
 class ConvStem(nn.Module):
     """Stride-2 3x3 convs over the image plus two coordinate channels, each conv FiLM-ed by
     the instruction. The patchify that turns the map into tokens is the VLM's own module."""
 
-    def __init__(self, cfg: VLMConfig, n_words, n_pieces=1):
+    def __init__(self, cfg: VLMConfig, n_words):
         super().__init__()
         self.cfg = cfg
         convs, c_in = [], 3 + 2 * cfg.coords
@@ -195,7 +131,6 @@ class ConvStem(nn.Module):
             # Flattened word slots keep the word order ("stack A on B" != "stack B on A"); a mean
             # of words cannot, and a one-layer text transformer generalised worse in a probe.
             self.film_words = nn.Embedding(n_words, cfg.film_dim, padding_idx=0)
-            self.film_pieces = nn.Embedding(n_pieces, cfg.film_dim, padding_idx=0) if cfg.word_pieces else None
             self.film_text = nn.Sequential(nn.Linear(cfg.film_dim * cfg.max_text, cfg.width), nn.GELU(approximate=cfg.gelu))
             self.film = nn.ModuleList([nn.Linear(cfg.width, 2 * c) for c in cfg.stem])
             for f in self.film:           # zero init: training starts from the plain stem
@@ -205,7 +140,7 @@ class ConvStem(nn.Module):
         self.convs = nn.ModuleList(convs)
 
     def forward(self, x, text):
-        """x (B*V, H, W, 3) in [-1, 1], text (B, L) or (B, L, 1 + pieces) -> feature map (B*V, c, H/2**n, W/2**n)."""
+        """x (B*V, H, W, 3) in [-1, 1], text (B, L) -> feature map (B*V, c, H/2**n, W/2**n)."""
         BV, H, W, _ = x.shape
         if self.cfg.coords:
             yy, xx = torch.meshgrid(torch.linspace(-1, 1, H, device=x.device), torch.linspace(-1, 1, W, device=x.device),
@@ -219,7 +154,7 @@ class ConvStem(nn.Module):
                 x = self.act(conv(x))
             return x
         V = BV // text.shape[0]
-        words = word_vectors(self.film_words, self.film_pieces, text)                       # (B, L, film_dim)
+        words = self.film_words(text)                                                   # (B, L, film_dim)
         code = self.film_text(words.flatten(1)).repeat_interleave(V, 0)                      # (B*V, D)
         for conv, film in zip(self.convs, self.film):
             gamma, beta = film(code)[..., None, None].chunk(2, 1)                        # (B*V, c, 1, 1) each
@@ -234,8 +169,8 @@ class VLM(nn.Module):
         D, P = cfg.width, (cfg.image_size // cfg.patch) ** 2
         if cfg.image_norm not in ("fixed", "channel"):
             raise ValueError(f"image_norm must be 'fixed' or 'channel', got {cfg.image_norm!r}")
-        self.tokenizer = WordTokenizer(cfg.vocab, cfg.max_text, cfg.word_pieces)
-        self.stem = ConvStem(cfg, len(self.tokenizer.itos), len(self.tokenizer.piece_itos))
+        self.tokenizer = WordTokenizer(cfg.vocab, cfg.max_text)
+        self.stem = ConvStem(cfg, len(self.tokenizer.itos))
         rest = cfg.patch // 2 ** len(cfg.stem)                  # what the stem leaves to the patchify
         if rest < 1 or rest * 2 ** len(cfg.stem) != cfg.patch:
             raise ValueError(f"patch {cfg.patch} must be 2**len(stem) ({2 ** len(cfg.stem)}) times a whole number")
@@ -248,13 +183,11 @@ class VLM(nn.Module):
         self.vit = nn.ModuleList([Block(D, cfg.heads, cfg.gelu, cfg.mlp_ratio) for _ in range(cfg.vit_layers)])
         self.vit_ln = nn.LayerNorm(D)
         self.word_emb = nn.Embedding(len(self.tokenizer.itos), D)
-        self.piece_emb = nn.Embedding(len(self.tokenizer.piece_itos), D, padding_idx=0) if cfg.word_pieces else None
         self.text_pos = nn.Parameter(torch.randn(cfg.max_text, D) * 0.02)
         self.state_in = nn.Linear(cfg.state_dim, D)
         self.queries = nn.Parameter(torch.randn(cfg.n_queries, D) * 0.02)
         self.blocks = nn.ModuleList([Block(D, cfg.heads, cfg.gelu, cfg.mlp_ratio) for _ in range(cfg.layers)])
         self.z_head = nn.Sequential(nn.LayerNorm(D), nn.Linear(D, cfg.latent_dim))       # W_z LN(h_q)
-        self.spread_head = nn.Sequential(nn.LayerNorm(D), nn.Linear(D, 1)) if cfg.spread and cfg.n_queries else None
         self.ground = nn.Sequential(nn.LayerNorm(3 * D), nn.Linear(3 * D, cfg.ground_dim)) if cfg.ground_dim else None
 
     def embed_images(self, images, text):
@@ -288,9 +221,8 @@ class VLM(nn.Module):
         return mask[:, None], valid
 
     def forward(self, images, text, state):
-        """images uint8 (B, V, H, W, 3), text long (B, L) (or (B, L, 1 + pieces) with word pieces),
-        state (B, S) -> {z_hat (B, K, C) | None,
-        z_spread (B, K) | None, prefix_kv [(k, v) per layer, each (B, h, N, d)], prefix_valid (B, N), summary (B, 3D),
+        """images uint8 (B, V, H, W, 3), text long (B, L), state (B, S) -> {z_hat (B, K, C) | None,
+        prefix_kv [(k, v) per layer, each (B, h, N, d)], prefix_valid (B, N), summary (B, 3D),
         ground (B, ground_dim) | None}. The losses on z_hat and ground live in CACPolicy.forward."""
         B = images.shape[0]
         img = self.embed_images(images, text)                     # FiLM reads all max_text word slots
@@ -298,28 +230,25 @@ class VLM(nn.Module):
         # the batch uses are dropped before the transformer: the same outputs, and with ~9 words in
         # 16 slots each block runs on 52 tokens instead of 59 (a quarter less time: attention and
         # the MLP's working set shrink together).
-        words = text[..., 0] if text.dim() == 3 else text                                # (B, L) word ids
-        text = text[:, :max(1, int((words != 0).sum(1).max()))]                        # (B, L'(, 1 + pieces))
-        words = words[:, :text.shape[1]]
-        x = torch.cat([img, word_vectors(self.word_emb, self.piece_emb, text) + self.text_pos[:text.shape[1]],
+        text = text[:, :max(1, int((text != 0).sum(1).max()))]                         # (B, L')
+        x = torch.cat([img, self.word_emb(text) + self.text_pos[:text.shape[1]],
                        self.state_in(state)[:, None], self.queries.expand(B, -1, -1)], 1)  # (B, N+K, D)
-        mask, valid = self.attention_mask(words != 0)
+        mask, valid = self.attention_mask(text != 0)
         N, prefix_kv = valid.shape[1], []
         for blk in self.blocks:
             x, (k, v) = blk(x, mask)
             prefix_kv.append((k[:, :, :N], v[:, :, :N]))                    # the expert never sees query K/V
         z_hat = self.z_head(x[:, N:]) if self.cfg.n_queries else None
-        spread = self.spread_head(x[:, N:])[..., 0] if self.spread_head is not None else None     # (B, K)
         # A pooled summary of the prefix (never the queries) for the expert's adaptive norm:
         # [mean of the per-camera global tokens (or of all image tokens without them) |
         #  mean of the valid words | state token].
-        n_img, t_valid = N - text.shape[1] - 1, (words != 0).float()[..., None]           # (B, L, 1)
+        n_img, t_valid = N - text.shape[1] - 1, (text != 0).float()[..., None]           # (B, L, 1)
         per_cam = x[:, :n_img].reshape(B, self.cfg.n_cams, -1, self.cfg.width)          # (B, V, P(+1), D)
         words = (x[:, n_img:N - 1] * t_valid).sum(1) / t_valid.sum(1).clamp(min=1)
         image = per_cam[:, :, -1] if self.cfg.global_token else per_cam.mean(2)         # (B, V, D)
         summary = torch.cat([image.mean(1), words, x[:, N - 1]], -1)                    # (B, 3D)
         ground = self.ground(summary) if self.ground is not None else None                  # (B, ground_dim)
-        return {"z_hat": z_hat, "z_spread": spread, "prefix_kv": prefix_kv, "prefix_valid": valid, "summary": summary,
+        return {"z_hat": z_hat, "prefix_kv": prefix_kv, "prefix_valid": valid, "summary": summary,
                 "ground": ground}
 
 
@@ -359,14 +288,15 @@ if __name__ == "__main__":
     state = torch.rand(4, 1)
     z = torch.rand(4, 8, 4) * 2 - 1                       # a stand-in for OAT latents
     out = vlm(images, text, state)
-    loss = align_loss(out["z_hat"], z)
+    fit = lambda z_hat: F.smooth_l1_loss(z_hat, z)        # CAC-VLA's L_align (expert.align_loss), unmasked
+    loss = fit(out["z_hat"])
     print(f"VLM {sum(p.numel() for p in vlm.parameters()) / 1e6:.2f}M params; images {tuple(images.shape)} "
           f"text {tuple(text.shape)} -> z_hat {tuple(out['z_hat'].shape)}, prefix K/V per layer "
           f"{tuple(out['prefix_kv'][0][0].shape)} x {len(out['prefix_kv'])}; unseen word 'box' -> id {text[2, 6].item()}")
     opt = torch.optim.AdamW(vlm.parameters(), 1e-3)
     first = loss.item()
     for _ in range(60):
-        loss = align_loss(vlm(images, text, state)["z_hat"], z)
+        loss = fit(vlm(images, text, state)["z_hat"])
         opt.zero_grad()
         loss.backward()
         opt.step()

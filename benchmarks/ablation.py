@@ -68,15 +68,13 @@ def matrix(seeds=3, extra_seeds=5):
 # The robust-latent levers (train.py flags), each a "setting" of its own, chosen on validation
 # seeds against the plain plus run ("plus", the recipe as train.py defaults it: with the
 # consistency loss for the variants with latent queries) of the same seed; "no-consistency" is
-# that loss taken out. A lever on what every variant reads (the perturbed share of the data, the
-# summary's consistency) runs for the baseline too.
-LEVERS = {"plus": [], "no-consistency": ["--consistency", "0"], "align-twin": ["--align-twin"],
-          "p0.2": ["--plus-p", "0.2"], "trust-gate": ["--trust-gate"], "reword": ["--reword", "0.5"],
-          "summary-consistency": ["--summary-consistency", "1.0"],
-          "word-pieces": ["--word-pieces", "6", "--word-unk", "0.1"], "word-unk": ["--word-unk", "0.1"]}
+# that loss taken out. A lever on what every variant reads (the perturbed share of the data)
+# runs for the baseline too. The levers their rule rejected left train.py; their records stay in
+# results/ (benchmarks/lever_table.py), and commit 0e565cc runs each of them.
+LEVERS = {"plus": [], "no-consistency": ["--consistency", "0"], "p0.2": ["--plus-p", "0.2"]}
 
 
-SHARED = ("plus", "p0.2", "summary-consistency")     # levers on what every variant reads: the baseline gets them too
+SHARED = ("plus", "p0.2")     # levers on what every variant reads: the baseline gets them too
 
 
 def levers(task, seeds=2):

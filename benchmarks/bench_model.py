@@ -8,12 +8,15 @@ import os
 import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.join(ROOT, "tests"))          # the uncached sampler is a test oracle
 import torch  # noqa: E402
 from torch.utils.flop_counter import FlopCounterMode, sdpa_backward_flop_count, sdpa_flop_count  # noqa: E402
 
 import sim_ur7e  # noqa: E402
 from expert import CACPolicy, PolicyConfig  # noqa: E402
+from oracles import uncached_chunk  # noqa: E402
 from vlm import VLMConfig  # noqa: E402
 
 
@@ -162,8 +165,10 @@ def main():
           f"{torch.get_num_threads()} threads")
     policy.eval()
     one = {k: v[:1] for k, v in batch.items()}
-    for cache in (True, False):
-        ms = 1000 * timed(lambda: policy.predict_action_chunk(one, use_cache=cache), 30)
+    noise = torch.randn(1, policy.cfg.horizon, policy.cfg.action_dim)
+    for cache in (True, False):             # without: the tests' oracle, everything recomputed every Euler step
+        chunk = (lambda: policy.predict_action_chunk(one, noise=noise)) if cache else lambda: uncached_chunk(policy, one, noise)
+        ms = 1000 * timed(chunk, 30)
         print(f"action chunk, batch 1, {'with' if cache else 'without'} KV cache: {ms:.1f} ms")
     threads = torch.get_num_threads()
     torch.set_num_threads(1)                      # tiny batch-1 kernels gain nothing from a second thread

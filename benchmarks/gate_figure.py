@@ -55,6 +55,9 @@ def main(argv=None):
     fig.tight_layout()
     os.makedirs(os.path.dirname(args.png) or ".", exist_ok=True)
     fig.savefig(args.png, dpi=120)
+    for label, prof in rows:                     # the range README quotes: every phase, flow step and layer
+        g = np.array([prof[p]["gate"] for p in prof])
+        print(f"{label}: gate {g.min():.3f}-{g.max():.3f} over every phase, flow step and layer")
     print(f"wrote {args.png}")
 
 

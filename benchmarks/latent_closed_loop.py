@@ -82,7 +82,7 @@ class LatentSource:
 
 
 class HeldGate:
-    """Stands in for one CAC layer's gate(xn, spread) (an instance attribute shadows the method):
+    """Stands in for one CAC layer's gate(xn) (an instance attribute shadows the method):
     while `hold` is False it returns the learned gate and sums it per Euler step; once held, it
     returns the mean gate of that step, (D,) channel-wise, the same for every sample."""
 
@@ -91,11 +91,11 @@ class HeldGate:
         self.sum, self.n, self.calls, self.hold = torch.zeros(steps, layer.cfg.width), torch.zeros(steps), 0, False
         layer.gate = self
 
-    def __call__(self, xn, spread=None):
+    def __call__(self, xn):
         i, self.calls = self.calls % self.steps, self.calls + 1          # the sampler calls it once per Euler step
         if self.hold:
             return (self.sum[i] / self.n[i]).expand(xn.shape[0], 1, -1)        # (B, 1, D)
-        g = self.learned(xn, spread)                                      # (B, 1, D)
+        g = self.learned(xn)                                              # (B, 1, D)
         self.sum[i] += g.sum((0, 1))
         self.n[i] += g.shape[0]
         return g

@@ -3,10 +3,9 @@ validation seeds and plot success (with 95% Wilson intervals) by step.
 
     python benchmarks/learning_curve.py --runs out/stack_cac --episodes 100 --png results/learning_curve.png
 
-A run folder holds ckpt.pt and, if it was trained with --keep-every N, ckpt_step*.pt
-snapshots (EMA weights at those steps; under a cosine schedule a mid-run snapshot is not
-the end of a shorter run, so the end points of runs with different --steps are the fair
-comparison). Results go to --json, one record per checkpoint, with the per-episode
+Each run folder's ckpt.pt is one point (under a cosine schedule a mid-run snapshot is not the
+end of a shorter run, so the end points of runs with different --steps are the fair comparison;
+ckpt_step*.pt snapshots that train.py wrote before 2026-12-23 are read too). Results go to --json, one record per checkpoint, with the per-episode
 outcomes; choices are made on validation seeds (from 5 * 10^5), never on test seeds.
 """
 import argparse

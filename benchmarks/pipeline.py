@@ -9,8 +9,15 @@ two at once: two 2-thread torch processes on 2 cores slow each other down). Phas
 are what train.py prints (demos, tokenizer, policy); the run's wall time is measured here.
 Each finished (commit, task) is stored in --results and skipped when the script is run
 again, so a long comparison can be resumed. Prints the table with the machine line.
+
+Every record says where it ran: `host`, a hash of the machine's id (never a name or a path),
+and `side_by_side`, the same for every run of one call on one host. Only runs that share it
+were timed under the same conditions: machines of one kind differ, and one machine drifts
+from hour to hour, so a speed ratio pairs only those.
 """
 import argparse
+import datetime
+import hashlib
 import json
 import os
 import re
@@ -27,6 +34,16 @@ PHASES = {"demos": r"^demos: .* in (\d+)s", "oat": r"^oat: \d+ steps in (\d+)s",
           "policy": r"^trained \d+ steps in ([\d.]+) min"}
 
 
+def host_id():
+    """A stable hash of this machine's id (systemd's machine-id, else the host name): it tells two
+    hosts apart and names neither."""
+    for path in ("/etc/machine-id", "/var/lib/dbus/machine-id"):
+        if os.path.exists(path):
+            return hashlib.sha256(open(path).read().strip().encode()).hexdigest()[:12]
+    import platform
+    return hashlib.sha256(platform.node().encode()).hexdigest()[:12]
+
+
 def run(cmd, cwd, log_path):
     """Run cmd in cwd, teeing its output to log_path; returns (wall seconds, output)."""
     t0 = time.time()
@@ -38,7 +55,7 @@ def run(cmd, cwd, log_path):
     return time.time() - t0, out
 
 
-def one(rev, task, work, episodes, extra):
+def one(rev, task, work, episodes, extra, side_by_side):
     """Train from nothing at commit rev and evaluate; returns the record."""
     sha = subprocess.check_output(["git", "rev-parse", "--short", rev], cwd=ROOT, text=True).strip()
     tree = os.path.join(work, f"tree_{sha}")
@@ -56,7 +73,8 @@ def one(rev, task, work, episodes, extra):
     row = json.load(open(os.path.join(out, "eval_clean.json")))[0]
     return {"rev": rev, "commit": sha, "task": task, "train_min": wall / 60, "phases_min": phases,
             "eval_min": eval_wall / 60, "episodes": row["episodes"], "success": row["success"], "ci95": row["ci95"],
-            "ms_per_chunk": row["ms_per_chunk"], "extra_args": extra, "machine": machine_line()}
+            "ms_per_chunk": row["ms_per_chunk"], "extra_args": extra, "machine": machine_line(),
+            "host": host_id(), "side_by_side": side_by_side}
 
 
 def table(records):
@@ -88,6 +106,7 @@ def main():
     os.makedirs(args.work, exist_ok=True)
     records = json.load(open(args.results)) if os.path.exists(args.results) else []
     print(f"machine: {machine_line()}", flush=True)
+    side_by_side = f"{host_id()}-{datetime.datetime.now(datetime.timezone.utc):%Y%m%dT%H%M%SZ}"    # this call's runs
     for rev in args.revs:
         for task in args.tasks:
             sha = subprocess.check_output(["git", "rev-parse", "--short", rev], cwd=ROOT, text=True).strip()
@@ -98,7 +117,7 @@ def main():
                 print(f"{sha} {task}: done before, skipped", flush=True)
                 continue
             print(f"{sha} {task}: training from nothing ...", flush=True)
-            records.append(one(rev, task, args.work, args.episodes, args.train_args))
+            records.append(one(rev, task, args.work, args.episodes, args.train_args, side_by_side))
             os.makedirs(os.path.dirname(args.results) or ".", exist_ok=True)
             with open(args.results + ".tmp", "w") as f:
                 json.dump(records, f, indent=1)

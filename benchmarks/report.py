@@ -92,7 +92,7 @@ def decisive_table():
     """The comparison at DECISIVE_COMMIT, every variant; "k of n" while seeds are still to come."""
     if not matrix(DECISIVE_COMMIT)[1]:
         return f"*No run of the comparison at {DECISIVE_COMMIT} is recorded yet.*"
-    return plus_table(DECISIVE_COMMIT, ("cac", "no_gate", "no_latent", "baseline")) + "\n\n" + targets_lines()
+    return plus_table(DECISIVE_COMMIT, ("cac", "no_gate", "no_latent", "baseline"))
 
 
 def targets_lines():
@@ -172,23 +172,51 @@ def params_line():
 SPEED_BEFORE = "39735e1"        # the last commit at the previous default shape, timed beside today's
 
 
+def speed_pairs():
+    """The default pipeline from nothing before and after the recipe change, each pair timed side by
+    side: on one host, one run after the other (results/pipeline.json; pipeline.py's side_by_side).
+    Returns [(today's record, SPEED_BEFORE's record)]."""
+    records, pairs = load("pipeline.json"), []
+    for old in [r for r in records if r["commit"] == SPEED_BEFORE and r.get("side_by_side")]:
+        new = [r for r in records if r["task"] == old["task"] and r["commit"] != SPEED_BEFORE
+               and r.get("side_by_side") == old["side_by_side"]]
+        pairs += [(new[-1], old)] if new else []
+    return pairs
+
+
 def speed_table():
-    """The default pipeline from nothing, before and after the recipe change, on one machine, one job at a
-    time (results/pipeline.json)."""
+    """The ratio of train.py's wall time per side-by-side pair (README), one line per task."""
+    lines = [f"{new['task']}: {new['train_min']:.1f} min at {new['commit']} against {old['train_min']:.1f} at "
+             f"{SPEED_BEFORE}, **{new['train_min'] / old['train_min']:.2f}x**" for new, old in speed_pairs()]
+    machines = "; ".join(sorted({r["machine"].split(",")[0] for p in speed_pairs() for r in p}))
+    return ("; ".join(lines) + f" ({machines}, 2 cores; each pair timed one run after the other on one host: `python "
+            f"benchmarks/pipeline.py --revs {SPEED_BEFORE} HEAD --tasks stack pick_place`, results/pipeline.json).")
+
+
+def speed_history_table():
+    """The side-by-side pairs behind the ratios, phase by phase (docs/EXPERIMENTS.md)."""
     from pipeline import table as pipeline_table
-    # The commit before the change and today's default per task (EXPERIMENTS has the rest).
-    records = [r for r in load("pipeline.json") if r["commit"] in (SPEED_BEFORE, DEFAULT_AT[r["task"]])]
-    cpu = lambda r: r["machine"].split(",")[0]
-    ratios = []
-    for r in records:
-        old = [o for o in records if o["commit"] == SPEED_BEFORE and o["task"] == r["task"] and cpu(o) == cpu(r)]
-        if r["commit"] != SPEED_BEFORE and old:
-            ratios.append(f"- {r['task']}: train.py at {r['commit']} takes **{r['train_min'] / old[-1]['train_min']:.2f}x**"
-                          f" the wall time of {SPEED_BEFORE} ({r['train_min']:.1f} against {old[-1]['train_min']:.1f} min).")
-    machines = "; ".join(sorted({cpu(r) for r in records}))
-    note = (f"*Machine: {machines}, 2 cores. `python benchmarks/pipeline.py --revs {SPEED_BEFORE} HEAD --tasks stack "
-            f"pick_place` (minutes; held-out = 200 test episodes).*")
-    return "\n\n".join([pipeline_table(records)] + (["\n".join(ratios)] if ratios else []) + [note])
+    return pipeline_table([r for p in speed_pairs() for r in p]) + (
+        "\n\n*Minutes; held-out = 200 test episodes; the probe is the machine's fp32 matmul rate after the run.*")
+
+
+def shape_cost_line():
+    """What the small shape (5cb0408 -> DECISIVE_COMMIT) did to the plus average, paired over the
+    training seeds both commits ran, per task and variant (results/ablation.json)."""
+    old, new = matrix(MATRIX_COMMIT)[0], matrix(DECISIVE_COMMIT)[0]
+    parts = []
+    for task in ("pick_place", "stack"):
+        for variant in ("cac", "baseline"):
+            key = (task, variant, "plus")
+            res = seed_t_interval(seed_outcomes(new, key, "Avg."), seed_outcomes(old, key, "Avg."))
+            if res and res[3] > 1:
+                dims = sorted((seed_t_interval(seed_outcomes(new, key, d), seed_outcomes(old, key, d))[0], d)
+                              for d in DIMENSIONS)[:3]                          # the three largest drops
+                most = ", ".join(f"{d.lower()} {100 * m:+.0f}" for m, d in dims if m <= -0.01)
+                parts.append(f"{task} {variant} {fmt_interval(res)} ({res[3]} seeds" + (f"; most: {most})" if most else ")"))
+    return ("Plus average at " + DECISIVE_COMMIT + " minus " + MATRIX_COMMIT + ", paired by training seed (Student t, "
+            "95%): " + ", ".join(parts) + ". *Rendered by `python benchmarks/report.py` from results/ablation.json "
+            "(test seeds, 100 episodes per condition).*")
 
 
 def decisive_comparison_table():
@@ -211,28 +239,33 @@ PAPER_CALVIN = {"CAC-VLA": [0.915, 0.846, 0.783, 0.729, 0.671], "pi0.5": [0.898,
 
 
 def chains_verdict(length, five):
-    """Which claim the finished comparison supports: the paper's CALVIN lead of CAC-VLA over pi0.5
-    (average length and fifth-instruction rate) against the seed-level intervals of cac - baseline."""
+    """What the finished comparison resolves: on which side of zero each seed-level interval of
+    cac - baseline lies, and whether a gap the size of the paper's CALVIN lead fits in it. That
+    lead is CAC-VLA over pi0.5, not over this baseline, so it is a scale to read the interval by."""
     paper = (sum(PAPER_CALVIN["CAC-VLA"]) - sum(PAPER_CALVIN["pi0.5"]),
              PAPER_CALVIN["CAC-VLA"][4] - PAPER_CALVIN["pi0.5"][4])
     words = []
     for (mean, lo, hi, _), gain, what, f in ((length, paper[0], "average length", "{:+.3f}"),
                                             (five, paper[1], "rate of finishing all five", "{:+.1%}")):
         side = ("above zero: cac leads" if lo > 0 else "below zero: cac trails" if hi < 0
-                else "across zero: no difference is resolved")
-        fits = "holds" if lo <= gain <= hi else "excludes"
-        words.append(f"on the {what} the interval lies {side}, and it {fits} the paper's lead of {f.format(gain)}")
-    return ("The paper's claim, measured here: " + "; ".join(words) + ".")
+                else f"across zero: no difference is resolved (cac between {f.format(lo)} and {f.format(hi)})")
+        fits = "within" if lo <= gain <= hi else "outside"
+        words.append(f"on the {what} the interval lies {side}, and a lead the size of the paper's "
+                     f"({f.format(gain)}) is {fits} it")
+    return ("Read against the paper's lead of CAC-VLA over pi0.5 on CALVIN: " + "; ".join(words) + ".")
 
 
-def chains_table():
+CHAINS_COMMIT = "0e565cc"      # the chain comparison README reports (EXPERIMENTS has every record)
+
+
+def chains_table(commits=(CHAINS_COMMIT,)):
     """Chains of five on the test chains (results/chains.json, benchmarks/chains_study.py): the mean
     over training seeds per commit and variant, beside the paper's CALVIN rows; where both variants
     ran, cac - baseline paired by seed (Student t) on the average length and on the rate of finishing
     all five, marked provisional until the seed count fixed in advance is in."""
     from chains_study import SEEDS
     groups = {}
-    for r in load("chains.json"):
+    for r in [r for r in load("chains.json") if commits is None or r["commit"] in commits]:
         groups.setdefault((f"{r['commit']}, {r['flags'][5]} steps", r["variant"]), []).append(r)
     lines = ["| policy | trained at | seeds | 1 | 2 | 3 | 4 | 5 | Avg. Len. | subtasks in chains: basket / "
              "onto a block / table | own test episodes: pick_place / stack |", "|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -270,12 +303,15 @@ def chains_table():
 
 
 BLOCKS = {"clean": clean_table, "comparison": comparison_table, "params": params_line,
-          "speed": speed_table, "decisive": decisive_table,
-          "decisive_comparison": decisive_comparison_table, "chains": chains_table}
+          "speed": speed_table, "speed_history": speed_history_table, "shape_cost": shape_cost_line,
+          "decisive": decisive_table, "targets": targets_lines,
+          "decisive_comparison": decisive_comparison_table, "chains": chains_table,
+          "chains_history": lambda: chains_table(commits=None)}
 # Which blocks each document must hold: README today's figures, EXPERIMENTS the tables of the
-# history that README only sums up (the first matrix, at 5cb0408).
+# history that README only sums up (the first matrix, the speed pairs, the targets, every chain run).
 EXPERIMENTS = os.path.join(ROOT, "docs", "EXPERIMENTS.md")
-DOCS = {README: set(BLOCKS) - {"comparison"}, EXPERIMENTS: {"comparison"}}
+HISTORY = {"comparison", "speed_history", "targets", "chains_history"}
+DOCS = {README: set(BLOCKS) - HISTORY, EXPERIMENTS: HISTORY}
 
 
 def render(text):

@@ -51,12 +51,12 @@ def test_decisive_rows_wait_for_their_planned_seeds(monkeypatch):
     part = report.decisive_comparison_table()
     assert "| stack | `baseline` | plus | 4 of 8 |" in part and "**" not in part and "seeds still to come" in part
     assert "| stack | cac | 4 of 8 |" in report.decisive_table()
-    assert "stack (provisional: 4 of the 8 seeds fixed in advance), cac over 4 seed(s)" in report.decisive_table()
+    assert "stack (provisional: 4 of the 8 seeds fixed in advance), cac over 4 seed(s)" in report.targets_lines()
     monkeypatch.setattr(report, "load", lambda name: records(8))
     full = report.decisive_comparison_table()
     assert "| stack | `baseline` | plus | 8 | **-" in full and "16 of the 42 runs recorded" in full
     assert "The table holds 9 intervals (1 comparison x" in full          # the protocol's count of comparisons
-    targets = report.decisive_table()
+    targets = report.targets_lines()
     assert "stack, cac over 8 seed(s): average 57.0% (>= 90%: missed)" in targets
     assert "cac - baseline's lower end -3" in targets and "(> -1 point: missed)" in targets
     assert "provisional" not in targets and "clears zero" not in targets
@@ -97,7 +97,7 @@ def test_chains_table_pairs_variants_within_a_commit(monkeypatch):
     for s, r in enumerate(recs[3:6]):                            # baseline's subtask rates (successes / tries)
         r["by_kind"] = {"pick_place": [0.5, 4], "stack": [0.1 * s, 3], "unstack": [1.0, 1]}
     monkeypatch.setattr(report, "load", lambda name: recs)
-    text = report.chains_table()
+    text = report.chains_table(commits=None)
     assert "| cac, `--task all` | new, 6000 steps | 3 of 5 |" in text and "| cac, `--task all` | old, 6000 steps | 1 of 5 |" in text
     assert "paper: CAC-VLA (CALVIN D->D) | - | - | 91.5%" in text and "3.944" in text
     assert "| **2.000** | 50% / 10% / 100% | 50% / 50% |" in text and "| **5.000** | - / - / - |" in text
@@ -106,16 +106,18 @@ def test_chains_table_pairs_variants_within_a_commit(monkeypatch):
     assert "all five done +25.0% [+25.0%, +25.0%]" in text          # 1 of 4 chains at every seed, baseline none
     assert "At old" not in text
     recs += [rec("cac", s, "new", [3, 4, 5, 5]) for s in (3, 4)] + [rec("baseline", s, "new", [1, 2, 3, 2]) for s in (3, 4)]
-    text = report.chains_table()
+    text = report.chains_table(commits=None)
     assert "| cac, `--task all` | new, 6000 steps | 5 |" in text and "provisional" not in text
     assert "over 5 paired training seeds: average length" in text
     assert "(by seed +1.50, +1.75, +2.00, +2.25, +2.25)" in text
     assert "Seed to seed the average length spans 3.50-4.25 for cac and 2.00-2.00 for baseline." in text
-    assert ("on the average length the interval lies above zero: cac leads, and it excludes the paper's lead of "
-            "+0.305; on the rate of finishing all five the interval lies above zero") in text
+    assert ("on the average length the interval lies above zero: cac leads, and a lead the size of the paper's "
+            "(+0.305) is outside it; on the rate of finishing all five the interval lies above zero") in text
     recs[:] = [rec(v, s, "new", [2, 3, 4, 2 + (v == "cac") * (s % 2) * 2 - (v == "cac") * (1 - s % 2)])
                for s in range(5) for v in ("cac", "baseline")]
-    assert "across zero: no difference is resolved, and it holds the paper's lead of +0.305" in report.chains_table()
+    text = report.chains_table(commits=None)
+    assert "across zero: no difference is resolved (cac between " in text
+    assert "and a lead the size of the paper's (+0.305) is within it" in text
 
 
 def test_paired_figure_draws_one_dot_per_seed_and_the_seed_level_interval(monkeypatch, tmp_path):
@@ -144,3 +146,19 @@ def test_paired_figure_draws_one_dot_per_seed_and_the_seed_level_interval(monkey
     assert abs(mean - 0.2) < 1e-9 and abs((hi - mean) - 4.303 * 0.1 / 3 ** 0.5) < 1e-3
     paired_figure.draw("abc1234", str(tmp_path / "p.png"))
     assert (tmp_path / "p.png").stat().st_size > 1000
+
+
+def test_no_tracked_file_names_a_machines_absolute_path():
+    """Records and docs name files relative to the repository: an absolute path names one
+    machine (and sometimes a person), and means nothing on a reader's."""
+    import subprocess
+    files = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True).stdout.split()
+    pattern = re.compile(r"(^|[^A-Za-z0-9_.~-])/(work|tmp|root|home|Users|mnt)/")
+    assert pattern.search('"/' + 'work/runs/x/ckpt.pt"') and not pattern.search("runs/x/ckpt.pt")   # the check can fail
+    found = []
+    for f in files:
+        if f.endswith((".png", ".gif", ".jpg", ".npz", ".pt", ".safetensors")):
+            continue
+        with open(os.path.join(ROOT, f), errors="replace") as fh:
+            found += [f"{f}:{i}" for i, line in enumerate(fh, 1) if pattern.search(line)]
+    assert not found, found

@@ -2,15 +2,17 @@
 import dataclasses
 import json
 
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
 
 from cac_gate import CACConfig, CACLayer, LatentProjector
 from checkpoint import config_from_json
-from expert import VARIANTS, CACPolicy, PolicyConfig, euler_sample, sample_time
+from expert import VARIANTS, CACPolicy, PolicyConfig, align_loss, consistency_loss, euler_sample, sample_time
 from oat import OAT, Normalizer, OATConfig, fsq_ids, fsq_quantize
-from vlm import MLP, VLM, VLMConfig, align_loss, consistency_loss, spread_loss, summary_consistency_loss
+from oracles import uncached_chunk
+from vlm import VLM, VLMConfig
 
 VOCAB = ("stack", "the", "red", "blue", "block", "on")
 
@@ -143,12 +145,61 @@ def test_mode_none_ignores_z_inside_the_cac_layers(variant):
         assert torch.equal(v, p.expert(b["actions"], t, out, None)[0]) and all(s["gate"].max() == 0 for s in stats)
 
 
-def test_mlp_ratio_sets_every_transformer_mlp():
-    p = CACPolicy(PolicyConfig(vlm=tiny_vlm(mlp_ratio=2)))
-    hidden = {m[0].out_features for m in p.modules() if isinstance(m, MLP)}
-    assert hidden == {2 * 32}                                                     # VLM, ViT and expert blocks
-    _, loss = p(tiny_batch())
-    assert torch.isfinite(loss)
+def test_the_loss_is_eq_12_plus_the_two_named_deviation_terms(monkeypatch):
+    """L = L_act + lambda_align L_align + w_ground L_ground + w_cons L_cons, each term computed
+    here from the step's own draws, and a term that is off adds nothing."""
+    import expert
+    b = tiny_batch()
+    rows = torch.tensor([1, 3])
+    twin = {"twin_images": torch.flip(b["images"], [3])[rows], "twin_text": b["text"][rows], "twin_rows": rows}
+    b = {**b, **twin, "objects": torch.rand(4, tiny_vlm().ground_dim)}
+    torch.manual_seed(0)
+    p = CACPolicy(PolicyConfig(vlm=tiny_vlm(), align_weight=0.3, ground_weight=0.7, consistency_weight=2.0,
+                               mem_self_frac=0.0, mem_noise_frac=0.0))
+    p.normalizer.fit(torch.rand(50, 5) * 2 - 1)
+    monkeypatch.setattr(expert, "sample_time", lambda n, device=None: torch.full((n,), 0.4))
+    seen, forward = {}, p.expert.forward
+    p.expert.forward = lambda x_t, t, *a: seen.setdefault("v", (seen.update(x_t=x_t), forward(x_t, t, *a))[1])
+    info, loss = p(b)
+    v, eps = seen["v"][0], (seen["x_t"] - 0.6 * b["actions"]) / 0.4
+    out = p.vlm(b["images"], b["text"], b["state"])
+    twin_z = p.vlm(twin["twin_images"], twin["twin_text"], b["state"][rows])["z_hat"]
+    l_act = F.mse_loss(v, eps - b["actions"])
+    l_align = F.smooth_l1_loss(out["z_hat"], b["z_oat"])
+    l_ground = F.smooth_l1_loss(out["ground"], b["objects"])
+    l_cons = F.smooth_l1_loss(out["z_hat"][rows], twin_z)
+    assert torch.allclose(info["l_act"], l_act, atol=1e-5) and torch.allclose(info["l_cons"], l_cons, atol=1e-6)
+    assert torch.allclose(loss, l_act + 0.3 * l_align + 0.7 * l_ground + 2.0 * l_cons, atol=1e-5)
+    assert not torch.allclose(loss, l_act + 0.1 * l_align + 0.7 * l_ground + 2.0 * l_cons, atol=1e-4)  # weights count
+    # The baseline has no latent path: no L_align, no consistency; the loss is L_act + L_ground.
+    torch.manual_seed(0)
+    base = CACPolicy(PolicyConfig(variant="baseline", vlm=tiny_vlm(), consistency_weight=2.0))
+    info, loss = base({k: v for k, v in b.items() if k != "objects"})
+    assert info["l_align"] is None and info["l_cons"] is None and info["l_ground"] is None
+    assert torch.equal(loss, info["l_act"])
+
+
+def test_a_padded_action_step_gives_no_l_act_and_no_gradient():
+    """Past an episode's end the chunk is padded (demos.make_chunks) and masked: whatever the
+    expert predicts there costs nothing and teaches nothing."""
+    p, b = tiny_policy(), tiny_batch()
+    b["action_mask"][:, 6:] = 0                                             # the last 4 steps are padding
+    kept, forward = {}, p.expert.forward
+
+    def keep_v(x_t, t, *a):
+        v, stats = forward(x_t, t, *a)
+        v.retain_grad()
+        kept.update(v=v, x_t=x_t, t=t[:, None, None])
+        return v, stats
+    p.expert.forward = keep_v
+    info, loss = p(b)
+    loss.backward()
+    v, g, a = kept["v"], kept["v"].grad, b["actions"]
+    assert g[:, 6:].abs().max() == 0 and g[:, :6].abs().min() > 0
+    eps = (kept["x_t"] - (1 - kept["t"]) * a) / kept["t"]
+    real = ((v - (eps - a)) ** 2)[:, :6].mean()
+    assert torch.allclose(info["l_act"], real, atol=1e-5)
+    assert not torch.allclose(info["l_act"], ((v - (eps - a)) ** 2).mean(), atol=1e-4)   # padding would count
 
 
 def test_a_config_from_other_code_is_refused_not_filled_with_defaults():
@@ -161,6 +212,13 @@ def test_a_config_from_other_code_is_refused_not_filled_with_defaults():
     d = {"policy": {**asdict(PolicyConfig(vlm=tiny_vlm())), "flow_samples": 1}}    # a field this code dropped
     with pytest.raises(ValueError, match="unknown.*flow_samples"):
         config_from_json(json.dumps(d))
+    # A lever that left the code: a checkpoint made with it off is this code's model, one made with it on is not.
+    old = asdict(PolicyConfig(vlm=tiny_vlm()))
+    old.update(align_twin=False, summary_consistency_weight=0.0, vlm={**old["vlm"], "spread": False, "word_pieces": 0})
+    assert config_from_json(json.dumps({"policy": old})) == PolicyConfig(vlm=tiny_vlm())
+    old["vlm"]["word_pieces"] = 3
+    with pytest.raises(ValueError, match="word_pieces"):
+        config_from_json(json.dumps({"policy": old}))
 
 
 def test_policy_does_not_change_the_callers_config():
@@ -235,43 +293,39 @@ def test_relative_actions_round_trip():
     assert torch.allclose(p.to_absolute(rel, origin), chunk, atol=1e-6)
 
 
-def test_public_shapes():
-    p = tiny_policy()
+def test_select_action_replans_every_n_action_steps_from_a_fresh_chunk():
+    """select_action executes the first n_action_steps of each chunk, in order, then predicts a
+    new chunk (ACT / LeRobot's action queue); reset() drops what is left of a chunk."""
+    p = tiny_policy().eval()
+    p.cfg = dataclasses.replace(p.cfg, n_action_steps=3)
     b = tiny_batch()
-    out = p.vlm(b["images"], b["text"], b["state"])
-    assert out["z_hat"].shape == (4, 8, 4) and align_loss(out["z_hat"], b["z_oat"]).ndim == 0
-    P = (64 // tiny_vlm().patch) ** 2                                  # patches per camera
-    assert out["prefix_kv"][0][0].shape == (4, 2, 2 * (P + 1) + 8 + 1, 16) and len(out["prefix_kv"]) == 2
-    info, loss = p(b)
-    assert loss.ndim == 0 and len(info["gate"]) == 2
-    p.eval()
-    chunk, trace = p.predict_action_chunk(b, return_stats=True)
-    assert chunk.shape == (4, 10, 5) and len(trace) == 10 and len(trace[0]) == 2
-    assert p.predict_action_chunk(b, use_cache=False).shape == chunk.shape
-    obs = [{"images": b["images"][i].numpy(), "state": torch.rand(11).numpy(), "instruction": "pile it up"}
+    obs = [{"images": b["images"][i].numpy(), "state": torch.rand(11).numpy(), "instruction": "stack the red block"}
            for i in range(2)]
+    chunks, predict = [], p.predict_action_chunk
+    p.predict_action_chunk = lambda batch: chunks.append(predict(batch)) or chunks[-1]
     p.reset()
-    a = p.select_action(obs)
-    assert a.shape == (2, 5) and len(p._queue) == p.cfg.n_action_steps - 1
+    acts = [p.select_action(obs) for _ in range(4)]
+    assert len(chunks) == 2 and all(a.shape == (2, 5) for a in acts)                # replanned after 3 actions
+    assert all(np.array_equal(acts[i], chunks[0][:, i].numpy()) for i in range(3))
+    assert np.array_equal(acts[3], chunks[1][:, 0].numpy())
+    p.reset()
+    p.select_action(obs)
+    assert len(chunks) == 3                                                          # reset: a new chunk at once
 
 
 def test_cached_sampling_equals_recomputing_everything():
     """The sampler's precomputed prefix K/V, adaLN modulation of every Euler time and CAC
-    memory K/V must give exactly what recomputing them at each step gives."""
+    memory K/V must give exactly what recomputing them at each step gives (tests/oracles.py)."""
     p = tiny_policy()
     with torch.no_grad():
         for prm in p.parameters():            # open the zero-initialised gate and adaLN paths
             prm.add_(torch.randn_like(prm) * 0.1)
     p.eval()
     b = tiny_batch()
-    torch.manual_seed(1)
-    fast = p.predict_action_chunk(b)
-    torch.manual_seed(1)
-    slow = p.predict_action_chunk(b, use_cache=False)
-    torch.manual_seed(2)
-    other = p.predict_action_chunk(b)
-    assert torch.allclose(fast, slow, atol=1e-5)
-    assert not torch.allclose(fast, other, atol=1e-3)              # the comparison can fail
+    noise, other = torch.randn(4, 10, 5), torch.randn(4, 10, 5)
+    fast = p.predict_action_chunk(b, noise=noise)
+    assert torch.allclose(fast, uncached_chunk(p, b, noise), atol=1e-5)
+    assert not torch.allclose(fast, p.predict_action_chunk(b, noise=other), atol=1e-3)   # the comparison can fail
 
 
 @pytest.mark.slow
@@ -406,26 +460,6 @@ def test_tokenizer_handles_unseen_words():
     assert ids.shape == (2, 8) and ids[0, 2] == 1 and ids[1].sum() == 0
 
 
-def test_word_pieces_give_an_unseen_word_its_known_trigrams_and_reach_the_model():
-    from vlm import trigrams
-    assert trigrams("cube") == ["<cu", "cub", "ube", "be>"]
-    vlm = VLM(tiny_vlm(word_pieces=4))
-    tok = vlm.tokenizer
-    ids = tok(["stack the red block", "stack the redd blocks"])             # (B, L, 1 + pieces)
-    assert ids.shape == (2, 8, 5)
-    assert [tok.piece_itos[i] for i in ids[0, 2, 1:].tolist()] == trigrams("red") + ["<pad>"]
-    assert ids[1, 2, 0] == 1 and [tok.piece_itos[i] for i in ids[1, 2, 1:] if i] == ["<re", "red"]   # unseen: <unk>
-    assert ids[1, 3, 0] == 1 and set(tok.piece_itos[i] for i in ids[1, 3, 1:] if i) <= set(trigrams("block"))
-    torch.manual_seed(0)
-    b = tiny_batch(B=2)
-    out = vlm(b["images"], ids, b["state"])
-    bare = ids.clone()
-    bare[1, 2, 1:] = 0                                                      # the same <unk> without its pieces
-    assert not torch.allclose(vlm(b["images"], bare, b["state"])["z_hat"][1], out["z_hat"][1])
-    assert torch.allclose(vlm(b["images"], bare, b["state"])["z_hat"][0], out["z_hat"][0])
-    assert VLM(tiny_vlm()).tokenizer(["stack the red block"]).shape == (1, 8)     # off: word ids only
-
-
 def test_grounding_loss_only_with_targets_and_weight():
     b = tiny_batch()
     objects = torch.rand(4, tiny_vlm().ground_dim)
@@ -489,81 +523,21 @@ def test_consistency_loss_sends_no_gradient_into_the_twin_and_pulls_the_perturbe
     z, z_twin = torch.randn(3, 8, 4, requires_grad=True), torch.randn(3, 8, 4, requires_grad=True)
     consistency_loss(z, z_twin).backward()
     assert z_twin.grad is None and z.grad.abs().min() > 0
-    # In the policy: the twin's VLM pass is a target only (no graph), unless L_align reads it too.
+    # In the policy: only the samples with a twin count, and the twin's VLM pass is a target only.
     b = tiny_batch()
-    rows = torch.tensor([0, 2])                                            # the samples with a twin
+    rows = torch.tensor([0, 2])
     twin = {"twin_images": torch.flip(b["images"], [3])[rows], "twin_text": b["text"].flip(0)[rows], "twin_rows": rows}
-    for weight, both, graph in ((1.0, False, False), (0.0, True, True), (1.0, True, True)):
-        torch.manual_seed(0)
-        p = CACPolicy(PolicyConfig(vlm=tiny_vlm(), consistency_weight=weight, align_twin=both))
-        p.normalizer.fit(torch.rand(50, 5) * 2 - 1)
-        l_cons, l_twin, l_summ = p.twin_losses({**b, **twin}, p.vlm(b["images"], b["text"], b["state"]), b["z_oat"])
-        assert (l_cons is not None) == (weight > 0) and (l_twin is not None) == both and l_summ is None
-        assert (l_twin is not None and l_twin.requires_grad) == graph
-        info, loss = p({**b, **twin})
-        assert (info["l_cons"] is not None) == (weight > 0)
+    torch.manual_seed(0)
+    p = CACPolicy(PolicyConfig(vlm=tiny_vlm(), consistency_weight=1.0))
     out = p.vlm(b["images"], b["text"], b["state"])
-    off = tiny_policy()                                                    # off by default: no twin pass at all
-    assert off.twin_losses({**b, **twin}, out, b["z_oat"]) == (None, None, None)
+    l_cons = p.consistency({**b, **twin}, out)
+    twin_z = p.vlm(twin["twin_images"], twin["twin_text"], b["state"][rows])["z_hat"]
+    assert torch.allclose(l_cons, consistency_loss(out["z_hat"][rows], twin_z))
+    l_cons.backward()
+    assert p.vlm.queries.grad.abs().max() > 0                                # it moves the perturbed view
     none = {"twin_rows": rows[:0], "twin_images": twin["twin_images"][:0], "twin_text": twin["twin_text"][:0]}
-    assert p.twin_losses({**b, **none}, out, b["z_oat"]) == (None,) * 3
-    # The summary's consistency needs no latent path: the baseline gets it too.
-    torch.manual_seed(0)
-    base = CACPolicy(PolicyConfig(variant="baseline", vlm=tiny_vlm(n_queries=0), summary_consistency_weight=1.0))
-    base.normalizer.fit(torch.rand(50, 5) * 2 - 1)
-    l_cons, l_twin, l_summ = base.twin_losses({**b, **twin}, base.vlm(b["images"], b["text"], b["state"]), None)
-    assert l_cons is None and l_twin is None and l_summ.requires_grad and l_summ > 0
-
-
-def test_summary_consistency_ignores_the_summarys_scale_and_sends_no_gradient_into_the_twin():
-    s, s_twin = torch.randn(3, 96, requires_grad=True), torch.randn(3, 96, requires_grad=True)
-    loss = summary_consistency_loss(s, s_twin)
-    loss.backward()
-    assert s_twin.grad is None and s.grad.abs().max() > 0
-    # A summary grown 1000x gives the same loss: only its direction and pattern are pulled.
-    assert torch.allclose(summary_consistency_loss(1000 * s, 1000 * s_twin), loss, atol=1e-5)
-    assert summary_consistency_loss(s, 3 * s + 2) < 1e-6                 # the same pattern, shifted and scaled
-
-
-def test_spread_loss_is_least_at_the_log_squared_error_and_leaves_z_hat_alone():
-    z_hat, z = torch.randn(2, 8, 4, requires_grad=True), torch.randn(2, 8, 4)
-    mse = ((z_hat.detach() - z) ** 2).mean(-1)
-    best = torch.log(mse).requires_grad_(True)
-    spread_loss(best, z_hat, z).backward()
-    assert best.grad.abs().max() < 1e-6 and z_hat.grad is None
-    assert spread_loss(torch.log(mse) + 0.5, z_hat, z) > spread_loss(torch.log(mse), z_hat, z)
-
-
-def test_trust_gate_reads_the_memorys_spread_and_treats_a_missing_one_as_exact():
-    from cac_gate import EXACT_LOG_VAR
-    cfg = CACConfig(width=32, heads=2, trust=True)
-    layer = CACLayer(cfg)
-    nn_init = torch.nn.init
-    nn_init.normal_(layer.w_g.weight)                                  # an opened gate, as after training
-    x = torch.randn(3, 10, 32)
-    exact = torch.full((3, 8), EXACT_LOG_VAR)
-    g_none, g_exact = layer.gate(layer.norm(x)), layer.gate(layer.norm(x), exact)
-    g_wide = layer.gate(layer.norm(x), torch.zeros(3, 8))
-    assert torch.equal(g_none, g_exact) and not torch.allclose(g_exact, g_wide)
-    assert CACLayer(CACConfig(width=32, heads=2)).w_t is None                 # the paper's gate: x alone
-    # In the policy: the expert's memory carries its spread (exact z_oat, noisy z_oat, own z_hat).
-    torch.manual_seed(0)
-    p = CACPolicy(PolicyConfig(vlm=tiny_vlm(spread=True), mem_self_frac=1.0))
-    p.normalizer.fit(torch.rand(50, 5) * 2 - 1)
-    b = tiny_batch()
-    out = p.vlm(b["images"], b["text"], b["state"])
-    z, spread = p.training_memory(b["z_oat"], out["z_hat"], out["z_spread"])
-    assert torch.equal(z, out["z_hat"].detach()) and torch.equal(spread, out["z_spread"].detach())
-    p.cfg = dataclasses.replace(p.cfg, mem_self_frac=0.0, mem_noise_frac=0.0)
-    assert (p.training_memory(b["z_oat"], out["z_hat"], out["z_spread"])[1] == EXACT_LOG_VAR).all()
-    info, loss = p(b)
-    loss.backward()
-    assert info["l_spread"] is not None and p.vlm.spread_head[1].weight.grad.abs().max() > 0
-    assert p.expert.layers[0].cac.w_t.weight.grad is not None
-    p.eval()
-    a1 = p.predict_action_chunk(b, noise=torch.zeros(4, 10, 5))
-    a2 = p.predict_action_chunk(b, use_cache=False, noise=torch.zeros(4, 10, 5))
-    assert torch.allclose(a1, a2, atol=1e-5)
+    assert p.consistency({**b, **none}, out) is None
+    assert tiny_policy()({**b, **twin})[0]["l_cons"] is None                # off by default: no twin pass
 
 
 def test_held_gate_passes_the_learned_gate_through_then_returns_its_per_step_mean_for_any_input():
@@ -586,3 +560,59 @@ def test_held_gate_passes_the_learned_gate_through_then_returns_its_per_step_mea
     kv = layer.memory_kv(torch.randn(2, 8, 16))
     held.calls = 1                                           # the forward pass uses the held step-1 gate
     assert torch.allclose(layer(x, kv)[0], x + means[1] * layer.cross_attn(layer.norm(x), kv))
+
+
+def test_memory_noise_and_self_memory_touch_their_stated_fractions_of_the_samples():
+    """Training memory (expert.training_memory): z_oat + N(0, 0.05^2) on mem_noise_frac of the
+    samples (the authors' code), the VLM's own detached z_hat on mem_self_frac of them."""
+    p = tiny_policy().train()
+    B = 4000
+    z_oat, z_hat = torch.rand(B, 8, 4) * 2 - 1, torch.full((B, 8, 4), 5.0, requires_grad=True)
+    p.cfg = dataclasses.replace(p.cfg, mem_self_frac=0.0, mem_noise_frac=0.2, mem_noise_std=0.05)
+    torch.manual_seed(0)
+    d = p.training_memory(z_oat, z_hat) - z_oat
+    noisy = d.flatten(1).abs().max(1).values > 0                    # a whole sample is noised, or none of it
+    assert abs(noisy.float().mean() - 0.2) < 0.025 and (d[~noisy] == 0).all()
+    assert abs(d[noisy].std() - 0.05) < 0.005
+    p.cfg = dataclasses.replace(p.cfg, mem_self_frac=0.5, mem_noise_frac=0.0)
+    z = p.training_memory(z_oat, z_hat)
+    own = (z == 5.0).flatten(1).all(1)
+    assert abs(own.float().mean() - 0.5) < 0.03 and torch.equal(z[~own], z_oat[~own]) and not z.requires_grad
+    assert p.eval().training_memory(z_oat, z_hat) is z_oat                   # never at inference
+
+
+def test_nested_dropout_draws_keep_from_its_choices_per_sample(monkeypatch):
+    """OAT's ordering (nested dropout): each training sample decodes from a prefix of k tokens,
+    k drawn uniformly from keep_choices = (1, 2, 4, 8)."""
+    oat = OAT(OATConfig(width=32, heads=2))
+    oat.normalizer.fit(torch.rand(50, 5) * 2 - 1)
+    drawn, decode = [], oat.decode
+    monkeypatch.setattr(oat, "decode", lambda z, keep=None: drawn.append(keep) or decode(z, keep))
+    torch.manual_seed(0)
+    oat(torch.rand(4000, 10, 5) * 2 - 1)
+    keep = drawn[0]
+    assert keep.shape == (4000,) and set(keep.tolist()) == {1, 2, 4, 8}
+    counts = torch.bincount(keep)[[1, 2, 4, 8]].float() / 4000
+    assert (counts - 0.25).abs().max() < 0.03
+
+
+def test_the_experts_joint_attention_ignores_padded_prefix_tokens():
+    """The expert reads [prefix K/V ; its own K/V] with the prefix's pad slots masked: whatever the
+    VLM left in a pad slot's K/V cannot move the velocity."""
+    p = tiny_policy()
+    with torch.no_grad():
+        for prm in p.expert.parameters():                               # open the zero-initialised paths
+            prm.add_(torch.randn_like(prm) * 0.1)
+    b = tiny_batch()
+    b["text"] = p.vlm.tokenizer(["stack the red block", "stack the red block on the blue block"] * 2)
+    out = p.vlm(b["images"], b["text"], b["state"])
+    pad = ~out["prefix_valid"]
+    assert pad[0].sum() == 4 and pad[1].sum() == 0                           # sample 0 has 4 pad slots
+    t, c = torch.full((4,), 0.5), p.memory(out["z_hat"])
+    v, _ = p.expert(b["actions"], t, out, c)
+    junk = [tuple(torch.where(pad[:, None, :, None], 100 * torch.randn_like(x), x) for x in kv) for kv in out["prefix_kv"]]
+    v_junk, _ = p.expert(b["actions"], t, {**out, "prefix_kv": junk}, c)
+    assert torch.allclose(v, v_junk, atol=1e-5)
+    valid_junk = [tuple(torch.where(~pad[:, None, :, None], x + torch.randn_like(x), x) for x in kv)
+                  for kv in out["prefix_kv"]]
+    assert not torch.allclose(v, p.expert(b["actions"], t, {**out, "prefix_kv": valid_junk}, c)[0], atol=1e-3)

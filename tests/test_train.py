@@ -73,19 +73,29 @@ def test_resume_continues_to_the_same_result(data_dir, tmp_path, monkeypatch):
     assert log[-1]["step"] == 6 and {"l_act", "l_align", "loss", "lr", "gate", "step_ms"} <= set(log[-1])
 
 
-def test_checkpoint_errors_are_clear(data_dir, tmp_path):
+def test_checkpoint_errors_are_clear(data_dir, tmp_path, capsys):
     out = tmp_path / "run"
     T.main(TINY + ["--steps", "3", "--data", str(data_dir), "--out", str(out)])
     ck = out / "stack_cac" / "ckpt.pt"
     good = torch.load(ck, weights_only=True)
-    with pytest.raises(ValueError, match="width"):
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
         T.main(TINY + ["--steps", "3", "--width", "64", "--data", str(data_dir), "--out", str(out), "--resume"])
+    assert "other settings (width)" in capsys.readouterr().err
     # Resuming with the same flags under other code defaults must refuse, not switch the model.
     meta = json.loads(good["config"])
     meta["policy"]["align_weight"] = 0.2
     torch.save({**good, "config": json.dumps(meta)}, ck)
-    with pytest.raises(ValueError, match="another model config"):
+    with pytest.raises(SystemExit):
         T.main(TINY + ["--steps", "3", "--data", str(data_dir), "--out", str(out), "--resume"])
+    assert "another model config" in capsys.readouterr().err
+    # A checkpoint of a retired lever's run is not this code's run, whatever its other flags.
+    meta = json.loads(good["config"])
+    meta["run"]["optimizer"] = "muon"
+    torch.save({**good, "config": json.dumps(meta)}, ck)
+    with pytest.raises(SystemExit):
+        T.main(TINY + ["--steps", "3", "--data", str(data_dir), "--out", str(out), "--resume"])
+    assert "no longer has" in capsys.readouterr().err
     torch.save({**good, "format": "nanovla-1"}, ck)                 # what older code wrote
     with pytest.raises(ValueError, match="its format is nanovla-1: evaluate it at the commit"):
         load_policy(str(ck))
@@ -215,7 +225,7 @@ def test_the_consistency_default_follows_the_task_and_applies_only_where_a_laten
 @pytest.mark.parametrize("flag, value", [("--steps", "-5"), ("--steps", "0"), ("--demos", "0"), ("--batch-size", "0"),
                                          ("--oat-steps", "-1"), ("--save-every", "0"), ("--lr", "-0.001"), ("--steps", "many"),
                                          ("--plus-p", "1.5"), ("--mem-self-frac", "2"), ("--latent-horizon", "0"),
-                                         ("--eval-episodes", "-1"), ("--keep-every", "7")])
+                                         ("--eval-episodes", "-1")])
 def test_train_refuses_out_of_range_numbers_in_one_line_before_any_work(flag, value, capsys, tmp_path):
     with pytest.raises(SystemExit) as e:
         T.main(["--out", str(tmp_path / "out"), "--data", str(tmp_path / "data"), flag, value])
@@ -385,33 +395,6 @@ def test_latent_probe_reads_the_oracle_code_only_where_the_variant_reads_latents
         C.main(["--checkpoint", paths["baseline"], "--episodes", "1", "--out", out + "_c"])
 
 
-def test_wsd_schedule_warms_up_stays_flat_then_decays_linearly_to_zero():
-    args = T.parse_args(["--schedule", "wsd", "--steps", "1000", "--lr", "1e-3"])
-    lr = [T.lr_at(s, args) for s in range(1000)]
-    assert lr[0] == 1e-3 / 100 and lr[99] == 1e-3                         # warmup: a tenth of a short run
-    assert all(v == 1e-3 for v in lr[100:800])                             # stable
-    assert np.allclose(np.diff(lr[800:]), -1e-3 / 200) and 0 < lr[-1] <= 1e-3 / 200   # linear to 0
-    cosine = T.parse_args(["--steps", "1000", "--lr", "1e-3"])
-    assert T.lr_at(199, cosine) == 1e-3 and np.isclose(T.lr_at(600, cosine), 1e-3 / 2)   # the default: cosine
-
-
-def test_muon_takes_the_hidden_matrices_and_its_state_resumes(data_dir, tmp_path):
-    args = T.parse_args(["--optimizer", "muon"])
-    torch.manual_seed(0)
-    policy = CACPolicy(T.PolicyConfig(vlm=T.VLMConfig(width=32, heads=2, layers=1, vocab=("stack",))))
-    opt = T.make_optimizer(policy, args)
-    muon, adamw = opt.opts[1].param_groups[0]["params"], [p for g in opt.opts[0].param_groups for p in g["params"]]
-    names = {id(p): n for n, p in policy.named_parameters()}
-    assert all(p.ndim == 2 and names[id(p)].startswith(("vlm.blocks.", "vlm.vit.", "expert.layers.")) for p in muon)
-    assert len(muon) > 10 and len(muon) + len(adamw) == len(list(policy.parameters()))   # each parameter once
-    assert any(names[id(p)] == "vlm.word_emb.weight" for p in adamw)                     # embeddings stay AdamW
-    common = TINY + ["--optimizer", "muon", "--schedule", "wsd", "--data", str(data_dir)]
-    T.main(common + ["--steps", "6", "--out", str(tmp_path / "a")])
-    T.main(common + ["--steps", "3", "--out", str(tmp_path / "b")])
-    ck = torch.load(tmp_path / "b" / "stack_cac" / "ckpt.pt", weights_only=True)
-    assert len(ck["optimizer"]["optimizers"]) == 2
-
-
 def test_minutes_budget_sets_the_steps_and_a_resumed_run_keeps_them(data_dir, tmp_path, capsys):
     out = tmp_path / "m"
     T.main(TINY + ["--minutes", "0.25", "--data", str(data_dir), "--out", str(out)])
@@ -476,7 +459,7 @@ def test_expected_success_interpolates_the_budget_curve_of_the_same_recipe(tmp_p
 
 
 def test_twin_losses_train_on_demos_with_twins_and_pairs_share_their_shifts(tmp_path):
-    args = TINY + ["--plus-p", "1.0", "--consistency", "1.0", "--align-twin", "--steps", "2", "--data", str(tmp_path)]
+    args = TINY + ["--plus-p", "1.0", "--consistency", "1.0", "--steps", "2", "--data", str(tmp_path)]
     T.main(args + ["--out", str(tmp_path / "o")])
     recs = [json.loads(ln) for ln in open(tmp_path / "o" / "stack_cac" / "log.jsonl")]
     assert recs[-1]["l_cons"] is not None and recs[-1]["l_cons"] >= 0
@@ -504,32 +487,6 @@ def test_twin_losses_train_on_demos_with_twins_and_pairs_share_their_shifts(tmp_
         T.parse_args(TINY + ["--consistency", "1.0", "--variant", "baseline"])
 
 
-def test_reword_swaps_instructions_for_training_wordings_of_the_same_blocks(data_dir):
-    import sim_ur7e
-    a = T.parse_args(TINY + ["--reword", "1.0", "--data", str(data_dir)])
-    data, _ = demos.load_or_make_demos(a, print)
-    policy, _, _ = T.build_policy(a, data, torch.device("cpu"))
-    tok = policy.vlm.tokenizer
-    rw = T.rewordings(data, tok, a)
-    E, W, L = rw["rewordings"].shape
-    assert E == len(data["instructions"]) and W == len(sim_ur7e.training_wordings("stack"))
-    n = len(data["images"])
-    tensors = {k: torch.zeros(n, 1) for k in ("actions", "action_mask", "z_oat", "objects")}
-    tensors.update(images=torch.from_numpy(data["images"]), state=torch.zeros(n, 1),
-                   text=tok(list(data["instructions"]))[torch.from_numpy(data["episode"])])
-    i = torch.arange(min(n, 16))
-    plain = T.get_batch(tensors, i, torch.Generator().manual_seed(0), a, torch.device("cpu"))
-    b = T.get_batch({**tensors, **rw}, i, torch.Generator().manual_seed(0), a, torch.device("cpu"))
-    assert torch.equal(b["images"], plain["images"])                      # the shifts are those of a plain run
-    test = set(sim_ur7e.plus_wordings("stack", "test"))
-    for k, row in zip(i.tolist(), b["text"]):
-        slots = dict(zip("abc", data["slots"][data["episode"][k]]))
-        allowed = tok([w.format(**slots) for w in sim_ur7e.training_wordings("stack")])
-        assert (allowed == row).all(-1).any()                              # a training wording, its own blocks
-        assert not (tok([w.format(**slots) for w in test]) == row).all(-1).any()
-    assert not torch.equal(b["text"], plain["text"])
-
-
 def test_a_run_without_twins_reads_the_same_demos_from_the_twins_file(tmp_path):
     with_twins = T.parse_args(TINY + ["--plus-p", "1.0", "--consistency", "1.0", "--data", str(tmp_path)])
     without = T.parse_args(TINY + ["--plus-p", "1.0", "--variant", "baseline", "--data", str(tmp_path)])
@@ -545,17 +502,49 @@ def test_a_run_without_twins_reads_the_same_demos_from_the_twins_file(tmp_path):
     assert set(fresh) == set(plain) and all(np.array_equal(fresh[k], plain[k]) for k in fresh)
 
 
-def test_every_language_and_twin_lever_trains_together_and_word_unk_drops_words(data_dir, tmp_path):
-    levers = ["--word-pieces", "3", "--word-unk", "0.3", "--reword", "0.5", "--summary-consistency", "1.0",
-              "--consistency", "1.0", "--trust-gate", "--plus-p", "1.0"]
-    T.main(TINY + levers + ["--steps", "2", "--data", str(tmp_path), "--out", str(tmp_path / "o")])
-    rec = [json.loads(ln) for ln in open(tmp_path / "o" / "stack_cac" / "log.jsonl")][-1]
-    assert rec["l_cons"] is not None and rec["l_spread"] is not None
-    policy, _ = load_policy(str(tmp_path / "o" / "stack_cac" / "ckpt.pt"))
-    assert policy.vlm.tokenizer(["stack the red block"]).shape == (1, 16, 4)      # the checkpoint keeps its pieces
-    a = T.parse_args(TINY + ["--word-unk", "1.0"])
-    text = torch.tensor([[5, 7, 1, 0], [3, 0, 0, 0]])
-    tensors = {k: torch.zeros(2, 1) for k in ("actions", "action_mask", "z_oat", "objects", "state")}
-    tensors.update(images=torch.zeros(2, 2, 8, 8, 3, dtype=torch.uint8), text=text)
-    b = T.get_batch(tensors, torch.arange(2), torch.Generator().manual_seed(0), a, torch.device("cpu"))
-    assert b["text"].tolist() == [[1, 1, 1, 0], [1, 0, 0, 0]] and text[0, 0] == 5     # pads stay; tensors untouched
+def test_a_second_run_over_a_finished_one_is_refused_before_anything_is_written(data_dir, tmp_path):
+    """README's command typed twice must not truncate the first run's log or overwrite its checkpoint."""
+    out = tmp_path / "o"
+    argv = ["train.py", *TINY, "--steps", "3", "--data", str(data_dir), "--out", str(out)]
+    assert run_cli(*argv).returncode == 0
+    run = out / "stack_cac"
+    log, ck = (run / "log.jsonl").read_bytes(), (run / "ckpt.pt").read_bytes()
+    r = run_cli(*argv)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and all(w in lines[0] for w in ("--resume", "--overwrite", "--out"))
+    assert (run / "log.jsonl").read_bytes() == log and (run / "ckpt.pt").read_bytes() == ck      # nothing lost
+    r = run_cli(*argv, "--resume", "--overwrite")
+    assert r.returncode == 2 and "choose one" in r.stderr and (run / "ckpt.pt").read_bytes() == ck
+    r = run_cli(*[a if a != "3" else "2" for a in argv], "--overwrite")                 # start over, on purpose
+    assert r.returncode == 0 and torch.load(run / "ckpt.pt", weights_only=True)["step"] == 2
+    assert [json.loads(ln)["step"] for ln in open(run / "log.jsonl")] == [2]             # the new run's log alone
+
+
+def test_resume_on_a_damaged_checkpoint_is_one_line_and_exit_2(data_dir, tmp_path):
+    out = tmp_path / "o"
+    argv = ["train.py", *TINY, "--steps", "3", "--data", str(data_dir), "--out", str(out)]
+    assert run_cli(*argv).returncode == 0
+    ck = out / "stack_cac" / "ckpt.pt"
+    ck.write_bytes(ck.read_bytes()[:2000])                                               # a torn file
+    for extra in ((), ("--minutes", "5")):                  # --minutes reads the checkpoint's steps first
+        r = run_cli(*argv, "--resume", *extra)
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and "damaged" in lines[0] and "Traceback" not in r.stderr, r.stderr
+    assert len(ck.read_bytes()) == 2000                                                  # left as it was
+
+
+def test_a_damaged_demo_or_tokenizer_cache_is_rebuilt_and_said(data_dir, tmp_path, capsys):
+    data = tmp_path / "d"
+    args = TINY + ["--steps", "1", "--data", str(data)]
+    T.main(args + ["--out", str(tmp_path / "a")])
+    w0 = _weights(tmp_path / "a" / "stack_cac" / "ckpt.pt")
+    demo, = data.glob("demos_*.npz")
+    oat, = data.glob("oat_*.pt")
+    demo.write_bytes(demo.read_bytes()[:5000])
+    oat.write_bytes(b"not a tokenizer")
+    capsys.readouterr()
+    T.main(args + ["--out", str(tmp_path / "b")])
+    said = capsys.readouterr().out
+    assert "unreadable" in said and "rebuilding" in said and "retraining" in said
+    w1 = _weights(tmp_path / "b" / "stack_cac" / "ckpt.pt")
+    assert all(torch.equal(w0[k], w1[k]) for k in w0)                    # rebuilt as they were: the same run
