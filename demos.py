@@ -20,22 +20,19 @@ import time
 import numpy as np
 import torch
 
-import chains
-import plus
-import scene_ur7e
-import scripted_ur7e
 import sim_ur7e
-import tasks_ur7e
 from progress import Progress
 from vlm import random_shifts, shift_images
+from world import perturbations, scene, scripted, tasks
+from world.scripted import run_expert
 
-DATA_VERSION = 9          # bump when the demo format changes (9: slots)
-# Every file whose code makes a demo: the world, its scene, its expert, its tasks' wordings and
-# seeds, its perturbations and the chain world's symbolic model. Their source is part of the cache key (demo_cache).
-SIM_MODULES = (sim_ur7e, scene_ur7e, scripted_ur7e, tasks_ur7e, plus, chains)
+DATA_VERSION = 9          # part of the demo cache's key: bump it when the demo format changes
+# Every file whose code makes a demo: the world, its scene, its expert, its tasks' wordings, seeds
+# and chain model, and its perturbations. Their source is part of the cache key (demo_cache).
+SIM_MODULES = (sim_ur7e, scene, scripted, tasks, perturbations)
 
 
-def generate_demos(task, seeds, setting="clean", plus_p=sim_ur7e.PLUS_P, image_size=64, noise=0.005, counter=None,
+def generate_demos(task, seeds, setting="clean", plus_p=perturbations.PLUS_P, image_size=64, noise=0.005, counter=None,
                    twins=False):
     """Run the scripted expert on each seed; keep successes. Returns a dict of arrays. The plus
     setting perturbs a random subset of dimensions per scene, from the training ranges.
@@ -44,7 +41,7 @@ def generate_demos(task, seeds, setting="clean", plus_p=sim_ur7e.PLUS_P, image_s
     (N,), the row of a frame's twin or -1 where the frame is its own; and every episode's
     instruction in its clean wording, canonical (E,). The demos themselves do not change.
     slots (E, 3): the blocks an instruction's {a} {b} {c} name ("" for none);
-    kinds (E,): the episode's subtask kind (its task, or in the chain world's "all" chains.KINDS).
+    kinds (E,): the episode's subtask kind (its task, or in the chain world's "all" tasks.KINDS).
     task "all": each seed is a chain of the chain world (sim_ur7e, task="chain"), and each
     subtask the expert finishes is one episode with its own instruction, CALVIN style, until the
     chain's end or its first failure."""
@@ -54,25 +51,33 @@ def generate_demos(task, seeds, setting="clean", plus_p=sim_ur7e.PLUS_P, image_s
     instructions, perturbed, canonical, twin_images, slots, kinds = [], [], [], [], [], []
     for seed in seeds:
         expert = sim_ur7e.ScriptedExpert(env, noise=noise, seed=seed)
-        obs, info = env.reset(seed=seed)
-        visual = twins and any(env.perturbed.get(k, 0) > 0 for k in plus.VISUAL)
-        for part in range(chains.CHAIN_LENGTH if task == "all" else 1):
-            if part:
-                obs, info = env.next_subtask()
-            rows, info = _expert_episode(env, expert, obs, visual)
+        rows, about = {}, {}                  # per subtask of the scene: its frames, and what it said
+
+        def record(obs):
+            if env.subtask not in rows:
+                visual = twins and any(env.perturbed.get(k, 0) > 0 for k in perturbations.VISUAL)
+                about[env.subtask] = (visual, env.instruction, ",".join(env.perturbed), env.canonical_instruction,
+                                      [env.slots[k] or "" for k in "abc"], env.kind)
+            where = grounding_targets(env)
+            twin = env.clean_twin()["images"] if about[env.subtask][0] else None
+            rows.setdefault(env.subtask, []).append((obs["images"], obs["state"], expert.clean_action.astype(np.float32),
+                                                     expert.phase, where, twin))
+        tried = run_expert(env, expert, seed, record)
+        for sub, (_, info) in enumerate(tried):
             if not info["success"]:
                 break
-            for img, st, a, ph, where, twin in rows:
+            for img, st, a, ph, where, twin in rows[sub]:
                 twin_of = -1 if twin is None else len(twin_images)
                 twin_images += [] if twin is None else [twin]
                 phase = ("approach", "grasp", "move", "drop").index(ph)
                 for k, v in zip(cols, (img, st, a, len(instructions), phase, where, twin_of)):
                     cols[k].append(v)
-            instructions.append(env.instruction)
-            perturbed.append(",".join(env.perturbed))
-            canonical.append(env.canonical_instruction)
-            slots.append([env.slots[k] or "" for k in "abc"])
-            kinds.append(env.kind)
+            _, instruction, dims, clean, blocks, kind = about[sub]
+            instructions.append(instruction)
+            perturbed.append(dims)
+            canonical.append(clean)
+            slots.append(blocks)
+            kinds.append(kind)
         if counter is not None:
             with counter.get_lock():
                 counter.value += 1
@@ -89,25 +94,10 @@ def generate_demos(task, seeds, setting="clean", plus_p=sim_ur7e.PLUS_P, image_s
     return out
 
 
-def _expert_episode(env, expert, obs, visual):
-    """The expert until success or the step limit: per frame (images, state, clean action,
-    phase, grounding targets, clean twin or None), and the last info."""
-    rows = []
-    for _ in range(env.cfg.max_steps):
-        act = expert.act(obs)
-        where = grounding_targets(env)
-        twin = env.clean_twin()["images"] if visual else None
-        rows.append((obs["images"], obs["state"], expert.clean_action.astype(np.float32), expert.phase, where, twin))
-        obs, _, term, trunc, info = env.step(act)
-        if term or trunc:
-            break
-    return rows, info
-
-
 def demo_seeds(task, seed, demos):
     """The scene seeds that make `demos` demos: one each, or in the chain world one chain of up
     to five subtasks each."""
-    return list(sim_ur7e.training_seeds(seed, -(-demos // chains.CHAIN_LENGTH) if task == "all" else demos))
+    return list(tasks.training_seeds(seed, -(-demos // tasks.CHAIN_LENGTH) if task == "all" else demos))
 
 
 def grounding_targets(env):

@@ -3,7 +3,7 @@
     python eval.py                              # every checkpoint under out/
     python eval.py --checkpoint out/stack_cac/ckpt.pt --episodes 100 --perturb camera=0.5
     python eval.py --suite plus                 # the robustness table: 11 conditions x --episodes
-    python eval.py --chains 100 --checkpoint out/all_cac/ckpt.pt   # CALVIN-style chains of five (chain_eval.py)
+    python eval.py --chains 100 --checkpoint out/all_cac/ckpt.pt   # CALVIN-style chains of five (rollout.py)
 
 Prints task, variant, episodes, success with a 95% Wilson interval, mean episode length
 and ms per action chunk; writes the table as JSON and Markdown and GIFs of both cameras
@@ -23,8 +23,9 @@ import torch
 import sim_ur7e
 from checkpoint import load_policy
 from progress import Progress, machine_line
-from rollout import TEST_SEED0, chunk_ms, evaluate, groups, run_groups, sensitivity, summarise
+from rollout import TEST_SEED0, chain_table, chunk_ms, evaluate, evaluate_chains, groups, run_groups, sensitivity, summarise
 from runtime import refuse
+from world import perturbations, tasks
 
 
 def share_worker(job):
@@ -67,8 +68,8 @@ def parse_perturb(items):
     out = {}
     for item in items or []:
         name, _, sev = item.partition("=")
-        if name not in sim_ur7e.PERTURBATIONS + sim_ur7e.EVAL_ONLY:
-            refuse(f"unknown perturbation {name!r}; choose from {sim_ur7e.PERTURBATIONS + sim_ur7e.EVAL_ONLY}")
+        if name not in sim_ur7e.PERTURBATIONS + perturbations.EVAL_ONLY:
+            refuse(f"unknown perturbation {name!r}; choose from {sim_ur7e.PERTURBATIONS + perturbations.EVAL_ONLY}")
         try:
             out[name] = float(sev)
         except ValueError:
@@ -86,15 +87,15 @@ def parse_args(argv=None):
     p.add_argument("--episodes", type=int, default=100, help="held-out episodes per checkpoint")
     p.add_argument("--seed", type=int, default=TEST_SEED0,
                    help=f"first evaluation seed ({TEST_SEED0} and up: the held-out test seeds; validation seeds start "
-                        f"at {sim_ur7e.VAL_SEED0}; seeds that meet the checkpoint's training seeds are refused)")
+                        f"at {tasks.VAL_SEED0}; seeds that meet the checkpoint's training seeds are refused)")
     p.add_argument("--perturb", nargs="*", metavar="DIM=SEVERITY",
-                   help=f"any of {sim_ur7e.PERTURBATIONS + sim_ur7e.EVAL_ONLY}, drawn from the test ranges")
+                   help=f"any of {sim_ur7e.PERTURBATIONS + perturbations.EVAL_ONLY}, drawn from the test ranges")
     p.add_argument("--suite", choices=("plus",), default=None,
                    help="plus: clean + the seven perturbation dimensions at the test ranges + unseen words + combined "
                         "+ grounding, --episodes each; writes eval_suite_plus.json/.md")
     p.add_argument("--chains", type=int, default=0,
                    help="a --task all checkpoint: N chains of five subtasks in one scene (CALVIN's protocol, "
-                        "chain_eval.py) instead of episodes; writes eval_chains.json/.md")
+                        "rollout.py) instead of episodes; writes eval_chains.json/.md")
     p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
                    help="processes that roll the groups of --lockstep episodes side by side, one thread each (1: "
                         "this process, all its threads); the outcomes are the same either way")
@@ -110,7 +111,7 @@ def parse_args(argv=None):
 
 def refuse_training_seeds(ck, seed0, episodes, path):
     """Evaluation seeds seed0 .. seed0 + episodes - 1 must miss the checkpoint's training seeds."""
-    train_seeds = sim_ur7e.training_seeds(ck["meta"]["run"]["seed"], ck["meta"]["run"]["demos"])
+    train_seeds = tasks.training_seeds(ck["meta"]["run"]["seed"], ck["meta"]["run"]["demos"])
     if range(max(seed0, train_seeds.start), min(seed0 + episodes, train_seeds.stop)):
         refuse(f"seeds {seed0}..{seed0 + episodes - 1} overlap {path}'s training seeds "
                f"{train_seeds.start}..{train_seeds.stop - 1}; use >= {TEST_SEED0} (test) or a disjoint range")
@@ -237,7 +238,6 @@ def save_beside(path, name, obj):
 
 def run_chains(paths, loaded, args):
     """--chains: each --task all checkpoint on the same chains; the table, and JSON per chain."""
-    from chain_eval import chain_table, evaluate_chains     # it reads nothing of this file
     rows = []
     for path, (policy, ck) in zip(paths, loaded):
         if ck["meta"]["task"] != "all":

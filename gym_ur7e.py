@@ -16,6 +16,7 @@ import numpy as np
 from gymnasium import spaces
 
 import sim_ur7e
+from world import scene
 
 
 # The sim's state (sim_ur7e docstring): TCP x, y, z (m), TCP yaw, gripper opening, six joint angles.
@@ -35,7 +36,7 @@ class UR7eGymEnv(gym.Env):
             "images": spaces.Box(0, 255, (2, s, s, 3), np.uint8),                  # (front, wrist)
             "state": spaces.Box(*STATE_BOUNDS, dtype=np.float32),
             "instruction": spaces.Text(max_length=200, charset=string.ascii_lowercase + " ")})
-        self.action_space = spaces.Box(sim_ur7e.ACTION_LOW.astype(np.float32), sim_ur7e.ACTION_HIGH.astype(np.float32))
+        self.action_space = spaces.Box(scene.ACTION_LOW.astype(np.float32), scene.ACTION_HIGH.astype(np.float32))
 
     def reset(self, *, seed=None, options=None):
         """seed: the sim's scene seed; without one, the next draw of the env's seeded RNG."""

@@ -1,7 +1,14 @@
-"""Closed-loop rollouts of a policy on held-out seeds, and what they measure: success with a
-Wilson interval, per-episode outcomes, the gate profile by task phase, ms per action chunk and
-how far the first chunk moves when an input is swapped. eval.py is the command line around it;
-train.py's closing check and the benchmarks call `evaluate` directly.
+"""Closed-loop rollouts of a policy on held-out seeds, single tasks and chains, in one step loop
+(`rollout`), and what they measure: success with a Wilson interval, per-episode outcomes, the
+gate profile by task phase, the CALVIN chain table, ms per action chunk and how far the first
+chunk moves when an input is swapped. eval.py is the command line around it; train.py's closing
+check and the benchmarks call `evaluate` and `evaluate_chains` directly.
+
+Chains follow CALVIN's protocol (Mees et al., arXiv 2112.03227): five distinct subtasks sampled
+from the chain world's symbolic model (world/tasks.py), no kind twice in a row, the robot reset
+only at the chain's start, the scene carried over, each subtask the sim's step budget, and a
+stop at the first failure; reported are the shares of chains that finish 1..5 subtasks and the
+average length (their sum).
 
 Shapes: B episodes stepped together (one inference batch), K latent tokens, C latent dim,
 H chunk, A action dim.
@@ -15,8 +22,10 @@ import torch
 
 import sim_ur7e
 from progress import Progress
+from world import tasks
 
-TEST_SEED0 = sim_ur7e.TEST_SEED0
+TEST_SEED0 = tasks.TEST_SEED0
+
 
 def wilson(k, n, z=1.96):
     """95% Wilson score interval for k successes out of n."""
@@ -29,40 +38,57 @@ def wilson(k, n, z=1.96):
 
 
 @torch.no_grad()
-def rollout_group(policy, envs, seed0, keep_frames=False, on_step=None, z_source=None):
-    """Episodes on seeds seed0, seed0 + 1, ..., one per environment, side by side with batched
-    inference. The flow noise is seeded by seed0, so an episode's outcome depends on its group
-    only (not on the process or on the groups before it), and every suite condition draws the
-    same noise for the same episode, pairing the conditions further. The chunk queue is
-    CACPolicy.select_action's, kept here to profile each chunk's gates by task phase.
-    z_source: obs_list -> latents (B, K, C) that the expert reads instead of z_hat
-    (benchmarks/latent_closed_loop.py). Returns (per-episode infos, gate sums per phase,
-    {"success"/"failure": (seed, frames)})."""
+def rollout(policy, envs, seed0, keep_frames=False, on_step=None, z_source=None):
+    """The policy's one closed-loop loop: an episode per environment on seeds seed0, seed0 + 1, ...,
+    side by side with batched inference; in the chain world an episode is a chain, its subtasks
+    one after the other in one scene until the first failure. Each environment keeps its own
+    queue of its chunk's first n_action_steps actions (CACPolicy.select_action's queue, kept here
+    to profile each chunk's gates by phase, and so that a chain's next instruction is planned at
+    once). The queues that run empty are refilled in one batch, finished episodes' too, so the
+    batches, and with them the flow-noise draws, depend on the group only; the noise is seeded by
+    seed0, so every suite condition draws the same noise for the same episode.
+    z_source: obs_list -> latents (b, K, C) that the expert reads instead of z_hat
+    (benchmarks/latent_closed_loop.py). Returns (per environment the final info of every subtask
+    tried, gate sums per phase, per environment its frames if keep_frames)."""
     torch.manual_seed(seed0)
     n = len(envs)
     obs = [e.reset(seed=seed0 + j)[0] for j, e in enumerate(envs)]
-    done, infos, movie, profile, queue = [False] * n, [None] * n, [[] for _ in envs], {}, deque()
-    for _ in range(envs[0].cfg.max_steps):
-        if not queue:
-            z = z_source(obs) if z_source else None
-            chunk, trace = policy.predict_action_chunk(policy.obs_to_batch(obs), return_stats=True, z=z)
-            queue.extend(chunk.cpu().numpy()[:, i] for i in range(policy.cfg.n_action_steps))   # (B, A) each
-            record_gates(profile, trace, [e.phase for e in envs], done)
-        acts = queue.popleft()
+    live, tried, queues, movie, profile = [True] * n, [[] for _ in envs], [deque() for _ in envs], [[] for _ in envs], {}
+    while any(live):
+        need = [j for j in range(n) if not queues[j]]
+        if need:
+            seen = [obs[j] for j in need]
+            z = z_source(seen) if z_source else None
+            chunk, trace = policy.predict_action_chunk(policy.obs_to_batch(seen), return_stats=True, z=z)
+            for k, j in enumerate(need):
+                queues[j].extend(chunk[k, :policy.cfg.n_action_steps].cpu().numpy())          # (A,) each
+            record_gates(profile, trace, [envs[j].phase for j in need], [not live[j] for j in need])
         for j, e in enumerate(envs):
-            if not done[j]:
-                if keep_frames:
-                    movie[j].append(obs[j]["images"])
-                obs[j], _, term, trunc, infos[j] = e.step(acts[j])
-                done[j] = term or trunc
+            act = queues[j].popleft()              # a finished episode's queue keeps pace with its group's
+            if not live[j]:
+                continue
+            if keep_frames:
+                movie[j].append(obs[j]["images"])
+            obs[j], _, term, trunc, info = e.step(act)
+            if term or trunc:
+                tried[j].append(info)
+                live[j] = info["success"] and e.chain is not None and len(tried[j]) < len(e.chain)
+                if live[j]:                        # a chain's next subtask, in the same scene
+                    obs[j] = e.next_subtask()[0]
+                    queues[j].clear()
         if on_step:
-            on_step(sum(done), sum(i["success"] for i in infos if i))
-        if all(done):
-            break
+            on_step(n - sum(live), sum(t[-1]["success"] for t in tried if t))
+    return tried, profile, movie
+
+
+def rollout_group(policy, envs, seed0, keep_frames=False, on_step=None, z_source=None):
+    """`rollout` of single-task episodes. Returns (per-episode final infos with where the named
+    block ended, gate sums per phase, {"success"/"failure": (seed, frames)})."""
+    tried, profile, movie = rollout(policy, envs, seed0, keep_frames, on_step, z_source)
     # How far the named block ended from where it belongs (xy, cm): with the final phase, this
     # tells a failure that carried the block to the wrong place from one that never reached it.
     goal_cm = [100 * float(np.linalg.norm(e.block_pose(e.target)[0][:2] - e.place_target()[:2])) for e in envs]
-    results = [{"seed": seed0 + j, **info, "goal_cm": round(cm, 2)} for j, (info, cm) in enumerate(zip(infos, goal_cm))]
+    results = [{"seed": seed0 + j, **t[-1], "goal_cm": round(cm, 2)} for j, (t, cm) in enumerate(zip(tried, goal_cm))]
     frames = {}
     for r, m in zip(results, movie if keep_frames else []):
         frames.setdefault("success" if r["success"] else "failure", (r["seed"], m))
@@ -117,6 +143,43 @@ def evaluate(policy, task, episodes=100, seed0=TEST_SEED0, perturb=None, lockste
     the frames of one success and one failure."""
     bar = Progress(f"eval {task}", episodes, enabled=progress)
     return summarise(run_groups(policy, task, perturb, groups(episodes, seed0, lockstep), keep_frames, bar), seed0)
+
+
+def evaluate_chains(policy, n_chains=100, seed0=TEST_SEED0, lockstep=25, perturb=None, progress=True):
+    """n_chains chains on seeds seed0, ..., `lockstep` at a time: the success rate after 1..5
+    subtasks, the average length, and every chain's record."""
+    envs = [sim_ur7e.UR7eEnv("chain", perturb=perturb) for _ in range(min(lockstep, n_chains))]
+    bar, recs = Progress("chains", n_chains, enabled=progress), []
+    for s in range(0, n_chains, lockstep):
+        group = envs[:min(lockstep, n_chains - s)]
+        tried = rollout(policy, group, seed0 + s)[0]
+        recs += [{"seed": seed0 + s + j, "chain": [list(sub) for sub in e.chain], "instructions": [i["instruction"] for i in t],
+                  "steps": [i["steps"] for i in t], "completed": sum(i["success"] for i in t)}
+                 for j, (e, t) in enumerate(zip(group, tried))]
+        bar.update(len(recs), f"average length {np.mean([r['completed'] for r in recs]):.2f}")
+    for e in envs:
+        e.close()
+    done = np.array([r["completed"] for r in recs])
+    rates = [float((done >= k).mean()) for k in range(1, tasks.CHAIN_LENGTH + 1)]
+    kinds = {k: [0, 0] for k in tasks.KINDS}                 # per subtask kind: [successes, tries]
+    for r in recs:
+        for i, sub in enumerate(r["chain"][:len(r["steps"])]):
+            kinds[sub[0]][0] += i < r["completed"]
+            kinds[sub[0]][1] += 1
+    return {"chains": len(recs), "seed0": seed0, "rates": rates, "avg_len": float(sum(rates)),
+            "by_kind": {k: (n / t if t else None, t) for k, (n, t) in kinds.items()}, "records": recs}
+
+
+def chain_table(rows):
+    """The paper's CALVIN table (tasks completed in a row, average length) as Markdown; rows:
+    (name, evaluate_chains result). The paper's D->D rows (CAC-VLA, Table 3) stand beside it."""
+    lines = ["| policy | chains | 1 | 2 | 3 | 4 | 5 | Avg. Len. |", "|---|---|---|---|---|---|---|---|"]
+    for name, r in rows:
+        lines.append(f"| {name} | {r['chains']} | " + " | ".join(f"{x:.1%}" for x in r["rates"])
+                     + f" | {r['avg_len']:.3f} |")
+    lines += ["| paper: CAC-VLA (CALVIN D->D) | - | 91.5% | 84.6% | 78.3% | 72.9% | 67.1% | 3.944 |",
+              "| paper: pi0.5 (CALVIN D->D) | - | 89.8% | 79.7% | 72.2% | 64.4% | 57.8% | 3.639 |"]
+    return "\n".join(lines)
 
 
 def record_gates(profile, trace, phases, done):

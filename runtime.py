@@ -17,6 +17,8 @@ from demos import get_batch
 from expert import CACPolicy, PolicyConfig
 from oat import OAT, OATConfig
 from vlm import VLMConfig
+from world import tasks
+from world.scripted import run_expert
 
 
 def refuse(msg):
@@ -79,7 +81,7 @@ def forecast_minutes(args, device, demos_cached, oat_cached, chunk):
     """A rough forecast of train.py's phases in minutes: one demo episode and a few steps of each
     model, timed here (a cached phase costs nothing)."""
     env = sim_ur7e.UR7eEnv("chain" if args.task == "all" else args.task)
-    episode = timed(lambda: sim_ur7e.run_episode(env, sim_ur7e.ScriptedExpert(env).act, 0), 1)
+    episode = timed(lambda: run_expert(env, sim_ur7e.ScriptedExpert(env), 0), 1)
     env.close()
     B, dev = args.batch_size, {"device": device}
     with torch.random.fork_rng(devices=[]):                  # the run's own RNG stream stays untouched
@@ -90,7 +92,7 @@ def forecast_minutes(args, device, demos_cached, oat_cached, chunk):
         oat = OAT(OATConfig()).to(device)
         oat_step = timed(lambda: oat(batch["actions"][:1].expand(128, -1, -1))[1].backward())
         vlm = VLMConfig(width=args.width, layers=args.layers, patch=args.patch,
-                        vocab=sim_ur7e.instruction_vocabulary(args.task))
+                        vocab=tasks.instruction_vocabulary(args.task))
         policy = CACPolicy(PolicyConfig(variant=args.variant, vlm=vlm)).to(device)
         step = timed(lambda: policy(batch)[1].backward()) * 1.1       # + the optimiser and the EMA
     return {"demos": 0 if demos_cached else args.demos * episode / 2 / 60,      # two worker processes
@@ -156,8 +158,8 @@ def expected_success(task, steps, run, path=os.path.join(os.path.dirname(os.path
     rows = [r for r in json.load(open(path)) if r["task"] == task and current(r["recipe"]) is not None
             and same(current(r["recipe"]))]
     # One curve is one machine's (the file is appended to, so the last is the newest): an older
-    # record that lacks a setting reads as at today's default even where its commit had another
-    # (the consistency loss's, before f763f09), and another machine's budgets buy other steps.
+    # record that lacks a setting reads as at today's default even where its commit had another,
+    # and another machine's budgets buy other steps.
     cpu = lambda r: r.get("machine", "").split(",")[0]
     rows = [r for r in rows if cpu(r) == cpu(rows[-1])] if rows else rows
     budgets = {json.dumps(r["budget_min"]) for r in rows}           # a fixed-steps run has none: its own point

@@ -1,11 +1,12 @@
 """A self-contained MuJoCo UR7e tabletop world: pick-and-place and block stacking.
 
-Everything is built from primitive geoms (scene_ur7e.py: no meshes, no downloads). The arm
+Everything is built from primitive geoms (world/scene.py: no meshes, no downloads). The arm
 is an exact UR7e kinematic chain (UR7e = UR5e kinematics, 7.5 kg payload); a two-finger
 parallel gripper sits on the tool flange; two cameras (front, wrist). This file is the world
-itself: resets, physics steps, renders and success. The scripted expert that makes the demos
-is scripted_ur7e.py, what each task says and its seed ranges tasks_ur7e.py; both are
-re-exported here.
+itself: resets and the scenes they build, physics steps, renders and success. Its parts are in
+world/: the scene, the scripted expert (world/scripted.py), the tasks with the chain world's
+symbolic model (world/tasks.py) and the perturbations (world/perturbations.py). The public API
+is what this file exports: UR7eEnv, ScriptedExpert, PERTURBATIONS and TASKS.
 
 Shapes: H, W image height/width; S state dim (11); A action dim (5).
 
@@ -24,7 +25,7 @@ Each action is held for 1/10 s (10 Hz control); damped-least-squares IK turns th
 TCP target into joint targets for the position servos, rate-limited to pi rad/s.
 
 task="chain" (the same observation and action): four blocks and the basket, a chain of five
-subtasks (chains.py) done one after the other in one scene; next_subtask() moves on without
+subtasks (world/tasks.py) done one after the other in one scene; next_subtask() moves on without
 resetting the robot, and success is the whole scene reading as the subtask's effect.
 """
 import atexit
@@ -38,24 +39,15 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering on CPU (Mesa)
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-import chains  # noqa: E402  (the chain world, built and read in this one; it never imports this file)
-import plus  # noqa: E402  (the LIBERO-Plus perturbations; plus.py never imports this file)
-from plus import EVAL_ONLY, PERTURBATIONS, PLUS_P, PLUS_RANGES, plus_draw, random_unit  # noqa: E402,F401  (re-exported)
-# The scene's geometry and MJCF (scene_ur7e.py) and the scripted expert (scripted_ur7e.py) live in
-# their own files; the names below are re-exported, so `from sim_ur7e import ScriptedExpert` holds.
-from scene_ur7e import (ACTION_HIGH, ACTION_LOW, ARM_JOINTS, BASKET_IN, BASKET_WALL, BLOCK_X, BLOCK_Y,  # noqa: E402
-                        COLOURS, FINGER_OPEN, HALF, HOME_TCP, PARK, build_xml, flange_in_base, solve_ik)
-from scripted_ur7e import ScriptedExpert, run_chain, run_episode  # noqa: E402,F401
-# The task names, instruction templates, vocabulary and seed ranges (tasks_ur7e.py), re-exported.
-from tasks_ur7e import (MAX_DEMOS, TASKS, TEMPLATES, TEST_SEED0, TRAIN_SEED_STRIDE, TRAIN_SEEDS,  # noqa: E402,F401
-                        VAL_SEED0, WORLDS, instruction_vocabulary, plus_wordings, training_seeds,
-                        training_wordings)
+from world import perturbations as P  # noqa: E402
+from world import tasks as T  # noqa: E402
+from world.perturbations import PERTURBATIONS, PLUS_P, PLUS_RANGES  # noqa: E402
+from world.scene import (ACTION_HIGH, ACTION_LOW, ARM_JOINTS, BASKET_IN, BASKET_WALL, BLOCK_X, BLOCK_Y,  # noqa: E402
+                         COLOURS, FINGER_OPEN, HALF, HOME_TCP, PARK, build_xml, flange_in_base, solve_ik)
+from world.scripted import ScriptedExpert, run_expert  # noqa: E402
+from world.tasks import TASKS, TEMPLATES, WORLDS  # noqa: E402
 
-# The world and every name re-exported above, which tests and tools import from here.
-__all__ = ["UR7eEnv", "SimConfig", "ScriptedExpert", "run_chain", "run_episode", "EVAL_ONLY", "PERTURBATIONS",
-           "PLUS_P", "PLUS_RANGES", "COLOURS", "ACTION_HIGH", "ACTION_LOW", "MAX_DEMOS", "TASKS", "TEMPLATES",
-           "TEST_SEED0", "TRAIN_SEED_STRIDE", "TRAIN_SEEDS", "VAL_SEED0", "WORLDS", "instruction_vocabulary",
-           "plus_wordings", "training_seeds", "training_wordings"]
+__all__ = ["UR7eEnv", "SimConfig", "ScriptedExpert", "PERTURBATIONS", "TASKS"]     # the world's public API
 
 
 @dataclass
@@ -83,7 +75,7 @@ class UR7eEnv:
             raise ValueError(f"unknown task {task!r}; choose one of {WORLDS}")
         if task == "chain" and isinstance(perturb, dict) and perturb.get("layout", 0) > 0:
             raise ValueError("the chain world has no layout perturbation: it moves the one named block")
-        perturb = plus.checked(perturb, split, plus_p)
+        perturb = P.checked(perturb, split, plus_p)
         self.cfg = SimConfig(task=task, image_size=image_size, perturb=perturb, max_steps=max_steps,
                              split="train" if perturb == "plus" else split, plus_p=plus_p)
         self.task, self.render_images = task, render
@@ -102,19 +94,19 @@ class UR7eEnv:
         self._geom_body = m.geom_bodyid
         self._gripper_list = [m.body(b).id for b in ("gripper", "finger_l", "finger_r")]
         self._finger_geoms = (m.geom("finger_l").id, m.geom("finger_r").id)
-        self._distractor_q = {n: m.joint(m.body(n).jntadr[0]).qposadr[0] for n in plus.DISTRACTORS}
+        self._distractor_q = {n: m.joint(m.body(n).jntadr[0]).qposadr[0] for n in P.DISTRACTORS}
         self._look, self._table = m.body("look_at").id, m.geom("table").id
-        self._defaults = plus.model_defaults(m)            # what the visual perturbations edit
+        self._defaults = P.model_defaults(m)            # what the visual perturbations edit
         self._renderer, self._front_noise, self._twin = None, None, None
         self.home_q = self._solve_ik(np.array([0.0, -1.2, 1.9, -2.27, -1.57, 0.0]), HOME_TCP, 0.0, iters=200)
 
     # ---------------------------------------------------------------- kinematics
     def _solve_ik(self, q, pos, yaw, iters=8):
-        """Joint angles that put the TCP at pos, yaw and pointing down (scene_ur7e.solve_ik)."""
+        """Joint angles that put the TCP at pos, yaw and pointing down (world.scene.solve_ik)."""
         return solve_ik(self.model, self._ik, self._arm_q, self._arm_v, self._tcp, q, pos, yaw, iters)
 
     def flange_in_base(self, q):
-        """The tool flange pose in the `base` frame for arm joints q (scene_ur7e.flange_in_base)."""
+        """The tool flange pose in the `base` frame for arm joints q (world.scene.flange_in_base)."""
         return flange_in_base(self.model, self._ik, self._arm_q, q)
 
     def tcp_pose(self):
@@ -136,9 +128,9 @@ class UR7eEnv:
         rng = np.random.default_rng(seed)
         prng = np.random.default_rng([seed, 1])     # the perturbations' own stream: the clean scene stays
         m, d = self.model, self.data
-        p = plus.plus_training_draw(prng, self.cfg.plus_p) if self.cfg.perturb == "plus" else self.cfg.perturb
+        p = P.plus_training_draw(prng, self.cfg.plus_p) if self.cfg.perturb == "plus" else self.cfg.perturb
         self.perturbed = dict(p)                    # this episode's dimensions and severities
-        plus.restore_defaults(m, self._defaults)
+        P.restore_defaults(m, self._defaults)
         mujoco.mj_resetData(m, d)
         colours = list(rng.permutation(list(COLOURS)))
         self.active = colours[:3]
@@ -148,7 +140,7 @@ class UR7eEnv:
         if self.task == "chain":
             p.pop("layout", None)                   # layout moves the named block: no sense in a chain
             self.perturbed.pop("layout", None)
-            chains.build_scene(self, rng)
+            self._build_chain(rng)
         else:
             self._place_objects(rng)
         q0 = self.home_q + rng.uniform(-1, 1, 6) * 0.03
@@ -156,13 +148,13 @@ class UR7eEnv:
         self._noise_rng = np.random.default_rng(rng.integers(2**32))
         split = self.cfg.split
         if p.get("layout", 0) > 0:
-            plus.perturb_layout(self, prng, split, p["layout"], colours[3], (BLOCK_X, BLOCK_Y), HALF)
+            self._perturb_layout(prng, p["layout"], colours[3])
         if p.get("robot_init", 0) > 0:
-            q0 = q0 + plus_draw(prng, split, p["robot_init"]) * PLUS_RANGES["robot_init"] * random_unit(prng, 6)
+            q0 = q0 + P.plus_draw(prng, split, p["robot_init"]) * PLUS_RANGES["robot_init"] * P.random_unit(prng, 6)
         d.qpos[self._arm_q] = q0
         d.qpos[self._fingers] = FINGER_OPEN
         d.ctrl[:6], d.ctrl[6:] = q0, FINGER_OPEN
-        self._front_noise = plus.perturb_visuals(m, prng, split, p, self._look, self._table)
+        self._front_noise = P.perturb_visuals(m, prng, split, p, self._look, self._table)
         if p.get("grounding", 0) > 0 and self.task != "chain":     # same scene, the instruction names another block
             self.target = self.active[2]
         self._prng = prng
@@ -175,14 +167,14 @@ class UR7eEnv:
     def _word(self, wording):
         """The instruction from the clean `wording`, perturbed where the scene's language is."""
         canonical = wording
-        wording = plus.perturb_wording(self._prng, self.kind, self.cfg.split, self.perturbed, wording,
+        wording = P.perturb_wording(self._prng, self.kind, self.cfg.split, self.perturbed, wording,
                                        TEMPLATES[self.kind])
         other = [c for c in self.active if c not in (self.target, self.base_block)]
         self.instruction = wording.format(a=self.target, b=self.base_block, c=other[0])
         self.canonical_instruction = canonical.format(a=self.target, b=self.base_block, c=other[0])
         self.slots = {"a": self.target, "b": self.base_block, "c": other[0]}     # what the wording's {a} {b} {c} name
 
-    # ---------------------------------------------------------------- the chain world (task="chain": chains.py)
+    # ---------------------------------------------------------------- the chain world (task="chain": world/tasks.py)
     def next_subtask(self):
         """After a finished subtask, go on to the chain's next one in the same scene: the robot
         is not reset. Returns the observation with the new instruction. IndexError past the
@@ -195,14 +187,43 @@ class UR7eEnv:
                              f"{self.read_state()}, not {self.goal_state}; a chain stops at its first failure")
         self.subtask += 1
         self.symbolic = self.goal_state
-        chains.begin(self, self.chain[self.subtask])
+        self._begin(self.chain[self.subtask])
         self._word(TEMPLATES[self.kind][self._chain_rng.integers(len(TEMPLATES[self.kind]))])
         self.steps, self._stable, self.lifted = 0, 0, False
         return self._obs(), self._info(False)
 
     def read_state(self):
-        """What each block rests on, read from the physics as chains.py spells it (chains.read_scene)."""
-        return chains.read_scene(self)
+        """What each block rests on (world.tasks.rests_on); upright: some face within ~14 deg of up."""
+        poses, upright = {}, {}
+        for c in COLOURS:
+            R, a = np.zeros(9), self._block_q[c]
+            mujoco.mju_quat2Mat(R, self.data.qpos[a + 3:a + 7])
+            poses[c], upright[c] = self.block_pose(c)[0], np.abs(R.reshape(3, 3)[2]).max() > 0.97
+        return T.rests_on(poses, upright, self.basket_xy)
+
+    def _build_chain(self, rng):
+        """The symbolic start (world.tasks.initial_state) built as towers; its chain, the first subtask set."""
+        start = T.initial_state(rng)
+        self.active = [c for c in COLOURS if start[c] == "table"]     # _place_objects spreads these
+        self._place_objects(rng)
+        self.active = list(COLOURS)
+        for c, below in start.items():
+            if below != "table":                  # a tower: on its base, nudged, turned a little
+                a, b = self._block_q[c], self._block_q[below]
+                xy = self.data.qpos[b:b + 2] + rng.uniform(-0.004, 0.004, 2)
+                yaw = rng.uniform(-0.3, 0.3)
+                self.data.qpos[a:a + 7] = [*xy, 3 * HALF, math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)]
+        self.symbolic, self._chain_rng = start, np.random.default_rng(rng.integers(2**32))
+        self.chain = T.sample_chain(rng, start)
+        self._begin(self.chain[0])
+
+    def _begin(self, sub):
+        """Subtask sub = (kind, a, b) to do now: its goal state and where its block goes (wording after)."""
+        self.kind, self.target, self.base_block = sub
+        self.goal_state = T.apply(self.symbolic, sub)
+        self._start_z = self.block_pose(self.target)[0][2]
+        others = [self.block_pose(c)[0][:2] for c in COLOURS if c != self.target]
+        self._goal_xy = T.goal_xy(self.kind, self._chain_rng, others, self.basket_xy)
 
     def clear_height(self):
         """How high a carried block must pass to clear every other block (-inf outside the chain
@@ -231,6 +252,21 @@ class UR7eEnv:
             spots.append((xy, 0.03))
             yaw = rng.uniform(-0.6, 0.6)   # within +-34 deg the grasp yaw is unique (a cube repeats every 90)
             self.data.qpos[a:a + 7] = [xy[0], xy[1], HALF, math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)]
+
+    def _perturb_layout(self, rng, severity, spare):
+        """The layout dimension (world.perturbations.layout_plan); the spare block is the fourth colour."""
+        qpos, a = self.data.qpos, self._block_q[self.target]
+        self._spots, xy, placed = P.layout_plan(rng, self.cfg.split, severity, (BLOCK_X, BLOCK_Y), self._spots,
+                                                qpos[a:a + 2])
+        if xy is not None:
+            qpos[a:a + 2] = xy
+        for name, xy, yaw in placed:
+            if name == "spare_block":
+                self.active.append(spare)
+                a, z = self._block_q[spare], HALF
+            else:
+                a, z = self._distractor_q[name], P.DISTRACTORS[name][1]
+            qpos[a:a + 7] = [xy[0], xy[1], z, math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)]
 
     def step(self, action):
         a = np.asarray(action, dtype=np.float64)
@@ -287,7 +323,7 @@ class UR7eEnv:
 
     def _success_now(self):
         """The paper's real-robot criteria, judged on the settled state after release. In the
-        chain world: the whole scene reads as the subtask's effect (chains.apply), every block
+        chain world: the whole scene reads as the subtask's effect (world.tasks.apply), every block
         at rest."""
         top = self.target
         touch, pinched = self._touching(top)
@@ -353,7 +389,7 @@ class UR7eEnv:
             imgs.append(self._renderer.render())
         imgs = np.stack(imgs)
         if self._front_noise is not None:           # LIBERO-Plus: the wrist camera is never degraded
-            imgs[0] = plus.degrade_front(imgs[0], self._front_noise, self._noise_rng)
+            imgs[0] = P.degrade_front(imgs[0], self._front_noise, self._noise_rng)
         return imgs
 
     def clean_twin(self):
@@ -367,7 +403,7 @@ class UR7eEnv:
         t = self._twin = copy.copy(self.data)     # the poses render() draws (those from before the last substep)
         front_noise, self._front_noise = self._front_noise, None
         try:
-            with plus.visual_defaults(m, self._defaults, look, self._table):
+            with P.visual_defaults(m, self._defaults, look, self._table):
                 # the camera's target is a bare child of the world: its pose is its body_pos
                 t.xipos[look] += m.body_pos[look] - t.xpos[look]
                 t.xpos[look] = m.body_pos[look]
@@ -394,27 +430,21 @@ class UR7eEnv:
             self._renderer.close()
             self._renderer = None
 
+
+
 if __name__ == "__main__":
     import time
     from PIL import Image
     os.makedirs("out", exist_ok=True)
     frames = []
-    for task in TASKS:
-        env = UR7eEnv(task)
-        expert = ScriptedExpert(env)
-        t0 = time.time()
-        info = run_episode(env, expert.act, seed=0)
-        dt = time.time() - t0
-        print(f"{task:10s} '{env.instruction}': success={info['success']} steps={info['steps']} "
-              f"({info['steps'] / dt:.0f} env steps/s with two {env.cfg.image_size}px cameras)")
+    for task in WORLDS:
+        env, t0 = UR7eEnv(task), time.time()
+        tried = run_expert(env, ScriptedExpert(env), seed=0)
+        steps = sum(i["steps"] for _, i in tried)
+        print(f"{task:10s} the expert: " + "; ".join(f"{k} {'ok' if i['success'] else 'failed'}" for k, i in tried)
+              + f" ({steps / (time.time() - t0):.0f} env steps/s with two {env.cfg.image_size}px cameras)")
         env.reset(seed=0)
         frames.append(np.concatenate(list(env.render()), axis=1))                 # (H, 2W, 3)
         env.close()
-    env = UR7eEnv("chain")
-    done = run_chain(env, ScriptedExpert(env).act, seed=0)
-    print(f"chain world: the expert finished {sum(i['success'] for _, i in done)} of {len(env.chain)} subtasks "
-          f"in one scene: " + "; ".join(f"{k} {'ok' if i['success'] else 'failed'}" for k, i in done)
-          + f"; the scene now {env.read_state()}")
-    env.close()
-    Image.fromarray(np.concatenate(frames, axis=0)).resize((512, 512), Image.NEAREST).save("out/sim_cameras.png")
-    print("obs: images (2, 64, 64, 3) uint8, state (11,) float32; wrote out/sim_cameras.png (rows: tasks; front | wrist)")
+    Image.fromarray(np.concatenate(frames, axis=0)).resize((512, 768), Image.NEAREST).save("out/sim_cameras.png")
+    print("obs: images (2, 64, 64, 3) uint8, state (11,) float32; wrote out/sim_cameras.png (rows: worlds; front | wrist)")

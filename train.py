@@ -26,24 +26,23 @@ from torch.nn.parallel import DistributedDataParallel as DDP
 
 import sim_ur7e
 from demos import demo_cache, get_batch, load_or_make_demos, relative_chunks, training_tensors
-from chain_eval import evaluate_chains
 from progress import Progress, machine_line
-from rollout import evaluate
+from rollout import evaluate, evaluate_chains
 from runtime import (budget_steps, check_ranges, expected_success, forecast_minutes, on_rank0_first,
                      refuse, remove_stale_temp_files, setup_device)
 from checkpoint import FORMAT, config_from_json, git_commit, load_policy, save_atomic
 from expert import VARIANTS, CACPolicy, PolicyConfig
 from oat import OAT, OATConfig
 from vlm import VLMConfig
+from world import perturbations, tasks
 
-OAT_VERSION = 5           # bump when the tokenizer's training changes (5: its own seeded RNG stream)
+OAT_VERSION = 5           # part of the tokenizer cache's name: bump it when the tokenizer's training changes
 CHUNK = 10                # H_e: the chunk the expert predicts; OAT encodes H_l = H_e unless --latent-horizon
-# The consistency loss's default weight, per task (docs/EXPERIMENTS.md, validation seeds): weight 1 won
-# back pick_place's plus average at the small shape (+4.1), weight 3 +2.3 more over two seeds (inside the
-# noise, adopted by a rule fixed in advance); stack was not measured at 3.
+# The consistency loss's default weight per task, each chosen on validation seeds by a rule fixed in advance
+# (docs/EXPERIMENTS.md has the runs behind each).
 CONSISTENCY = {"stack": 1.0, "pick_place": 3.0, "all": 1.0}
-# Policy steps per task: one policy for every subtask needs more; 12000 is what the chain curve's rule
-# picked (fewest steps within 0.2 of the best average length at 4000, 8000, 12000; docs/EXPERIMENTS.md).
+# Policy steps per task: one policy for every subtask of the chain world needs more updates than one task
+# (the budget chosen on validation chains: docs/EXPERIMENTS.md).
 STEPS = {"stack": 6000, "pick_place": 6000, "all": 12000}
 # The EMA of the weights that checkpoints keep and eval reads: its decay ramps up as (1 + step) / (10 + step),
 # so the first steps are not averaged with the random init, to this cap (~1000 steps averaged).
@@ -71,7 +70,7 @@ def parse_args(argv=None):
 
 def run_arguments(g):
     g.add_argument("--task", default="stack", choices=sim_ur7e.TASKS + ("all",),
-                   help="which sim task to learn; all: one policy for every subtask of the chain world (chains.py), "
+                   help="which sim task to learn; all: one policy for every subtask of the chain world (world/tasks.py), "
                         "on demos cut from the expert's chains (--demos counts subtasks)")
     g.add_argument("--variant", default="cac", choices=tuple(VARIANTS), help="model variant (paper ablations)")
     g.add_argument("--seed", type=int, default=0, help="seed for demos, init and sampling")
@@ -113,12 +112,12 @@ def recipe_arguments(g):
     g.add_argument("--latent-horizon", type=int, default=CHUNK,
                    help="H_l: OAT encodes a[t:t+H_l] (the expert still predicts H_e = 10 actions; CAC-VLA Table 4)")
     g.add_argument("--setting", default="plus", choices=("clean", "plus"),
-                   help="plus: demos in perturbed scenes drawn from the training ranges (sim_ur7e.PLUS_RANGES), "
+                   help="plus: demos in perturbed scenes drawn from the training ranges (world.perturbations.PLUS_RANGES), "
                         "LIBERO-Plus's supervised fine-tuning setting; clean: unperturbed scenes (zero-shot rows)")
     g.add_argument("--image-norm", default=VLMConfig.image_norm, choices=("fixed", "channel"),
                    help="VLM input scaling: channel = per-image, per-channel mean and spread (invariant to a light gain), "
                         "or fixed grey levels to [-1, 1]")
-    g.add_argument("--plus-p", type=float, default=sim_ur7e.PLUS_P,
+    g.add_argument("--plus-p", type=float, default=perturbations.PLUS_P,
                    help="plus setting: the chance each perturbation dimension is on in a demo scene")
     g.add_argument("--consistency", type=float, default=None,
                    help="weight of a loss pulling z_hat on a perturbed frame to a stop-gradient copy of its clean "
@@ -139,7 +138,7 @@ RANGES = {"seed": (0, None), "steps": (1, None), "batch_size": (1, None), "lr": 
 def build_policy(args, data, device):
     """The policy, its config and its action normaliser, fitted on relative chunks."""
     vlm_cfg = VLMConfig(width=args.width, layers=args.layers, film=not args.no_film, patch=args.patch,
-                        image_norm=args.image_norm, vocab=tuple(sim_ur7e.instruction_vocabulary(args.task)),
+                        image_norm=args.image_norm, vocab=tuple(tasks.instruction_vocabulary(args.task)),
                         ground_dim=data["objects"].shape[1] if args.ground_weight > 0 else 0)
     cfg = PolicyConfig(variant=args.variant, vlm=vlm_cfg, action_dim=data["actions"].shape[-1],
                        mem_self_frac=args.mem_self_frac, ground_weight=args.ground_weight,
@@ -334,7 +333,7 @@ def main(argv=None):
     if args.batch_size % world:
         refuse(f"--batch-size {args.batch_size} must divide by the {world} DDP processes")
     try:
-        sim_ur7e.training_seeds(args.seed, args.demos)           # disjoint from validation and test seeds
+        tasks.training_seeds(args.seed, args.demos)           # disjoint from validation and test seeds
     except ValueError as e:
         refuse(f"--seed/--demos: {e}")
     t_start = time.time()

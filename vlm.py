@@ -51,9 +51,9 @@ class VLMConfig:
     latent_dim: int = 4
     state_dim: int = 1
     max_text: int = 16
-    vocab: tuple = ()        # instruction words; see sim_ur7e.instruction_vocabulary()
-    # GELU everywhere: "none" = exact erf, as in ViT. PyTorch's "tanh" approximation costs
-    # several times as much on CPU; checkpoints trained with it still load with it.
+    vocab: tuple = ()        # instruction words; see world.tasks.instruction_vocabulary()
+    # GELU everywhere: "none" = exact erf, as in ViT ("tanh", PyTorch's approximation, costs several
+    # times as much on CPU).
     gelu: str = "none"
     # Input scaling. "channel": each image's channels to zero mean and unit spread over its own
     # pixels (instance normalisation of the input), so a brighter, dimmer or tinted light -- a
@@ -136,7 +136,7 @@ class ConvStem(nn.Module):
             for f in self.film:           # zero init: training starts from the plain stem
                 nn.init.zeros_(f.weight)
                 nn.init.zeros_(f.bias)
-        # Registered after FiLM: the parameter order (and so the optimiser's) of older checkpoints.
+        # Registered after FiLM, so that the parameter order (and with it the optimiser state's) stays.
         self.convs = nn.ModuleList(convs)
 
     def forward(self, x, text):

@@ -18,6 +18,7 @@ import sim_ur7e  # noqa: E402
 from expert import CACPolicy, PolicyConfig  # noqa: E402
 from oracles import uncached_chunk  # noqa: E402
 from vlm import VLMConfig  # noqa: E402
+from world import tasks  # noqa: E402
 
 
 # FlopCounterMode knows the CUDA attention kernels but not the CPU flash kernel that
@@ -91,7 +92,7 @@ def levers(args, rounds=4):
     steps = []
     for kw in shapes:
         torch.manual_seed(0)
-        vlm = VLMConfig(vocab=tuple(sim_ur7e.instruction_vocabulary()), **kw)
+        vlm = VLMConfig(vocab=tuple(tasks.instruction_vocabulary()), **kw)
         policy = CACPolicy(PolicyConfig(variant=args.variant, vlm=vlm))
         policy.normalizer.fit(torch.rand(100, 5))
         n_params = sum(p.numel() for p in policy.parameters())
@@ -112,7 +113,7 @@ def bf16_rounds(args, rounds=4):
     batch. CPUs with AMX (Xeon 4th gen and later; lscpu flag amx_bf16) run bf16 matmuls on the
     tile unit; without it bf16 is emulated and can be slower than fp32."""
     torch.manual_seed(0)
-    policy = CACPolicy(PolicyConfig(variant=args.variant, vlm=VLMConfig(vocab=tuple(sim_ur7e.instruction_vocabulary()))))
+    policy = CACPolicy(PolicyConfig(variant=args.variant, vlm=VLMConfig(vocab=tuple(tasks.instruction_vocabulary()))))
     policy.normalizer.fit(torch.rand(100, 5))
     batch = make_batch(policy, args.batch_size)
     losses = []
@@ -157,7 +158,7 @@ def main():
         return bf16_rounds(args)
     torch.manual_seed(0)
     policy = CACPolicy(PolicyConfig(variant=args.variant, vlm=VLMConfig(
-        width=args.width, heads=args.heads, vocab=tuple(sim_ur7e.instruction_vocabulary()))))
+        width=args.width, heads=args.heads, vocab=tuple(tasks.instruction_vocabulary()))))
     policy.normalizer.fit(torch.rand(100, 5))
     B = args.batch_size
     batch = make_batch(policy, B)

@@ -12,7 +12,9 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import numpy as np  # noqa: E402
 
 import sim_ur7e as S  # noqa: E402
-from scene_ur7e import dh_forward  # noqa: E402
+from world import perturbations, tasks  # noqa: E402
+from world.scene import dh_forward  # noqa: E402
+from world.scripted import run_expert  # noqa: E402
 
 
 def main():
@@ -21,7 +23,7 @@ def main():
     ap.add_argument("--noise", type=float, default=0.005, help="expert action noise (as used for demos)")
     ap.add_argument("--chains", action="store_true", help="expert success per subtask kind on chains (no cameras)")
     ap.add_argument("--perturb", action="store_true", help="expert success per perturbation dimension (no cameras)")
-    ap.add_argument("--dims", nargs="*", default=list(S.PERTURBATIONS + S.EVAL_ONLY) + ["plus"],
+    ap.add_argument("--dims", nargs="*", default=list(S.PERTURBATIONS + perturbations.EVAL_ONLY) + ["plus"],
                     help="with --perturb: which conditions ('plus' = the plus training scenes)")
     ap.add_argument("--tasks", nargs="*", default=list(S.TASKS), choices=S.TASKS, help="with --perturb: which tasks")
     args = ap.parse_args()
@@ -36,7 +38,7 @@ def main():
             wins, steps, t0 = 0, 0, time.perf_counter()
             for seed in range(n):
                 ex = S.ScriptedExpert(env, noise=args.noise, seed=seed)
-                info = S.run_episode(env, ex.act, seed=seed)
+                (_, info), = run_expert(env, ex, seed)
                 wins += info["success"]
                 steps += info["steps"]
             dt = time.perf_counter() - t0
@@ -55,9 +57,9 @@ def main():
 def expert_on_chains(args):
     """Chains on test seeds until each kind has been tried args.seeds times (a chain stops at
     its first failure, as in evaluation)."""
-    env, counts, lengths, seed = S.UR7eEnv("chain", render=False), {}, [], S.TEST_SEED0
+    env, counts, lengths, seed = S.UR7eEnv("chain", render=False), {}, [], tasks.TEST_SEED0
     while len(counts) < 3 or min(t for _, t in counts.values()) < args.seeds:
-        done = S.run_chain(env, S.ScriptedExpert(env, noise=args.noise, seed=seed).act, seed)
+        done = run_expert(env, S.ScriptedExpert(env, noise=args.noise, seed=seed), seed)
         for kind, info in done:
             n, t = counts.get(kind, (0, 0))
             counts[kind] = (n + info["success"], t + 1)
@@ -75,8 +77,8 @@ def expert_under_perturbations(args):
     for task in args.tasks:
         for dim in args.dims:
             env = S.UR7eEnv(task, perturb="plus" if dim == "plus" else {dim: 1.0}, render=False)
-            seeds = range(S.TEST_SEED0, S.TEST_SEED0 + args.seeds)
-            wins = sum(S.run_episode(env, S.ScriptedExpert(env, noise=args.noise, seed=s).act, s)["success"]
+            seeds = range(tasks.TEST_SEED0, tasks.TEST_SEED0 + args.seeds)
+            wins = sum(run_expert(env, S.ScriptedExpert(env, noise=args.noise, seed=s), s)[0][1]["success"]
                        for s in seeds)
             print(f"{task:10s} {dim:11s} expert success {wins}/{len(seeds)} = {wins / len(seeds):.1%}", flush=True)
             env.close()

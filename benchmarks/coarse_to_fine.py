@@ -25,6 +25,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import sim_ur7e  # noqa: E402
 from checkpoint import load_policy  # noqa: E402
 from oat import OAT, OATConfig  # noqa: E402
+from world import tasks  # noqa: E402
 
 
 def find_tokenizer(policy, data):
@@ -60,7 +61,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", required=True, help="a policy checkpoint (cac or no_gate: it predicts z_hat)")
     ap.add_argument("--data", default="data", help="the cache folder the checkpoint's run used (its tokenizer)")
-    ap.add_argument("--seed", type=int, default=sim_ur7e.VAL_SEED0, help="episode seed (held out)")
+    ap.add_argument("--seed", type=int, default=tasks.VAL_SEED0, help="episode seed (held out)")
     ap.add_argument("--png", default="results/coarse_to_fine.png", help="output figure")
     args = ap.parse_args(argv)
     policy, ck = load_policy(args.checkpoint)

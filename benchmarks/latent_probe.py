@@ -27,6 +27,7 @@ import sim_ur7e  # noqa: E402
 from coarse_to_fine import episode, find_tokenizer  # noqa: E402
 from eval import DIMENSIONS, SUITE, checkpoint_record, write_tables  # noqa: E402
 from checkpoint import load_policy  # noqa: E402
+from world import tasks  # noqa: E402
 
 STRIDE = 5      # one probe frame per executed chunk of the default n_action_steps
 
@@ -131,14 +132,14 @@ def main(argv=None):
     ap.add_argument("--checkpoint", nargs="+", required=True, help="policy checkpoints, all of one task")
     ap.add_argument("--data", default="data", help="the cache folder their runs used (their tokenizers)")
     ap.add_argument("--episodes", type=int, default=10, help="scripted episodes per condition")
-    ap.add_argument("--seed", type=int, default=sim_ur7e.TEST_SEED0, help="first episode seed (held out)")
+    ap.add_argument("--seed", type=int, default=tasks.TEST_SEED0, help="first episode seed (held out)")
     ap.add_argument("--out", default="results/latent_probe", help="writes <out>.json and <out>.md")
     args = ap.parse_args(argv)
     loaded = [load_policy(p) for p in args.checkpoint]
-    tasks = {ck["meta"]["task"] for _, ck in loaded}
-    if len(tasks) != 1:
-        raise SystemExit(f"checkpoints of several tasks {sorted(tasks)}: probe one task at a time")
-    task = tasks.pop()
+    trained_on = {ck["meta"]["task"] for _, ck in loaded}
+    if len(trained_on) != 1:
+        raise SystemExit(f"checkpoints of several tasks {sorted(trained_on)}: probe one task at a time")
+    task = trained_on.pop()
     oats = [find_tokenizer(p, args.data)[0] if p.latent else None for p, _ in loaded]
     horizon = max([p.cfg.horizon for p, _ in loaded] + [o.cfg.horizon for o in oats if o is not None])
     records = [{**checkpoint_record(path, ck), "variant": p.cfg.variant, "seed": ck["meta"]["run"]["seed"], "conditions": {}}

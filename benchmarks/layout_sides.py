@@ -1,5 +1,5 @@
 """Where the Layout condition's failures lie: success by the side of the usual block region the
-named block was moved to (plus.perturb_layout: nearer the robot, farther, or to its right).
+named block was moved to (world.perturbations.layout_plan: nearer the robot, farther, or to its right).
 
     python benchmarks/layout_sides.py results/suite_plus_val_pick_place_baseline_s0.json \
         results/suite_plus_val_pick_place_cons3_s0.json
@@ -17,13 +17,14 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import sim_ur7e  # noqa: E402
 from rollout import wilson  # noqa: E402
+from world import scene  # noqa: E402
 
 
 def side_of(env, seed):
     """'near', 'far', 'right' or 'inside': where the named block sits after a Layout reset."""
     env.reset(seed=seed)
     x, y = env.block_pose(env.target)[0][:2]
-    (x0, x1), y0 = sim_ur7e.BLOCK_X, sim_ur7e.BLOCK_Y[0]
+    (x0, x1), y0 = scene.BLOCK_X, scene.BLOCK_Y[0]
     return "near" if x < x0 else "far" if x > x1 else "right" if y < y0 else "inside"
 
 

@@ -23,6 +23,7 @@ import sim_ur7e  # noqa: E402
 from eval import refuse_training_seeds  # noqa: E402
 from rollout import evaluate  # noqa: E402
 from checkpoint import load_policy  # noqa: E402
+from world import tasks  # noqa: E402
 
 
 def commit():
@@ -62,7 +63,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", nargs="*", default=[], help="run folders (out/<task>_<variant>); none: only re-plot --json")
     ap.add_argument("--episodes", type=int, default=100, help="validation episodes per checkpoint")
-    ap.add_argument("--seed", type=int, default=sim_ur7e.VAL_SEED0, help="first validation seed")
+    ap.add_argument("--seed", type=int, default=tasks.VAL_SEED0, help="first validation seed")
     ap.add_argument("--json", default=os.path.join("results", "learning_curve.json"), help="records (kept, extended)")
     ap.add_argument("--png", default=None, help="write the plot here")
     args = ap.parse_args()

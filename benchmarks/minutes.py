@@ -32,6 +32,7 @@ from eval import refuse_training_seeds  # noqa: E402
 from rollout import evaluate  # noqa: E402
 from progress import machine_line  # noqa: E402
 from runtime import recipe_of  # noqa: E402
+from world import tasks  # noqa: E402
 
 
 def train(task, seed, minutes, extra, runs, data):
@@ -119,7 +120,7 @@ def main():
     ap.add_argument("--seed", type=int, default=0, help="training seed (demos, init)")
     ap.add_argument("--extra", default="", help="more train.py arguments, e.g. a model shape, quoted")
     ap.add_argument("--episodes", type=int, default=100, help="validation episodes per budget")
-    ap.add_argument("--episodes-seed", type=int, default=sim_ur7e.VAL_SEED0, help="first validation seed")
+    ap.add_argument("--episodes-seed", type=int, default=tasks.VAL_SEED0, help="first validation seed")
     ap.add_argument("--runs", default="runs/minutes", help="run folders")
     ap.add_argument("--data", default="data", help="demo and tokenizer cache")
     ap.add_argument("--json", default=os.path.join(ROOT, "results", "minutes.json"), help="records (kept, extended)")

@@ -12,12 +12,13 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 import sim_ur7e as S  # noqa: E402
+from world import tasks  # noqa: E402
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--task", default="stack", choices=S.TASKS, help="which task's scene")
-    ap.add_argument("--seed", type=int, default=S.TEST_SEED0, help="scene seed (and the perturbation draws)")
+    ap.add_argument("--seed", type=int, default=tasks.TEST_SEED0, help="scene seed (and the perturbation draws)")
     ap.add_argument("--png", default="docs/plus_conditions.png", help="output figure")
     args = ap.parse_args(argv)
     dims = ("clean",) + S.PERTURBATIONS

@@ -20,6 +20,7 @@ import sim_ur7e  # noqa: E402  (before torch/mujoco users: sets MUJOCO_GL)
 import torch  # noqa: E402
 import torch.nn as nn  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
+from world import tasks  # noqa: E402
 
 from vlm import VLM, VLMConfig  # noqa: E402
 
@@ -41,7 +42,7 @@ def scenes(task, seeds):
 class Probe(nn.Module):
     def __init__(self, film):
         super().__init__()
-        self.vlm = VLM(VLMConfig(film=film, vocab=tuple(sim_ur7e.instruction_vocabulary())))
+        self.vlm = VLM(VLMConfig(film=film, vocab=tuple(tasks.instruction_vocabulary())))
         cfg = self.vlm.cfg
         self.words = nn.Embedding(len(self.vlm.tokenizer.itos), 16)
         self.head = nn.Sequential(nn.Linear(2 * cfg.width + 16 * cfg.max_text, 256), nn.GELU(), nn.Linear(256, 4))
@@ -64,7 +65,7 @@ def main():
     ap.add_argument("--test", type=int, default=300, help="held-out scenes (seeds from 10**6)")
     ap.add_argument("--steps", type=int, default=1200, help="AdamW steps at batch 64")
     args = ap.parse_args()
-    tr, te = scenes(args.task, range(args.train)), scenes(args.task, range(sim_ur7e.TEST_SEED0, sim_ur7e.TEST_SEED0 + args.test))
+    tr, te = scenes(args.task, range(args.train)), scenes(args.task, range(tasks.TEST_SEED0, tasks.TEST_SEED0 + args.test))
     mu, sd = tr[2].mean(0), tr[2].std(0)
     mean_err = ((te[2] - mu).reshape(-1, 2, 2).norm(dim=-1).mean(0) * 100).tolist()
     print(f"{args.task}: {args.train} train / {args.test} held-out scenes; predicting the training mean: "

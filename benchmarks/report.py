@@ -155,12 +155,12 @@ def comparison_table(commit=MATRIX_COMMIT):
 def params_line():
     """Parameter counts of the default model, built here (no results file: the code is the source)."""
     import torch
-    import sim_ur7e
     from expert import CACPolicy, PolicyConfig
     from oat import OAT, OATConfig
     from vlm import VLMConfig
+    from world import tasks
     torch.manual_seed(0)
-    p = CACPolicy(PolicyConfig(vlm=VLMConfig(vocab=tuple(sim_ur7e.instruction_vocabulary()))))
+    p = CACPolicy(PolicyConfig(vlm=VLMConfig(vocab=tuple(tasks.instruction_vocabulary()))))
     n = lambda m: sum(x.numel() for x in m.parameters())
     cac = sum(n(layer.cac) for layer in p.expert.layers)
     return (f"Parameters of the default model (width {p.cfg.vlm.width}, {p.cfg.vlm.layers} layers; rendered by "

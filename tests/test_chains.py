@@ -1,39 +1,40 @@
-"""The chain world: its symbolic model (chains.py) and the sim's scene, predicates and expert."""
+"""The chain world: its symbolic model (world/tasks.py) and the sim's scene, predicates and expert."""
 import json
 
 import numpy as np
 import pytest
 
-import chains as C
 import sim_ur7e as S
+from world import scene, tasks
+from world.scripted import run_expert
 
 
 def test_preconditions_and_effects():
     s = {"red": "table", "green": "red", "blue": "green", "yellow": "basket"}
-    assert not C.allowed(s, ("pick_place", "red", None))           # green sits on it
-    assert not C.allowed(s, ("stack", "yellow", "blue"))           # in the basket: out of play
-    assert not C.allowed(s, ("stack", "blue", "green"))            # already there
-    assert C.allowed(s, ("unstack", "blue", "green")) and not C.allowed(s, ("unstack", "blue", "red"))
-    assert C.allowed({**s, "blue": "table"}, ("stack", "blue", "green"))   # green clear, on one block
+    assert not tasks.allowed(s, ("pick_place", "red", None))           # green sits on it
+    assert not tasks.allowed(s, ("stack", "yellow", "blue"))           # in the basket: out of play
+    assert not tasks.allowed(s, ("stack", "blue", "green"))            # already there
+    assert tasks.allowed(s, ("unstack", "blue", "green")) and not tasks.allowed(s, ("unstack", "blue", "red"))
+    assert tasks.allowed({**s, "blue": "table"}, ("stack", "blue", "green"))   # green clear, on one block
     t = {"red": "table", "green": "red", "blue": "table", "yellow": "table"}
-    assert C.allowed(t, ("stack", "blue", "green"))                # a third block on a two-block tower
-    assert not C.allowed(C.apply(t, ("stack", "blue", "green")), ("stack", "yellow", "blue"))  # no fourth
-    assert not C.allowed(t, ("unstack", "blue", "table"))          # on the table already
-    assert C.apply(t, ("pick_place", "green", None))["green"] == "basket"
+    assert tasks.allowed(t, ("stack", "blue", "green"))                # a third block on a two-block tower
+    assert not tasks.allowed(tasks.apply(t, ("stack", "blue", "green")), ("stack", "yellow", "blue"))  # no fourth
+    assert not tasks.allowed(t, ("unstack", "blue", "table"))          # on the table already
+    assert tasks.apply(t, ("pick_place", "green", None))["green"] == "basket"
     with pytest.raises(ValueError, match="not allowed"):
-        C.apply(t, ("pick_place", "red", None))
+        tasks.apply(t, ("pick_place", "red", None))
 
 
 def test_sampled_chains_follow_the_rules():
     rng = np.random.default_rng(0)
     for _ in range(200):
-        state = C.initial_state(rng)
-        chain = C.sample_chain(rng, state)
+        state = tasks.initial_state(rng)
+        chain = tasks.sample_chain(rng, state)
         assert len(chain) == 5 and len(set(chain)) == 5
         assert all(a[0] != b[0] for a, b in zip(chain, chain[1:]))
         for sub in chain:
-            state = C.apply(state, sub)                              # raises if one is not allowed
-            assert all(C.level(state, x) <= C.MAX_HEIGHT for x in state)
+            state = tasks.apply(state, sub)                              # raises if one is not allowed
+            assert all(tasks.level(state, x) <= tasks.MAX_HEIGHT for x in state)
 
 
 def test_chain_world_scene_and_subtasks():
@@ -42,17 +43,22 @@ def test_chain_world_scene_and_subtasks():
         obs, info = env.reset(seed=seed)
         assert env.read_state() == env.symbolic                     # towers built as the model says
         assert obs["instruction"] == env.instruction and env.kind == env.chain[0][0]
-        assert set(obs["instruction"].split()) <= set(S.instruction_vocabulary("all")) | set(S.COLOURS)
+        assert set(obs["instruction"].split()) <= set(tasks.instruction_vocabulary("all")) | set(scene.COLOURS)
     with pytest.raises(ValueError, match="not done"):
         env.next_subtask()                                          # the first subtask is still to do
-    info = S.run_episode(env, S.ScriptedExpert(env).act, None)
+    expert = S.ScriptedExpert(env)
+    for _ in range(env.cfg.max_steps):                              # the expert on the first subtask only
+        obs, _, term, trunc, info = env.step(expert.act(obs))
+        if term or trunc:
+            break
+    assert info["success"]
     qpos = env.data.qpos.copy()
     obs, info = env.next_subtask()                                  # the scene carries over, counters restart
     assert np.array_equal(env.data.qpos, qpos) and env.steps == 0 and env.kind == env.chain[1][0]
     assert obs["instruction"] == env.instruction != env.chain[0]
     with pytest.raises(ValueError, match="layout"):
         S.UR7eEnv("chain", perturb={"layout": 1.0})
-    done = S.run_chain(env, S.ScriptedExpert(env).act, seed=3)
+    done = run_expert(env, S.ScriptedExpert(env), seed=3)
     assert len(done) == 5 and all(i["success"] for _, i in done)
     with pytest.raises(IndexError):
         env.next_subtask()
@@ -66,27 +72,27 @@ def test_success_needs_the_whole_scene():
     seed = next(s for s in range(100) if env.reset(seed=s) and env.chain[0][0] == "stack")
     env.reset(seed=seed)
     _, a, b = env.chain[0]
-    hold = np.array([*S.HOME_TCP, 0.0, 0.0])
+    hold = np.array([*scene.HOME_TCP, 0.0, 0.0])
     pb = env.block_pose(b)[0]
     qa = env._block_q[a]
-    env.data.qpos[qa:qa + 7] = [pb[0], pb[1], pb[2] + 2 * S.HALF + 0.001, 1, 0, 0, 0]   # a set down on b
+    env.data.qpos[qa:qa + 7] = [pb[0], pb[1], pb[2] + 2 * scene.HALF + 0.001, 1, 0, 0, 0]   # a set down on b
     for _ in range(8):
         _, _, term, _, info = env.step(hold)
     assert info["success"] and env.read_state() == env.goal_state
     env.reset(seed=seed)
-    other = next(c for c in S.COLOURS if c not in (a, b) and C.on(env.symbolic, c) is None)
+    other = next(c for c in scene.COLOURS if c not in (a, b) and tasks.on(env.symbolic, c) is None)
     qo = env._block_q[other]
-    env.data.qpos[qa:qa + 7] = [pb[0], pb[1], pb[2] + 2 * S.HALF + 0.001, 1, 0, 0, 0]
-    env.data.qpos[qo:qo + 3] = [*env.basket_xy, 0.005 + S.HALF]        # ... and another block moved away
+    env.data.qpos[qa:qa + 7] = [pb[0], pb[1], pb[2] + 2 * scene.HALF + 0.001, 1, 0, 0, 0]
+    env.data.qpos[qo:qo + 3] = [*env.basket_xy, 0.005 + scene.HALF]        # ... and another block moved away
     infos = [env.step(hold)[-1] for _ in range(8)]
     assert not any(i["success"] for i in infos) and env.read_state()[other] == "basket"
 
 
 def _chain_rollouts(env, seeds, noise):
     """Per subtask kind: [successes, tries], the expert running each chain until a failure."""
-    out = {k: [0, 0] for k in C.KINDS}
+    out = {k: [0, 0] for k in tasks.KINDS}
     for seed in seeds:
-        for kind, info in S.run_chain(env, S.ScriptedExpert(env, noise=noise, seed=seed).act, seed):
+        for kind, info in run_expert(env, S.ScriptedExpert(env, noise=noise, seed=seed), seed):
             out[kind][0] += info["success"]
             out[kind][1] += 1
     return out
@@ -100,7 +106,7 @@ def test_expert_runs_chains():
 @pytest.mark.slow
 def test_scripted_expert_200_seeds_per_subtask():
     """The issue's bar: >= 98% per subtask kind over >= 200 tries each (demo noise on)."""
-    env, counts, seed = S.UR7eEnv("chain", render=False), {k: [0, 0] for k in C.KINDS}, 0
+    env, counts, seed = S.UR7eEnv("chain", render=False), {k: [0, 0] for k in tasks.KINDS}, 0
     while min(t for _, t in counts.values()) < 200:
         for k, (n, t) in _chain_rollouts(env, [seed], noise=0.005).items():
             counts[k][0] += n
@@ -127,7 +133,9 @@ def test_task_all_trains_one_policy_that_runs_chains_and_each_task(tmp_path, cap
     assert rec["chains"] == 2 and len(rec["records"]) == 2 and len(rec["rates"]) == 5
     assert all(1 <= len(r["instructions"]) <= 5 and len(r["steps"]) == len(r["instructions"]) for r in rec["records"])
     assert rec["avg_len"] == pytest.approx(np.mean([r["completed"] for r in rec["records"]]))
-    assert "Avg. Len." in (out / "eval_chains.md").read_text()
+    row = next(ln for ln in (out / "eval_chains.md").read_text().splitlines() if "all_cac" in ln)
+    assert row.rstrip(" |").endswith(f"{rec['avg_len']:.3f}")               # the table's length is the records'
+    assert [f"{x:.1%}" for x in rec["rates"]] == row.split(" | ")[2:7]
     E.main(["--checkpoint", str(ckpt), "--episodes", "1", "--out", str(out)])
     rows = json.load(open(out / "eval_clean.json"))
     assert [r["task"] for r in rows] == ["pick_place", "stack"] and all(r["trained_on"] == "all" for r in rows)

@@ -162,3 +162,17 @@ def test_no_tracked_file_names_a_machines_absolute_path():
         with open(os.path.join(ROOT, f), errors="replace") as fh:
             found += [f"{f}:{i}" for i, line in enumerate(fh, 1) if pattern.search(line)]
     assert not found, found
+
+
+def test_readme_stays_a_textbook_and_train_lists_at_most_30_flags():
+    """README at most 300 lines, its rendered blocks current (`report.py --check`, as a reader
+    would run it), and train.py's --help no longer than a learner can take in."""
+    import subprocess
+    import sys
+    assert len(open(os.path.join(ROOT, "README.md")).read().splitlines()) <= 300
+    check = subprocess.run([sys.executable, os.path.join("benchmarks", "report.py"), "--check"], cwd=ROOT,
+                           capture_output=True, text=True)
+    assert check.returncode == 0, check.stdout
+    out = subprocess.run([sys.executable, "train.py", "--help"], cwd=ROOT, capture_output=True, text=True).stdout
+    flags = set(re.findall(r"^\s+(--[a-z][a-z0-9-]*)", out, flags=re.M)) - {"--help"}
+    assert 10 < len(flags) <= 30, sorted(flags)

@@ -6,6 +6,7 @@ from gymnasium.utils.env_checker import check_env
 
 import gym_ur7e  # noqa: F401  (registers nanovla/Stack-v0 and nanovla/PickPlace-v0)
 import sim_ur7e
+from world import scene
 
 
 @pytest.mark.parametrize("env_id", ["nanovla/Stack-v0", "nanovla/PickPlace-v0"])
@@ -23,7 +24,7 @@ def test_a_seed_gives_the_sims_scene_and_kwargs_reach_the_sim():
     sim = sim_ur7e.UR7eEnv("pick_place", perturb={"lighting": 1.0})
     ref, _ = sim.reset(seed=1_000_003)
     assert np.array_equal(obs["images"], ref["images"]) and obs["instruction"] == ref["instruction"]
-    assert env.action_space.contains(np.asarray(sim_ur7e.ACTION_LOW, np.float32))
+    assert env.action_space.contains(np.asarray(scene.ACTION_LOW, np.float32))
     obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
     assert env.observation_space.contains(obs) and set(info) >= {"success", "task_score", "phase"}
     with pytest.raises(ValueError, match="unknown perturbation"):

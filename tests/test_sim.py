@@ -8,9 +8,9 @@ import mujoco
 import numpy as np
 import pytest
 
-import plus
 import sim_ur7e as S
-from scene_ur7e import dh_forward
+from world import perturbations, scene, tasks
+from world.scene import dh_forward
 
 
 @pytest.fixture(scope="module")
@@ -95,10 +95,10 @@ def test_pick_place_metric_edge_cases(pp_env):
     bx, by = env.basket_xy
     assert _settle(env, env.target, [bx, by, 0.03])["success"]                     # control: placed
     env.reset(seed=5)
-    info = _settle(env, env.target, [bx + S.BASKET_IN + 0.005, by, S.BASKET_WALL + S.HALF + 0.002])
+    info = _settle(env, env.target, [bx + scene.BASKET_IN + 0.005, by, scene.BASKET_WALL + scene.HALF + 0.002])
     assert not info["success"]                                                      # on the rim
     env.reset(seed=5)
-    assert not _settle(env, env.target, [bx - S.BASKET_IN - 0.03, by, S.HALF])["success"]  # touching, outside
+    assert not _settle(env, env.target, [bx - scene.BASKET_IN - 0.03, by, scene.HALF])["success"]  # touching, outside
     env.reset(seed=5)
     wrong = env.active[1]
     assert not _settle(env, wrong, [bx, by, 0.03])["success"]                       # wrong block placed
@@ -112,17 +112,17 @@ def test_stack_metric_edge_cases(stack_env):
     env = stack_env
     env.reset(seed=7)
     b, _ = env.block_pose(env.base_block)
-    assert _settle(env, env.target, [b[0], b[1], b[2] + 2 * S.HALF + 0.002])["success"]
+    assert _settle(env, env.target, [b[0], b[1], b[2] + 2 * scene.HALF + 0.002])["success"]
     env.reset(seed=7)
     b, _ = env.block_pose(env.base_block)
-    assert not _settle(env, env.target, [b[0] + 2 * S.HALF + 0.01, b[1], S.HALF])["success"]  # beside it
+    assert not _settle(env, env.target, [b[0] + 2 * scene.HALF + 0.01, b[1], scene.HALF])["success"]  # beside it
     env.reset(seed=7)
     b, _ = env.block_pose(env.base_block)
-    assert not _settle(env, env.active[2], [b[0], b[1], b[2] + 2 * S.HALF + 0.002])["success"]  # wrong block
+    assert not _settle(env, env.active[2], [b[0], b[1], b[2] + 2 * scene.HALF + 0.002])["success"]  # wrong block
     env.reset(seed=7)
     b, _ = env.block_pose(env.base_block)
     env.data.qpos[env._fingers] = 0.02
-    top = [b[0], b[1], b[2] + 2 * S.HALF + 0.001]
+    top = [b[0], b[1], b[2] + 2 * scene.HALF + 0.001]
     info = _settle(env, env.target, top, grip=1.0, tcp=top)                         # stacked, still grasped
     assert not info["success"] and env._touching(env.target)[1]
 
@@ -133,7 +133,7 @@ def test_every_perturbation_changes_what_it_claims():
     ref = S.UR7eEnv("pick_place")
     o0, _ = ref.reset(seed=11)
     blocks0 = {c: ref.block_pose(c)[0] for c in ref.active}
-    for dim in S.PERTURBATIONS + S.EVAL_ONLY:
+    for dim in S.PERTURBATIONS + perturbations.EVAL_ONLY:
         env = S.UR7eEnv("pick_place", perturb={dim: 1.0})
         o, _ = env.reset(seed=11)
         front, wrist = (not np.array_equal(o["images"][k], o0["images"][k]) for k in (0, 1))
@@ -144,10 +144,10 @@ def test_every_perturbation_changes_what_it_claims():
         elif dim == "robot_init":
             assert np.abs(o["state"][5:] - o0["state"][5:]).max() > 0.05 and same_blocks
         elif dim == "language":
-            assert o["instruction"] in [w.format(a=env.target, b=None, c=c) for w in S.plus_wordings("pick_place", "test")
-                                        for c in S.COLOURS]
+            assert o["instruction"] in [w.format(a=env.target, b=None, c=c) for w in tasks.plus_wordings("pick_place", "test")
+                                        for c in scene.COLOURS]
         elif dim == "paraphrase":
-            assert set(o["instruction"].split()) - set(S.instruction_vocabulary())
+            assert set(o["instruction"].split()) - set(tasks.instruction_vocabulary())
         elif dim in ("lighting", "background"):
             assert abs(o["images"].astype(float).mean() - o0["images"].astype(float).mean()) > 2 and same_state
         elif dim == "layout":
@@ -199,31 +199,31 @@ def test_a_clean_twin_is_the_same_physical_state_rendered_without_the_visual_per
 
 def test_plus_train_and_test_ranges_never_meet():
     rng = np.random.default_rng(0)
-    train = np.array([plus.plus_draw(rng, "train") for _ in range(2000)])
-    test = np.array([plus.plus_draw(rng, "test") for _ in range(2000)])
+    train = np.array([perturbations.plus_draw(rng, "train") for _ in range(2000)])
+    test = np.array([perturbations.plus_draw(rng, "test") for _ in range(2000)])
     gap = np.abs(train[:, None] - test[None]).min()
-    assert gap >= 2 * plus.SLICE_MARGIN / plus.SLICES - 1e-9                    # a margin apart, never touching
+    assert gap >= 2 * perturbations.SLICE_MARGIN / perturbations.SLICES - 1e-9                    # a margin apart, never touching
     assert train.max() > 0.75 and test.max() > 0.9 and test.min() < 0.3     # both cover the whole range
-    assert not set(plus.TABLE_TEXTURES["train"]) & set(plus.TABLE_TEXTURES["test"])
-    assert not set(plus.LAYOUT_DISTRACTORS["train"]) & set(plus.LAYOUT_DISTRACTORS["test"])
-    vocab = set(S.instruction_vocabulary())
+    assert not set(perturbations.TABLE_TEXTURES["train"]) & set(perturbations.TABLE_TEXTURES["test"])
+    assert not set(perturbations.LAYOUT_DISTRACTORS["train"]) & set(perturbations.LAYOUT_DISTRACTORS["test"])
+    vocab = set(tasks.instruction_vocabulary())
     for task in S.TASKS:
-        tr, te = S.plus_wordings(task, "train"), S.plus_wordings(task, "test")
-        assert te and not set(tr) & set(te) and set(S.TEMPLATES[task]) <= set(tr)
+        tr, te = tasks.plus_wordings(task, "train"), tasks.plus_wordings(task, "test")
+        assert te and not set(tr) & set(te) and set(tasks.TEMPLATES[task]) <= set(tr)
         for w in tr + te:                        # test wordings: new combinations of known words
             words = w.format(a="red", b="blue", c="green").split()
             assert set(words) <= vocab and len(words) <= 16
-        assert not set(plus.PARAPHRASES[task]) & set(tr + te)
+        assert not set(perturbations.PARAPHRASES[task]) & set(tr + te)
 
 
 def test_training_seeds_of_ten_runs_are_disjoint_and_below_the_validation_seeds():
-    runs = [set(S.training_seeds(s, S.MAX_DEMOS)) for s in S.TRAIN_SEEDS]
+    runs = [set(tasks.training_seeds(s, tasks.MAX_DEMOS)) for s in tasks.TRAIN_SEEDS]
     assert sum(map(len, runs)) == len(set().union(*runs))                       # disjoint
-    assert max(max(r) for r in runs) < S.VAL_SEED0
-    assert S.training_seeds(3, 1000) == range(300_000, 301_000)       # seeds 0-4 as before
-    for seed, demos in ((10, 5), (-1, 5), (0, 0), (0, S.MAX_DEMOS + 1)):
+    assert max(max(r) for r in runs) < tasks.VAL_SEED0
+    assert tasks.training_seeds(3, 1000) == range(300_000, 301_000)       # seeds 0-4 as before
+    for seed, demos in ((10, 5), (-1, 5), (0, 0), (0, tasks.MAX_DEMOS + 1)):
         with pytest.raises(ValueError, match="training seed must be"):
-            S.training_seeds(seed, demos)
+            tasks.training_seeds(seed, demos)
 
 
 def test_plus_scenes_draw_a_subset_from_the_training_ranges():
@@ -309,12 +309,13 @@ def test_the_demo_cache_key_reads_every_project_file_the_world_is_made_of():
         for v in vars(mod).values():
             m = v if inspect.ismodule(v) else sys.modules.get(getattr(v, "__module__", None) or "")
             f = getattr(m, "__file__", None)
-            if f and os.path.dirname(os.path.abspath(f)) == root and m not in seen:
+            inside = os.path.abspath(f).startswith(root + os.sep) if f else False        # the root or world/
+            if inside and not os.path.abspath(f).startswith(os.path.join(root, "tests")) and m not in seen:
                 seen.add(m)
                 project_modules(m, seen)
         return seen
 
     made_of = project_modules(S, {S})
-    assert {m.__name__ for m in made_of} >= {"sim_ur7e", "scene_ur7e", "scripted_ur7e", "tasks_ur7e", "plus", "chains"}
+    assert {m.__name__ for m in made_of} >= {"sim_ur7e", "world.scene", "world.scripted", "world.tasks", "world.perturbations"}
     missing = made_of - set(demos.SIM_MODULES)
     assert not missing, f"demos.SIM_MODULES does not hash {sorted(m.__name__ for m in missing)}"

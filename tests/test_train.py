@@ -160,9 +160,16 @@ def test_eval_cli_writes_table_and_videos(data_dir, tmp_path, capsys):
     beside = json.load(open(out / "stack_cac" / f"eval_noise0.5_seed{E.TEST_SEED0}.json"))   # kept per checkpoint
     assert beside["checkpoint"] == rows[0]["checkpoint"]
     assert_same_outcomes(beside["outcomes"], rows[0]["outcomes"])
-    assert "Stacking SR" in (out / "eval_noise0.5.md").read_text()
+    table = (out / "eval_noise0.5.md").read_text()
+    r = rows[0]
+    assert f"Stacking SR {r['success']:.0%} [{r['ci95'][0]:.0%}, {r['ci95'][1]:.0%}]" in table   # what the records hold
     assert "failures by the phase they ended in" in capsys.readouterr().out        # an untrained policy fails
-    assert list((out / "stack_cac").glob("rollout_*.gif"))
+    from PIL import Image
+    gif, = (out / "stack_cac").glob("rollout_failure_seed*.gif")                   # one failure; no success to show
+    seed = int(gif.stem.split("seed")[1])
+    steps = next(o["steps"] for o in rows[0]["outcomes"] if o["seed"] == seed)
+    with Image.open(gif) as im:                                                     # every step of that episode
+        assert im.n_frames == steps and im.size == (256, 128)
     for argv, says in ((["--perturb", "gravity=1"], "unknown perturbation"), (["--n-action-steps", "11"], "choose 1..10"),
                        (["--seed", "0", "--episodes", "1"], "overlap")):        # training seeds are 0..N-1 for --seed 0
         capsys.readouterr()
@@ -197,7 +204,7 @@ def test_sensitivity_catches_a_policy_that_ignores_its_cameras(data_dir, tmp_pat
         for prm in policy.parameters():          # a policy whose every input path is open
             prm.add_(torch.randn_like(prm) * 0.1)
     seeing = R.sensitivity(policy, "stack", n=4)
-    assert min(seeing.values()) > 0
+    assert seeing["front"] > 0.1 and seeing["wrist"] > 0.1          # another episode's image moves the path > 1 mm
     with torch.no_grad():
         policy.vlm.stem.convs[0].weight[:, :3].zero_()  # cut the RGB input: every image gives the same tokens
     blind = R.sensitivity(policy, "stack", n=4)
@@ -262,6 +269,7 @@ def test_torchrun_two_cpu_processes(data_dir, tmp_path):
     assert "on 2 x cpu" in r.stdout
     ck = torch.load(tmp_path / "stack_cac" / "ckpt.pt", weights_only=True)
     assert ck["step"] == 3 and len(ck["rng"]) == 2
+    assert not torch.equal(ck["rng"][0], ck["rng"][1])             # each rank draws its own half of the batch
 
 
 def test_ddp_gradient_is_the_global_batch_gradient(tmp_path):
@@ -349,7 +357,9 @@ def test_coarse_to_fine_figure_finds_the_runs_tokenizer(data_dir, tmp_path):
         assert [ln.get_label() for ln in ax.lines] == ["demo", "OAT k=2", "OAT k=8", "OAT(z_hat)"]
         assert all(len(ln.get_xdata()) == 10 for ln in ax.lines)
         assert not np.allclose(ax.lines[0].get_ydata(), ax.lines[3].get_ydata())   # an untrained z_hat is off
-    assert (tmp_path / "c.png").exists()
+    from PIL import Image
+    with Image.open(tmp_path / "c.png") as im:                     # the figure itself, drawn from those lines
+        assert im.size[0] > 300 and len(np.unique(np.asarray(im.convert("L")))) > 10
     with pytest.raises(SystemExit, match="no tokenizer"):
         coarse_to_fine.main(["--checkpoint", ckpt, "--data", str(tmp_path), "--png", str(tmp_path / "d.png")])
 
@@ -382,7 +392,8 @@ def test_latent_probe_reads_the_oracle_code_only_where_the_variant_reads_latents
     C.main(["--checkpoint", paths["cac"], "--conditions", "Clean", "Light", "--episodes", "2", "--out", out + "_c"])
     recs = json.load(open(out + "_c.json"))["records"]
     assert set(recs[0]) >= {"deployed", "cut", "swapped"} and "clean-view" not in recs[0] and len(recs[0]["cut"]) == 2
-    assert len(recs[1]["clean-view"]) == 2                      # lighting is visual: a clean twin renders it
+    seeds = lambda outcomes: [o["seed"] for o in outcomes]
+    assert seeds(recs[1]["clean-view"]) == seeds(recs[1]["deployed"]) == [E.TEST_SEED0, E.TEST_SEED0 + 1]  # paired
     twin = C.LatentSource(policy, [E.sim_ur7e.UR7eEnv("stack", perturb={"lighting": 1.0})], "clean-view")
     obs, _ = twin.envs[0].reset(seed=E.TEST_SEED0)
     clean_env = E.sim_ur7e.UR7eEnv("stack")
@@ -390,7 +401,8 @@ def test_latent_probe_reads_the_oracle_code_only_where_the_variant_reads_latents
     assert np.array_equal(twin.clean_obs(1)[0]["images"], clean["images"]) and not np.array_equal(obs["images"], clean["images"])
     C.main(["--checkpoint", paths["cac"], "--conditions", "Clean", "--interventions", "held-gate", "--episodes", "2",
             "--calibration", "1", "--out", out + "_h"])
-    assert len(json.load(open(out + "_h.json"))["records"][0]["held-gate"]) == 2
+    held = json.load(open(out + "_h.json"))["records"][0]
+    assert seeds(held["held-gate"]) == seeds(held["deployed"]) == [E.TEST_SEED0, E.TEST_SEED0 + 1]
     with pytest.raises(SystemExit, match="no path to intervene"):
         C.main(["--checkpoint", paths["baseline"], "--episodes", "1", "--out", out + "_c"])
 
@@ -426,6 +438,11 @@ def test_minutes_adds_a_fixed_steps_run_as_its_own_point_and_plots_one_commit(da
                                           "--png", str(png)])
         minutes.main()
         assert png.exists() == drawn
+    import matplotlib.pyplot as plt
+    bars, = plt.gcf().axes[0].containers                              # one errorbar: this run's minutes and success
+    line = bars.lines[0]
+    assert list(line.get_xdata()) == [rec["policy_min"]] and list(line.get_ydata()) == [100 * rec["success"]]
+    assert [t.get_text() for t in plt.gcf().axes[0].texts] == ["3"]   # labelled by its steps
 
 
 def test_expected_success_interpolates_the_budget_curve_of_the_same_recipe(tmp_path):
@@ -462,7 +479,11 @@ def test_twin_losses_train_on_demos_with_twins_and_pairs_share_their_shifts(tmp_
     args = TINY + ["--plus-p", "1.0", "--consistency", "1.0", "--steps", "2", "--data", str(tmp_path)]
     T.main(args + ["--out", str(tmp_path / "o")])
     recs = [json.loads(ln) for ln in open(tmp_path / "o" / "stack_cac" / "log.jsonl")]
-    assert recs[-1]["l_cons"] is not None and recs[-1]["l_cons"] >= 0
+    assert recs[-1]["l_cons"] > 0                                   # perturbed views differ from their twins
+    T.main([a if a != "1.0" or b != "--consistency" else "0" for b, a in zip([None] + args, args)]
+           + ["--out", str(tmp_path / "off")])
+    off = [json.loads(ln) for ln in open(tmp_path / "off" / "stack_cac" / "log.jsonl")]
+    assert off[-1]["l_cons"] is None                                # weight 0: no twin pass, nothing logged
     a = T.parse_args(args)
     data, _ = demos.load_or_make_demos(a, print)
     assert demos.demo_cache(a)[0].endswith("_twins.npz") and len(data["twin_images"]) > 0
@@ -533,18 +554,33 @@ def test_resume_on_a_damaged_checkpoint_is_one_line_and_exit_2(data_dir, tmp_pat
     assert len(ck.read_bytes()) == 2000                                                  # left as it was
 
 
-def test_a_damaged_demo_or_tokenizer_cache_is_rebuilt_and_said(data_dir, tmp_path, capsys):
+def test_a_damaged_demo_or_tokenizer_cache_is_rebuilt_and_said(tmp_path):
     data = tmp_path / "d"
-    args = TINY + ["--steps", "1", "--data", str(data)]
-    T.main(args + ["--out", str(tmp_path / "a")])
-    w0 = _weights(tmp_path / "a" / "stack_cac" / "ckpt.pt")
+    argv = ["train.py", *TINY, "--steps", "1", "--data", str(data)]
+    assert run_cli(*argv, "--out", str(tmp_path / "a")).returncode == 0
     demo, = data.glob("demos_*.npz")
     oat, = data.glob("oat_*.pt")
-    demo.write_bytes(demo.read_bytes()[:5000])
+    demo.write_bytes(demo.read_bytes()[:5000])                             # torn, as by a killed save
     oat.write_bytes(b"not a tokenizer")
-    capsys.readouterr()
-    T.main(args + ["--out", str(tmp_path / "b")])
-    said = capsys.readouterr().out
-    assert "unreadable" in said and "rebuilding" in said and "retraining" in said
-    w1 = _weights(tmp_path / "b" / "stack_cac" / "ckpt.pt")
+    r = run_cli(*argv, "--out", str(tmp_path / "b"))
+    assert r.returncode == 0 and "unreadable" in r.stdout and "rebuilding" in r.stdout and "retraining" in r.stdout
+    w0, w1 = (_weights(tmp_path / d / "stack_cac" / "ckpt.pt") for d in "ab")
     assert all(torch.equal(w0[k], w1[k]) for k in w0)                    # rebuilt as they were: the same run
+
+
+def test_the_ema_ramps_up_to_its_cap():
+    """The EMA that checkpoints keep: decay min(EMA, (1 + step) / (10 + step)), so the first steps
+    are not averaged with the random init (step 0: decay 0.1) and late ones average ~1000 steps."""
+    args = T.parse_args(TINY)
+    torch.manual_seed(0)
+    policy = CACPolicy(T.PolicyConfig(vlm=T.VLMConfig(width=32, heads=2, layers=1, vocab=("stack",))))
+    trainer = T.Trainer(policy, args, "stack", 0, 1, "unused.pt")
+    for step, decay in ((0, 0.1), (90, 0.91), (10**6, T.EMA)):
+        old = [p.clone() for p in trainer.ema.parameters()]
+        with torch.no_grad():
+            for p in policy.parameters():
+                p.add_(1.0)
+        trainer.step = step
+        trainer.update_ema()
+        for e, o, p in zip(trainer.ema.parameters(), old, policy.parameters()):
+            assert torch.allclose(e, decay * o + (1 - decay) * p, atol=1e-5)

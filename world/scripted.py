@@ -1,5 +1,5 @@
-"""The scripted expert that makes the demonstrations, and the loops that roll a policy in the
-world: sim_ur7e.py re-exports them (`from sim_ur7e import ScriptedExpert`).
+"""The scripted expert that makes the demonstrations, and its episode loop (run_expert). The
+expert is part of the world's public API: `from sim_ur7e import ScriptedExpert`.
 
 The expert reads the true state through the environment's accessors (block_pose, tcp_pose,
 place_target, clear_height) and plans waypoints: approach -> grasp -> move -> drop. The four
@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from scene_ur7e import ACTION_HIGH, ACTION_LOW, HALF
+from world.scene import ACTION_HIGH, ACTION_LOW, HALF
 
 
 class ScriptedExpert:
@@ -111,26 +111,23 @@ class ScriptedExpert:
         return np.clip(act, ACTION_LOW, ACTION_HIGH)
 
 
-def run_episode(env, policy, seed):
-    """Roll one episode (seed None: go on from the current state, e.g. a chain's next subtask);
-    returns the final info."""
-    obs, info = env.reset(seed=seed) if seed is not None else (env._obs(), env._info(False))
-    for _ in range(env.cfg.max_steps):
-        obs, _, term, trunc, info = env.step(policy(obs))
-        if term or trunc:
-            break
-    return info
-
-
-def run_chain(env, act, seed):
-    """Roll one chain of the chain world: its subtasks one after the other in one scene until
-    the first failure. act(obs) -> action (e.g. ScriptedExpert(env).act, which restarts itself
-    at every subtask). Returns [(kind, info)] for the subtasks tried."""
-    env.reset(seed=seed)
-    out = []
-    for i in range(len(env.chain)):
-        info = run_episode(env, act, None)
-        out.append((env.kind, info))
-        if not info["success"] or i + 1 == len(env.chain):
-            return out
-        env.next_subtask()
+def run_expert(env, expert, seed, each_step=None):
+    """The scripted expert's episode loop: the scene of `seed`, and in the chain world its
+    subtasks one after the other in that scene until the first failure (the expert restarts
+    itself at every subtask). each_step(obs), if given, is called once the expert has chosen its
+    action for obs and before the world steps (demos.py records the frames there).
+    Returns [(subtask kind, final info)] for the subtasks tried."""
+    obs, _ = env.reset(seed=seed)
+    tried = []
+    while True:
+        for _ in range(env.cfg.max_steps):
+            act = expert.act(obs)
+            if each_step is not None:
+                each_step(obs)
+            obs, _, term, trunc, info = env.step(act)
+            if term or trunc:
+                break
+        tried.append((env.kind, info))
+        if not info["success"] or env.chain is None or len(tried) == len(env.chain):
+            return tried
+        obs, _ = env.next_subtask()

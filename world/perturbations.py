@@ -76,7 +76,7 @@ GRAMMAR = {
                    ("{v} the {a} block in the basket", "{v} the {a} block into the basket",
                     "pick up the {a} block and {v} it in the basket", "into the basket {v} the {a} block",
                     "the {a} block goes in the basket")),
-    "unstack": (("put", "place", "set", "move"),           # the chain world's third subtask (chains.py)
+    "unstack": (("put", "place", "set", "move"),           # the chain world's third subtask (world/tasks.py)
                 ("{v} the {a} block on the table", "{v} the {a} block back on the table",
                  "take the {a} block off the {b} block", "{v} the {a} block from the {b} block onto the table",
                  "on the table {v} the {a} block")),
@@ -192,34 +192,31 @@ def free_spot(rng, sample, spots, radius=0.03):
     return None
 
 
-def perturb_layout(env, rng, split, sev, spare, region, half):
-    """The named block moves beyond the usual region's edge; 1-2 distractors join the scene.
-    region: the training range of block centres ((x0, x1), (y0, y1)); half: a block's half size."""
+def layout_plan(rng, split, sev, region, spots, own_xy):
+    """The layout dimension's draws: the named block moves beyond the usual region's edge, and
+    1-2 distractors join the scene, each clear of the occupied spots. region: the training range
+    of block centres ((x0, x1), (y0, y1)); spots: [(centre (2,), radius)] taken, own_xy the named
+    block's among them. Returns (the spots now taken, the named block's new xy or None where no
+    free one was found, [(distractor name, xy, yaw)]); sim_ur7e.UR7eEnv places them."""
     (x0, x1), (y0, y1) = region
     shift = plus_draw(rng, split, sev) * PLUS_RANGES["layout_shift"]
     side = rng.integers(3)                      # 0: nearer the robot (x-), 1: farther (x+), 2: right (y-)
+
     def beyond():
         x, y = rng.uniform(x0, x1), rng.uniform(y0, y1)
         x = x0 - shift if side == 0 else x1 + shift if side == 1 else x
         return np.array([x, y0 - shift if side == 2 else y])
-    qpos, a = env.data.qpos, env._block_q[env.target]
-    env._spots = [(c, r) for c, r in env._spots if not np.allclose(c, qpos[a:a + 2])]       # not its own
-    xy = free_spot(rng, beyond, env._spots)
-    if xy is not None:
-        qpos[a:a + 2] = xy
-    env._spots.append((qpos[a:a + 2].copy(), 0.03))
+    spots = [(c, r) for c, r in spots if not np.allclose(c, own_xy)]            # not its own
+    xy = free_spot(rng, beyond, spots)
+    spots.append(((own_xy if xy is None else xy).copy(), 0.03))
+    placed = []
     for name in rng.choice(LAYOUT_DISTRACTORS[split], size=rng.integers(1, 3), replace=False):
-        xy = free_spot(rng, lambda: np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)]), env._spots)
-        if xy is None:
+        where = free_spot(rng, lambda: np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)]), spots)
+        if where is None:
             continue
-        env._spots.append((xy, 0.03))
-        if name == "spare_block":               # the fourth colour, a block like the others
-            env.active.append(spare)
-            a, z = env._block_q[spare], half
-        else:
-            a, z = env._distractor_q[name], DISTRACTORS[name][1]
-        yaw = rng.uniform(-math.pi, math.pi)
-        qpos[a:a + 7] = [xy[0], xy[1], z, math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)]
+        spots.append((where, 0.03))
+        placed.append((name, where, rng.uniform(-math.pi, math.pi)))
+    return spots, xy, placed
 
 
 def perturb_visuals(model, rng, split, p, look, table):

@@ -8,7 +8,7 @@ The arm is the UR7e's exact kinematic chain (UR7e = UR5e kinematics with a 7.5 k
 the wrist camera; the front camera looks at the workspace; four 5 cm blocks, an open basket
 and the layout perturbation's distractors wait parked out of view until a reset places them.
 
-    python scene_ur7e.py      # the model's size, and DH forward kinematics against MuJoCo's
+    python -m world.scene     # the model's size, and DH forward kinematics against MuJoCo's
 """
 import math
 import os
@@ -17,7 +17,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported: offscree
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-import plus  # noqa: E402  (the table textures and distractor shapes the perturbations need; it imports no project file)
+from world import perturbations as P  # noqa: E402  (the table textures and distractor shapes the perturbations need)
 
 COLOURS = {"red": (0.85, 0.1, 0.1), "green": (0.1, 0.7, 0.15), "blue": (0.1, 0.25, 0.9), "yellow": (0.95, 0.85, 0.1)}
 ARM_JOINTS = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint",
@@ -127,12 +127,12 @@ def build_xml(image_size=64):
     # Distractors park inside the box the parked blocks and basket already span: a larger model
     # extent would move the cameras' clip planes and change every clean image.
     blocks += "".join(f'<body name="{n}" pos="{PARK[0] + 0.1 * i} {PARK[1] - 0.3} {HALF}"><freejoint/>{g}</body>'
-                      for i, (n, (g, _)) in enumerate(plus.DISTRACTORS.items()))
+                      for i, (n, (g, _)) in enumerate(P.DISTRACTORS.items()))
     return f"""<mujoco model="ur7e_tabletop">
 <compiler angle="radian" autolimits="true"/>
 <option timestep="0.002" integrator="implicitfast" cone="elliptic" impratio="10"/>
 <visual><global offwidth="{max(image_size, 256)}" offheight="{max(image_size, 256)}"/><quality shadowsize="0" offsamples="0" numslices="12" numstacks="4" numquads="1"/></visual>
-<asset>{plus.TABLE_TEXTURE_XML}</asset>
+<asset>{P.TABLE_TEXTURE_XML}</asset>
 <default>
  <joint armature="0.1" damping="0" range="-6.2832 6.2832"/>
  <geom condim="4" friction="1.0 0.01 0.001"/>
