@@ -47,7 +47,7 @@ from world.scene import (ACTION_HIGH, ACTION_LOW, ARM_JOINTS, BASKET_IN, BASKET_
 from world.scripted import ScriptedExpert, run_expert  # noqa: E402
 from world.tasks import TASKS, TEMPLATES, WORLDS  # noqa: E402
 
-__all__ = ["UR7eEnv", "SimConfig", "ScriptedExpert", "PERTURBATIONS", "TASKS"]     # the world's public API
+__all__ = ["UR7eEnv", "ScriptedExpert", "PERTURBATIONS", "TASKS"]     # the world's public API
 
 
 @dataclass
