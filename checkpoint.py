@@ -4,6 +4,8 @@ A checkpoint is a dict saved with torch.save: the EMA weights ("model"), the tra
 (weights, optimiser, RNG streams, step) for --resume, and the resolved config as JSON. It is
 loaded with weights_only=True, so a checkpoint cannot run code; a file that is not one, a
 config from another code version, or weights that do not fit their config get a clear error.
+Beside it train.py writes the EMA policy in the field's form, a folder with config.json and
+model.safetensors (CACPolicy.save_pretrained); load_policy reads either.
 """
 import json
 import os
@@ -12,8 +14,7 @@ from dataclasses import asdict
 
 import torch
 
-from expert import CACPolicy, PolicyConfig, resolved
-from vlm import VLMConfig
+from expert import CACPolicy, policy_config, resolved
 
 FORMAT = "nanovla-2"      # checkpoints of another format are refused, with the reason
 
@@ -57,23 +58,22 @@ def git_commit(code=os.path.dirname(os.path.abspath(__file__))):
 
 
 def config_from_json(text):
-    """A checkpoint's stored config -> PolicyConfig. Every field must be there, and no other:
-    a config from other code would otherwise load under today's defaults, silently changed."""
+    """A checkpoint's stored config -> PolicyConfig (expert.policy_config: every field, no other),
+    with the retired settings it holds at their fixed value dropped first."""
     d = without_retired(json.loads(text)["policy"], RETIRED_CONFIG["PolicyConfig"])
     d["vlm"] = without_retired(d.get("vlm", {}), RETIRED_CONFIG["VLMConfig"])
-    tup = lambda x: {k: tuple(v) if isinstance(v, list) else v for k, v in x.items()}
-    for cls, got in ((PolicyConfig, d), (VLMConfig, d["vlm"])):
-        want = set(cls.__dataclass_fields__)
-        if set(got) != want:
-            raise ValueError(f"its {cls.__name__} differs from this code's (missing {sorted(want - set(got))}, "
-                             f"unknown {sorted(set(got) - want)})")
-    return PolicyConfig(**{**tup(d), "vlm": VLMConfig(**tup(d["vlm"]))})
+    return policy_config(d)
 
 
 def load_policy(path, device="cpu", expect_run=None, expect_policy=None):
-    """-> (EMA policy in eval mode, raw checkpoint dict with its parsed config as "meta").
+    """-> (EMA policy in eval mode, raw checkpoint dict with its parsed config as "meta"). path: a
+    torch checkpoint, or a save_pretrained folder (or its config.json / model.safetensors).
     expect_run (train.py's settings) and expect_policy (a PolicyConfig) guard a resumed run:
     the same flags under other code defaults must not silently switch the model."""
+    if os.path.isdir(path) or os.path.basename(path) in ("config.json", "model.safetensors"):
+        folder = path if os.path.isdir(path) else os.path.dirname(path) or "."
+        policy, meta = CACPolicy.from_pretrained(folder, device)
+        return policy, {"meta": meta, "step": meta.get("step"), "commit": meta.get("commit")}
     if not os.path.isfile(path):
         raise FileNotFoundError(f"no checkpoint at {path}")
     try:

@@ -82,7 +82,8 @@ def parse_perturb(items):
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.error = refuse                                   # a usage error, too, in one line (not the whole usage)
-    p.add_argument("--checkpoint", nargs="*", help="checkpoint files (default: every out/*/ckpt.pt)")
+    p.add_argument("--checkpoint", nargs="*", help="checkpoint files, or policy folders (config.json + "
+                   "model.safetensors; train.py writes one beside each ckpt.pt); default: every out/*/ckpt.pt")
     p.add_argument("--out", default="out", help="folder searched for checkpoints and written with results")
     p.add_argument("--episodes", type=int, default=100, help="held-out episodes per checkpoint")
     p.add_argument("--seed", type=int, default=TEST_SEED0,

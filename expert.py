@@ -9,9 +9,11 @@ noise, x_t = t*eps + (1-t)*a, target u = eps - a, 10 Euler steps from t = 1 to 0
 Shapes: B batch, H chunk (H_e), A action dim, K latent tokens, C latent dim, N prefix
 tokens, D width, h heads, d head dim, R relative action dims (TCP x, y, z, yaw), S state dim.
 """
+import json
 import math
+import os
 from collections import deque
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 import torch
@@ -305,6 +307,49 @@ class CACPolicy(nn.Module):
     def reset(self):
         self._queue.clear()
 
+    # ------------------------------------------------------------------ the field's weight format
+    def save_pretrained(self, folder, **meta):
+        """LeRobot's convention (`PreTrainedPolicy.save_pretrained`): folder/config.json, the resolved
+        config (and `meta`: what trained it), and folder/model.safetensors, every weight and the
+        action normaliser's statistics. No optimiser state: training checkpoints stay torch files."""
+        from safetensors.torch import save_file
+        os.makedirs(folder, exist_ok=True)
+        weights = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
+        for name, obj in (("model.safetensors", None), ("config.json", {"policy": asdict(self.cfg), **meta})):
+            tmp = os.path.join(folder, f".{name}.tmp")              # written whole, then renamed
+            if obj is None:
+                save_file(weights, tmp, metadata={"format": "nanovla-pretrained-1"})
+            else:
+                with open(tmp, "w") as f:
+                    json.dump(obj, f, indent=1)
+            os.replace(tmp, os.path.join(folder, name))
+
+    @classmethod
+    def from_pretrained(cls, folder, device="cpu"):
+        """The policy save_pretrained wrote, in eval mode; ValueError naming what is wrong with a
+        missing, damaged or mismatched file. Returns (policy, the config.json dict)."""
+        from safetensors import SafetensorError
+        from safetensors.torch import load_file
+        paths = [os.path.join(folder, n) for n in ("config.json", "model.safetensors")]
+        for path in paths:
+            if not os.path.isfile(path):
+                raise ValueError(f"{folder} is no pretrained policy: {os.path.basename(path)} is missing")
+        try:
+            with open(paths[0]) as f:
+                meta = json.load(f)
+            policy = cls(policy_config(meta["policy"])).to(device)
+        except (ValueError, KeyError, TypeError) as e:
+            raise ValueError(f"{paths[0]} is not a config this code reads ({e})") from None
+        try:
+            weights = load_file(paths[1], device=str(device))
+        except (SafetensorError, OSError) as e:
+            raise ValueError(f"{paths[1]} is damaged ({e})") from None
+        try:
+            policy.load_state_dict(weights)
+        except RuntimeError as e:
+            raise ValueError(f"{paths[1]} does not fit its config.json: {str(e).splitlines()[0]}") from None
+        return policy.eval(), meta
+
     @torch.no_grad()
     def select_action(self, obs_list):
         """Batched control: returns (B, A) numpy actions, replanning every n_action_steps."""
@@ -312,6 +357,18 @@ class CACPolicy(nn.Module):
             chunk = self.predict_action_chunk(self.obs_to_batch(obs_list))
             self._queue.extend(chunk.cpu().numpy()[:, i] for i in range(self.cfg.n_action_steps))  # (B, A) each
         return self._queue.popleft()
+
+
+def policy_config(d):
+    """A stored config dict -> PolicyConfig. Every field must be there, and no other: a config from
+    other code would otherwise load under today's defaults, silently changed."""
+    tup = lambda x: {k: tuple(v) if isinstance(v, list) else v for k, v in x.items()}
+    for cls, got in ((PolicyConfig, d), (VLMConfig, d.get("vlm", {}))):
+        want = set(cls.__dataclass_fields__)
+        if set(got) != want:
+            raise ValueError(f"its {cls.__name__} differs from this code's (missing {sorted(want - set(got))}, "
+                             f"unknown {sorted(set(got) - want)})")
+    return PolicyConfig(**{**tup(d), "vlm": VLMConfig(**tup(d["vlm"]))})
 
 
 def resolved(cfg):

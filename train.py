@@ -300,7 +300,12 @@ def train_loop(trainer, model, tensors, args, log_f, log):
         bar.update(step, losses)
         if step % args.save_every == 0 or step == args.steps:
             trainer.save()
-    log(f"trained {args.steps} steps in {(time.time() - t0) / 60:.1f} min; checkpoint {trainer.path}")
+    if trainer.rank == 0:             # the EMA policy in the field's form, to hand on (eval.py reads either)
+        meta = json.loads(trainer.config_json)
+        trainer.ema.save_pretrained(os.path.join(os.path.dirname(trainer.path), "policy"), task=meta["task"],
+                                    run=meta["run"], step=trainer.step, commit=trainer.commit)
+    log(f"trained {args.steps} steps in {(time.time() - t0) / 60:.1f} min; checkpoint {trainer.path} "
+        f"(and {os.path.join(os.path.dirname(trainer.path), 'policy')}/)")
 
 
 # ---------------------------------------------------------- the pipeline (5: eval.evaluate)

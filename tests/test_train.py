@@ -584,3 +584,39 @@ def test_the_ema_ramps_up_to_its_cap():
         trainer.update_ema()
         for e, o, p in zip(trainer.ema.parameters(), old, policy.parameters()):
             assert torch.allclose(e, decay * o + (1 - decay) * p, atol=1e-5)
+
+
+def test_a_policy_in_the_fields_format_round_trips_and_bad_files_are_one_line(data_dir, tmp_path):
+    """train.py writes the EMA policy as config.json + model.safetensors beside ckpt.pt; loaded back
+    it gives the very actions of the torch checkpoint, and eval.py reads it like one."""
+    out = tmp_path / "o"
+    T.main(TINY + ["--steps", "3", "--data", str(data_dir), "--out", str(out)])
+    folder = out / "stack_cac" / "policy"
+    assert sorted(p.name for p in folder.iterdir()) == ["config.json", "model.safetensors"]
+    a, ck_a = load_policy(str(out / "stack_cac" / "ckpt.pt"))
+    b, ck_b = load_policy(str(folder))
+    assert ck_b["step"] == ck_a["step"] == 3 and ck_b["meta"]["run"] == ck_a["meta"]["run"]
+    env = E.sim_ur7e.UR7eEnv("stack")
+    obs = a.obs_to_batch([env.reset(seed=E.TEST_SEED0)[0]])
+    env.close()
+    noise = torch.randn(1, 10, 5)
+    assert torch.equal(a.predict_action_chunk(obs, noise=noise), b.predict_action_chunk(obs, noise=noise))
+    assert torch.equal(b.normalizer.low, a.normalizer.low) and torch.equal(b.normalizer.high, a.normalizer.high)
+    r = run_cli("eval.py", "--checkpoint", str(folder), "--episodes", "1", "--out", str(tmp_path / "e"))
+    assert r.returncode == 0 and json.load(open(tmp_path / "e" / "eval_clean.json"))[0]["step"] == 3
+    weights = (folder / "model.safetensors").read_bytes()
+    config = (folder / "config.json").read_text()
+    other = CACPolicy(dataclasses.replace(b.cfg, vlm=dataclasses.replace(b.cfg.vlm, width=16, heads=2)))
+    other.save_pretrained(str(tmp_path / "w16"))
+    for damage, says in ((lambda: (folder / "model.safetensors").write_bytes(weights[:3000]), "damaged"),
+                         (lambda: (folder / "model.safetensors").write_bytes((tmp_path / "w16" / "model.safetensors")
+                                                                            .read_bytes()), "does not fit"),
+                         (lambda: (folder / "config.json").write_text(config.replace('"width"', '"breadth"')),
+                          "not a config"),
+                         (lambda: (folder / "model.safetensors").unlink(), "missing")):
+        (folder / "model.safetensors").write_bytes(weights)
+        (folder / "config.json").write_text(config)
+        damage()
+        r = run_cli("eval.py", "--checkpoint", str(folder), "--episodes", "1", "--out", str(tmp_path / "e"))
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and says in lines[0] and "Traceback" not in r.stderr, r.stderr
