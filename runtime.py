@@ -117,7 +117,7 @@ def budget_steps(policy, tensors, args, elapsed_s, ckpt_path, device, make_optim
 
         def step():
             i = torch.randint(len(tensors["images"]), (args.batch_size,), generator=g)
-            loss = copy(get_batch(tensors, i, g, args, device))[1]
+            loss = copy(get_batch(tensors, i, g, device))[1]
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

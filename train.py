@@ -278,7 +278,7 @@ def train_loop(trainer, model, tensors, args, log_f, log):
         for gp in opt.param_groups:
             gp["lr"] = lr_at(trainer.step, args)
         i = torch.randint(len(tensors["images"]), (local_b,), generator=trainer.gen)
-        info, loss = model(get_batch(tensors, i, trainer.gen, args, device))
+        info, loss = model(get_batch(tensors, i, trainer.gen, device))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)

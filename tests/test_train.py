@@ -496,13 +496,13 @@ def test_twin_losses_train_on_demos_with_twins_and_pairs_share_their_shifts(tmp_
     tensors = {k: torch.zeros(len(data["images"]), 1) for k in ("actions", "action_mask", "z_oat", "objects")}
     tensors.update(images=torch.from_numpy(data["images"]), text=tw["twin_text"], state=torch.zeros(len(data["images"]), 1),
                    **tw)
-    b = T.get_batch(tensors, i, torch.Generator().manual_seed(3), a, torch.device("cpu"))
+    b = T.get_batch(tensors, i, torch.Generator().manual_seed(3), torch.device("cpu"))
     assert b["twin_rows"].tolist() == [0, 1, 3]                                    # frame 5 has no twin pass
     assert torch.equal(b["twin_images"][:2], b["images"][:2])                      # its own twin: the same shift
     assert not torch.equal(b["twin_images"][2], b["images"][3])
     assert torch.equal(b["twin_text"], tw["twin_text"][[0, 1, 6]])
     plain = T.get_batch({k: v for k, v in tensors.items() if not k.startswith("twin")}, i,
-                        torch.Generator().manual_seed(3), a, torch.device("cpu"))
+                        torch.Generator().manual_seed(3), torch.device("cpu"))
     assert torch.equal(plain["images"], b["images"])                               # the batch RNG stream is unchanged
     with pytest.raises(SystemExit):
         T.parse_args(TINY + ["--consistency", "1.0", "--variant", "baseline"])
