@@ -176,3 +176,18 @@ def test_readme_stays_a_textbook_and_train_lists_at_most_30_flags():
     out = subprocess.run([sys.executable, "train.py", "--help"], cwd=ROOT, capture_output=True, text=True).stdout
     flags = set(re.findall(r"^\s+(--[a-z][a-z0-9-]*)", out, flags=re.M)) - {"--help"}
     assert 10 < len(flags) <= 30, sorted(flags)
+
+
+def test_the_one_step_notebook_runs_and_is_stored_without_outputs():
+    """docs/one_step.ipynb: every cell runs (an error in one fails here, as in CI), and git holds it
+    with its outputs stripped."""
+    import nbformat
+    from nbclient import NotebookClient
+    path = os.path.join(ROOT, "docs", "one_step.ipynb")
+    nb = nbformat.read(path, as_version=4)
+    code = [c for c in nb.cells if c.cell_type == "code"]
+    assert code and all(not c.outputs and c.execution_count is None for c in code)
+    NotebookClient(nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": ROOT}}).execute()
+    printed = "".join(o.get("text", "") for c in code for o in c.outputs)
+    assert "by hand" in printed and "CACPolicy.forward" in printed and "chunk (1, 10, 5)" in printed
+    assert sum(o.get("output_type") == "display_data" for c in code for o in c.outputs) >= 2   # the figures
