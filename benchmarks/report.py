@@ -172,16 +172,16 @@ def params_line():
 SPEED_BEFORE = "39735e1"        # the last commit at the previous default shape, timed beside today's
 
 
-def speed_pairs():
+def speed_pairs(newest=True):
     """The default pipeline from nothing before and after the recipe change, each pair timed side by
     side: on one host, one run after the other (results/pipeline.json; pipeline.py's side_by_side).
-    Returns [(today's record, SPEED_BEFORE's record)]."""
+    Returns [(the newer commit's record, SPEED_BEFORE's record)], with newest only each task's last."""
     records, pairs = load("pipeline.json"), []
     for old in [r for r in records if r["commit"] == SPEED_BEFORE and r.get("side_by_side")]:
         new = [r for r in records if r["task"] == old["task"] and r["commit"] != SPEED_BEFORE
                and r.get("side_by_side") == old["side_by_side"]]
         pairs += [(new[-1], old)] if new else []
-    return pairs
+    return [p for i, p in enumerate(pairs) if not newest or all(q[1]["task"] != p[1]["task"] for q in pairs[i + 1:])]
 
 
 def speed_table():
@@ -196,7 +196,7 @@ def speed_table():
 def speed_history_table():
     """The side-by-side pairs behind the ratios, phase by phase (docs/EXPERIMENTS.md)."""
     from pipeline import table as pipeline_table
-    return pipeline_table([r for p in speed_pairs() for r in p]) + (
+    return pipeline_table([r for p in speed_pairs(newest=False) for r in p]) + (
         "\n\n*Minutes; held-out = 200 test episodes; the probe is the machine's fp32 matmul rate after the run.*")
 
 
