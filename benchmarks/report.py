@@ -186,9 +186,10 @@ def speed_pairs(newest=True):
 
 def speed_table():
     """The ratio of train.py's wall time per side-by-side pair (README), one line per task."""
+    pairs = speed_pairs()
     lines = [f"{new['task']}: {new['train_min']:.1f} min at {new['commit']} against {old['train_min']:.1f} at "
-             f"{SPEED_BEFORE}, **{new['train_min'] / old['train_min']:.2f}x**" for new, old in speed_pairs()]
-    machines = "; ".join(sorted({r["machine"].split(",")[0] for p in speed_pairs() for r in p}))
+             f"{SPEED_BEFORE}, **{new['train_min'] / old['train_min']:.2f}x**" for new, old in pairs]
+    machines = "; ".join(sorted({r["machine"].split(",")[0] for p in pairs for r in p}))
     return ("; ".join(lines) + f" ({machines}, 2 cores; each pair timed one run after the other on one host: `python "
             f"benchmarks/pipeline.py --revs {SPEED_BEFORE} HEAD --tasks stack pick_place`, results/pipeline.json).")
 
