@@ -29,6 +29,7 @@ import inspect
 import json
 import math
 import os
+import sys
 import time
 from dataclasses import asdict, dataclass, fields
 
@@ -38,7 +39,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import sim_ur7e
-from checkpoint import git_commit, save_atomic
+from checkpoint import git_commit, load_pretrained, pretrained_config, save_atomic, save_pretrained
 from progress import Progress, machine_line
 from runtime import refuse
 from vlm import VLM, VLMConfig, random_shifts, shift_images
@@ -49,21 +50,23 @@ from world import scene
 HERE = os.path.dirname(os.path.abspath(__file__))
 CORPUS_SEED0, HELD_OUT_SEED0 = 10 ** 7, 2 * 10 ** 7     # far from every episode seed (world.tasks)
 SHARD = 1000                                            # scenes per cached corpus file
-FRESH = ("queries", "z_head.", "ground.")               # the robot stage's new parameters
-ROBOT_FIELDS = ("n_queries", "ground_dim", "latent_dim")  # VLMConfig fields the robot stage sets for itself
-FORMAT = "nanovla-vlm-1"
 
 
 @dataclass
 class PretrainConfig:
     scenes: int = 24000          # corpus scenes (two renders each: perturbed and clean twin)
-    steps: int = 12000
+    steps: int = 10000
     batch_size: int = 64
     lr: float = 2e-3             # peak; 200-step warmup, cosine decay
     plus_p: float = 0.8          # the chance each plus dimension is on in a corpus scene (training slices only)
     ground: float = 1.0          # weights of the three terms; 0 switches one off
-    answer: float = 1.0
-    invariance: float = 1.0
+    answer: float = 0.3
+    invariance: float = 0.1
+    # Steps of grounding alone before the other two terms join. Either one on from the first step
+    # kept grounding at the constant predictor's loss for hundreds of steps (docs/EXPERIMENTS.md):
+    # the questions' answer priors and the invariance (ignore the image, and the twins agree) are
+    # both easier than seeing, and their gradients hold the features where seeing never starts.
+    mix_from: int = 2000
     seed: int = 0
 
 
@@ -73,10 +76,11 @@ def vlm_config():
 
 
 # ---------------------------------------------------------------- 1. the corpus
-def render_scenes(seeds, perturb="plus", split="train", plus_p=0.8, task_scenes=False):
-    """Scenes of `seeds`: corpus scenes (world.corpus.random_scene) or, task_scenes, the task's
+def render_scenes(seeds, perturb="plus", split="train", plus_p=0.8, task=None):
+    """Scenes of `seeds`: corpus scenes (world.corpus.random_scene) or, with a task, that task's
     own after a reset (the benchmark). -> {images, twins (S, V, H, W, 3) u8, facts [dict]}."""
-    env = sim_ur7e.UR7eEnv("pick_place", perturb=perturb, split=split, plus_p=plus_p)
+    task_scenes = task is not None
+    env = sim_ur7e.UR7eEnv(task or "pick_place", perturb=perturb, split=split, plus_p=plus_p)
     images, twins, facts = [], [], []
     for s in seeds:
         env.reset(int(s))
@@ -134,13 +138,24 @@ def load_or_make_corpus(cfg, data_dir, log):
 POSE_MEAN, POSE_SCALE = torch.tensor([0.47, 0.0, 0.05]), torch.tensor([0.1, 0.16, 0.05])
 
 
+class PartNorm(nn.Module):
+    """LayerNorm over each of the summary's three parts (image | words | state) on its own: one
+    part growing (the words, which alone answer half a question) cannot drown the image's."""
+
+    def __init__(self, width):
+        super().__init__()
+        self.ln = nn.LayerNorm(width)
+
+    def forward(self, x):
+        return self.ln(x.unflatten(-1, (3, -1))).flatten(-2)                            # (B, 3D)
+
+
 class Heads(nn.Module):
     """The stage's own heads on the VLM's prefix summary (B, 3D); the robot stage drops them."""
 
     def __init__(self, width):
         super().__init__()
-        mlp = lambda n: nn.Sequential(nn.LayerNorm(3 * width), nn.Linear(3 * width, 2 * width), nn.GELU(),
-                                      nn.Linear(2 * width, n))
+        mlp = lambda n: nn.Sequential(PartNorm(width), nn.Linear(3 * width, 2 * width), nn.GELU(), nn.Linear(2 * width, n))
         self.ground, self.answer = mlp(6), mlp(len(C.ANSWERS))
 
 
@@ -173,8 +188,11 @@ def invariance_loss(out, ref, n_img):
     return sum(terms) / len(terms)
 
 
-def losses(vlm, heads, batch, cfg):
-    """-> (total, {term: value}); a term with weight 0 is not computed."""
+def losses(vlm, heads, batch, cfg, step=None):
+    """-> (total, {term: value}); a term with weight 0 is not computed, nor (before cfg.mix_from,
+    when a step is given) are the answer and invariance terms."""
+    if step is not None and step < cfg.mix_from:
+        cfg = PretrainConfig(**{**asdict(cfg), "answer": 0.0, "invariance": 0.0})
     out = vlm(batch["images"], batch["text"], batch["state"])
     terms = {}
     if cfg.ground > 0:
@@ -229,7 +247,7 @@ def train(cfg, corpus, ckpt_path, resume, log):
         for gp in opt.param_groups:
             gp["lr"] = lr
         idx = torch.randint(len(corpus["images"]), (cfg.batch_size,), generator=g)
-        loss, terms = losses(vlm, heads, make_batch(corpus, idx, vlm, rng, g, banned), cfg)
+        loss, terms = losses(vlm, heads, make_batch(corpus, idx, vlm, rng, g, banned), cfg, step)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(list(vlm.parameters()) + list(heads.parameters()), 1.0)
@@ -243,101 +261,35 @@ def train(cfg, corpus, ckpt_path, resume, log):
     return vlm, heads, minutes + (time.time() - t0) / 60
 
 
-# ---------------------------------------------------------------- 4. the weights, in the field's form
-def sha256(path):
-    with open(path, "rb") as f:
-        return hashlib.sha256(f.read()).hexdigest()
-
-
-def shared_state(vlm):
-    """The parameters the robot stage takes over: all of the VLM but its FRESH ones."""
-    return {k: v.detach().cpu().contiguous() for k, v in vlm.state_dict().items() if not k.startswith(FRESH)}
-
-
-def save_pretrained(vlm, folder, card):
-    """folder/config.json (the VLMConfig), model.safetensors (shared_state) and card.json (what
-    made them, with the weights' sha256), each written whole and then renamed."""
-    from safetensors.torch import save_file
-    os.makedirs(folder, exist_ok=True)
-    tmp = os.path.join(folder, ".model.safetensors.tmp")
-    save_file(shared_state(vlm), tmp, metadata={"format": FORMAT})
-    os.replace(tmp, os.path.join(folder, "model.safetensors"))
-    card = {**card, "sha256": sha256(os.path.join(folder, "model.safetensors"))}
-    for name, obj in (("config.json", {"vlm": asdict(vlm.cfg), "format": FORMAT}), ("card.json", card)):
-        with open(os.path.join(folder, f".{name}.tmp"), "w") as f:
-            json.dump(obj, f, indent=1)
-        os.replace(os.path.join(folder, f".{name}.tmp"), os.path.join(folder, name))
-
-
-def pretrained_config(folder):
-    """The VLMConfig stored in folder/config.json; ValueError if it is missing or unreadable."""
-    try:
-        with open(os.path.join(folder, "config.json")) as f:
-            d = json.load(f)
-        assert d["format"] == FORMAT
-        return VLMConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["vlm"].items()})
-    except (OSError, ValueError, KeyError, TypeError, AssertionError) as e:
-        raise ValueError(f"{folder} holds no pretrained VLM this code reads ({type(e).__name__}: {e})") from None
-
-
-def load_pretrained(vlm, folder):
-    """Copy the pretrained shared parameters into a robot policy's VLM; -> their names. ValueError
-    (one line) for a config that differs in anything but the robot's own fields, weights whose
-    sha256 is not the card's, or a set of names that is not exactly shared_state's."""
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
-    theirs = pretrained_config(folder)
-    diff = [f.name for f in fields(VLMConfig) if f.name not in ROBOT_FIELDS
-            and getattr(theirs, f.name) != getattr(vlm.cfg, f.name)]
-    if diff:
-        raise ValueError(f"{folder} was pretrained at another VLM config ({', '.join(diff)}: "
-                         f"{ {k: getattr(theirs, k) for k in diff if k != 'vocab'} }); train at its shape or pretrain again")
-    path = os.path.join(folder, "model.safetensors")
-    try:
-        with open(os.path.join(folder, "card.json")) as f:
-            expected = json.load(f)["sha256"]
-        if sha256(path) != expected:
-            raise ValueError(f"{path} is not the file its card.json names (sha256 differs): damaged or replaced")
-        weights = load_file(path)
-    except (OSError, KeyError, SafetensorError, json.JSONDecodeError) as e:
-        raise ValueError(f"{folder}: unreadable pretrained weights ({type(e).__name__}: {e})") from None
-    want = shared_state(vlm)
-    if set(weights) != set(want) or any(weights[k].shape != want[k].shape for k in want):
-        raise ValueError(f"{path} does not hold the shared VLM parameters of this config")
-    vlm.load_state_dict(weights, strict=False)
-    return sorted(weights)
-
-
 # ---------------------------------------------------------------- 5. the stage's benchmark
 CONDITIONS = ("clean",) + P.PERTURBATIONS
 
 
 @torch.no_grad()
 def benchmark(vlm, heads, scenes=200):
-    """On held-out task scenes, clean and under each plus dimension at its *test* slices: the
-    grounding error (cm, mean over the instruction's two objects) of the scene's own instruction,
-    and the accuracy of a grammar question. -> {condition: {ground_cm, answer_acc}}."""
+    """On held-out task scenes (half stack, half pick_place), clean and under each plus dimension
+    at its *test* slices: the grounding error (cm, mean over the two objects an instruction names)
+    for the scene's own instruction, and the accuracy of a grammar question, beside the share of
+    its commonest answer. -> {condition: {ground_cm, answer_acc, answer_majority}}."""
     vlm.eval()
     res = {}
     for cond in CONDITIONS:
-        seeds = range(HELD_OUT_SEED0, HELD_OUT_SEED0 + scenes)
-        part = render_scenes(seeds, perturb={} if cond == "clean" else {cond: 1.0}, split="test", task_scenes=True)
-        part["images"], part["twins"] = torch.from_numpy(part["images"]), torch.from_numpy(part["twins"])
         rng, err, hit, answers = np.random.default_rng(0), [], [], []
-        for lo in range(0, scenes, 50):
-            idx = torch.arange(lo, min(lo + 50, scenes))
-            facts = [part["facts"][i] for i in idx]
-            q = make_batch(part, idx, vlm, rng, kind="question")
-            text = vlm.tokenizer([f["instruction"] for f in facts])
-            out = vlm(q["images"], text, q["state"])
-            goal = [[f["pos"][C.NAMES.index(f["slots"][0])],
-                     f["pos"][C.NAMES.index(f["slots"][1])] if f["slots"][1] else [*f["basket"], 0.0]] for f in facts]
-            pred = heads.ground(out["summary"]).view(-1, 2, 3) * POSE_SCALE + POSE_MEAN
-            err += (pred - torch.tensor(np.array(goal), dtype=torch.float32)).norm(dim=-1).mean(1).tolist()
-            ans = heads.answer(vlm(q["images"], q["text"], q["state"])["summary"]).argmax(-1)
-            hit += (ans == q["answer"]).tolist()
-            answers += q["answer"].tolist()
-        answers = [int(a) for a in answers]
+        for task in sim_ur7e.TASKS:
+            part = render_scenes(range(HELD_OUT_SEED0, HELD_OUT_SEED0 + scenes // 2), {} if cond == "clean" else {cond: 1.0},
+                                 "test", task=task)
+            part["images"], part["twins"] = torch.from_numpy(part["images"]), torch.from_numpy(part["twins"])
+            for lo in range(0, len(part["facts"]), 50):
+                idx = torch.arange(lo, min(lo + 50, len(part["facts"])))
+                facts = [part["facts"][i] for i in idx]
+                q = make_batch(part, idx, vlm, rng, kind="question")
+                out = vlm(q["images"], vlm.tokenizer([f["instruction"] for f in facts]), q["state"])
+                goal = [[f["pos"][C.NAMES.index(f["slots"][0])],
+                         f["pos"][C.NAMES.index(f["slots"][1])] if f["slots"][1] else [*f["basket"], 0.0]] for f in facts]
+                pred = heads.ground(out["summary"]).view(-1, 2, 3) * POSE_SCALE + POSE_MEAN
+                err += (pred - torch.tensor(np.array(goal), dtype=torch.float32)).norm(dim=-1).mean(1).tolist()
+                hit += (heads.answer(vlm(q["images"], q["text"], q["state"])["summary"]).argmax(-1) == q["answer"]).tolist()
+                answers += q["answer"].tolist()
         res[cond] = {"ground_cm": 100 * float(np.mean(err)), "answer_acc": float(np.mean(hit)),
                      "answer_majority": max(answers.count(a) for a in set(answers)) / len(answers)}
     return res
@@ -375,8 +327,9 @@ def parse_args(argv=None):
     p.add_argument("--eval", action="store_true", help="only the stage's benchmark of --out, beside an untrained VLM")
     p.add_argument("--eval-scenes", type=int, default=200, help="held-out scenes per condition")
     args = p.parse_args(argv)
-    if args.scenes < 1 or args.steps < 1 or args.batch_size < 1 or min(args.ground, args.answer, args.invariance) < 0:
-        refuse("--scenes, --steps and --batch-size must be positive and the weights not negative")
+    if args.scenes < 1 or args.steps < 1 or args.batch_size < 1 or min(args.ground, args.answer, args.invariance,
+                                                                           args.mix_from) < 0:
+        refuse("--scenes, --steps and --batch-size must be positive, the weights and --mix-from not negative")
     return args
 
 
@@ -399,7 +352,7 @@ def main(argv=None):
     vlm, heads, train_min = train(cfg, corpus, ckpt, args.resume and os.path.exists(ckpt), log)
     del corpus
     res = benchmark(vlm, heads, args.eval_scenes)
-    card = {"commit": git_commit(), "command": "python pretrain.py " + " ".join((argv if argv is not None else [])),
+    card = {"commit": git_commit(), "command": " ".join(["python pretrain.py"] + (sys.argv[1:] if argv is None else argv)),
             "config": asdict(cfg), "corpus_scenes": cfg.scenes, "steps": cfg.steps, "train_minutes": round(train_min, 1),
             "minutes": round((time.time() - t0) / 60, 1), "cpu": machine_line(0.2), "held_out": res}
     save_pretrained(vlm, args.out, card)
