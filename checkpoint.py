@@ -5,16 +5,20 @@ A checkpoint is a dict saved with torch.save: the EMA weights ("model"), the tra
 loaded with weights_only=True, so a checkpoint cannot run code; a file that is not one, a
 config from another code version, or weights that do not fit their config get a clear error.
 Beside it train.py writes the EMA policy in the field's form, a folder with config.json and
-model.safetensors (CACPolicy.save_pretrained); load_policy reads either.
+model.safetensors (CACPolicy.save_pretrained); load_policy reads either. At the end: the
+pretrained VLM's folder (pretrain.py), config.json + model.safetensors + card.json, and the
+loading of its shared parameters into a robot policy (train.py --vlm-init).
 """
+import hashlib
 import json
 import os
 import subprocess
-from dataclasses import asdict
+from dataclasses import asdict, fields
 
 import torch
 
 from expert import CACPolicy, policy_config, resolved
+from vlm import VLMConfig
 
 FORMAT = "nanovla-2"      # checkpoints of another format are refused, with the reason
 
@@ -26,7 +30,7 @@ RETIRED_CONFIG = {"PolicyConfig": {"align_twin": False, "summary_consistency_wei
                   "VLMConfig": {"spread": False, "word_pieces": 0}}
 RETIRED_FLAGS = {"align_twin": False, "summary_consistency": 0.0, "word_pieces": 0, "word_unk": 0.0,
                  "trust_gate": False, "reword": 0.0, "optimizer": "adamw", "schedule": "cosine", "ema": 0.999,
-                 "heads": 4, "mlp_ratio": 2, "stem": [8, 16, 32]}
+                 "heads": 4, "mlp_ratio": 2, "stem": [8, 16, 32], "norm_quantile": 0.01}
 
 
 def without_retired(d, retired):
@@ -109,3 +113,72 @@ def load_policy(path, device="cpu", expect_run=None, expect_policy=None):
     except RuntimeError as e:
         raise ValueError(f"checkpoint {path} does not match its own config: {e}") from None
     return policy.eval(), ck
+
+# ------------------------------------------------ a pretrained VLM (pretrain.py writes it, train.py --vlm-init reads it)
+VLM_FORMAT = "nanovla-vlm-1"
+FRESH = ("queries", "z_head.", "ground.")               # the robot stage's new parameters: never pretrained
+ROBOT_FIELDS = ("n_queries", "ground_dim", "latent_dim")  # VLMConfig fields the robot stage sets for itself
+
+
+def sha256(path):
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()
+
+
+def shared_state(vlm):
+    """The parameters the robot stage takes over: all of the VLM but its FRESH ones."""
+    return {k: v.detach().cpu().contiguous() for k, v in vlm.state_dict().items() if not k.startswith(FRESH)}
+
+
+def save_pretrained(vlm, folder, card):
+    """folder/config.json (the VLMConfig), model.safetensors (shared_state) and card.json (what
+    made them, with the weights' sha256), each written whole and then renamed."""
+    from safetensors.torch import save_file
+    os.makedirs(folder, exist_ok=True)
+    tmp = os.path.join(folder, ".model.safetensors.tmp")
+    save_file(shared_state(vlm), tmp, metadata={"format": VLM_FORMAT})
+    os.replace(tmp, os.path.join(folder, "model.safetensors"))
+    card = {**card, "sha256": sha256(os.path.join(folder, "model.safetensors"))}
+    for name, obj in (("config.json", {"vlm": asdict(vlm.cfg), "format": VLM_FORMAT}), ("card.json", card)):
+        with open(os.path.join(folder, f".{name}.tmp"), "w") as f:
+            json.dump(obj, f, indent=1)
+        os.replace(os.path.join(folder, f".{name}.tmp"), os.path.join(folder, name))
+
+
+def pretrained_config(folder):
+    """The VLMConfig stored in folder/config.json; ValueError if it is missing or unreadable."""
+    try:
+        with open(os.path.join(folder, "config.json")) as f:
+            d = json.load(f)
+        assert d["format"] == VLM_FORMAT
+        return VLMConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["vlm"].items()})
+    except (OSError, ValueError, KeyError, TypeError, AssertionError) as e:
+        raise ValueError(f"{folder} holds no pretrained VLM this code reads ({type(e).__name__}: {e})") from None
+
+
+def load_pretrained(vlm, folder):
+    """Copy the pretrained shared parameters into a robot policy's VLM; -> their names. ValueError
+    (one line) for a config that differs in anything but the robot's own fields, weights whose
+    sha256 is not the card's, or a set of names that is not exactly shared_state's."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+    theirs = pretrained_config(folder)
+    diff = [f.name for f in fields(VLMConfig) if f.name not in ROBOT_FIELDS
+            and getattr(theirs, f.name) != getattr(vlm.cfg, f.name)]
+    if diff:
+        raise ValueError(f"{folder} was pretrained at another VLM config ({', '.join(diff)}: "
+                         f"{ {k: getattr(theirs, k) for k in diff if k != 'vocab'} }); train at its shape or pretrain again")
+    path = os.path.join(folder, "model.safetensors")
+    try:
+        with open(os.path.join(folder, "card.json")) as f:
+            expected = json.load(f)["sha256"]
+        if sha256(path) != expected:
+            raise ValueError(f"{path} is not the file its card.json names (sha256 differs): damaged or replaced")
+        weights = load_file(path)
+    except (OSError, KeyError, SafetensorError, json.JSONDecodeError) as e:
+        raise ValueError(f"{folder}: unreadable pretrained weights ({type(e).__name__}: {e})") from None
+    want = shared_state(vlm)
+    if set(weights) != set(want) or any(weights[k].shape != want[k].shape for k in want):
+        raise ValueError(f"{path} does not hold the shared VLM parameters of this config")
+    vlm.load_state_dict(weights, strict=False)
+    return sorted(weights)

@@ -30,10 +30,10 @@ from progress import Progress, machine_line
 from rollout import evaluate, evaluate_chains
 from runtime import (budget_steps, check_ranges, expected_success, forecast_minutes, on_rank0_first,
                      refuse, remove_stale_temp_files, setup_device)
-from checkpoint import FORMAT, config_from_json, git_commit, load_policy, save_atomic
+from checkpoint import FORMAT, config_from_json, git_commit, load_policy, load_pretrained, pretrained_config, save_atomic
 from expert import VARIANTS, CACPolicy, PolicyConfig
 from oat import OAT, OATConfig
-from vlm import VLMConfig
+from vlm import VLM, VLMConfig
 from world import perturbations, tasks
 
 OAT_VERSION = 5           # part of the tokenizer cache's name: bump it when the tokenizer's training changes
@@ -104,8 +104,10 @@ def recipe_arguments(g):
                    help="fraction of samples trained with the VLM's own z_hat (not z_oat) as the expert's memory")
     g.add_argument("--ground-weight", type=float, default=PolicyConfig.ground_weight,
                    help="weight of the VLM's grounding loss on the named objects' poses (0 = off, the paper's loss only)")
-    g.add_argument("--norm-quantile", type=float, default=PolicyConfig.norm_quantile,
-                   help="action normaliser range: the q / 1-q quantiles (openpi's q01/q99), or min/max with 0")
+    g.add_argument("--vlm-init", default="scratch",
+                   help="scratch: the VLM starts from random weights; pretrained: from pretrain.py's committed pretrained/ "
+                        "(or give another folder it wrote): the stem with FiLM, the ViT, the word embeddings and the "
+                        "transformer blocks, while the latent queries, z_head and the grounding head start fresh")
     g.add_argument("--no-film", action="store_true", help="the instruction does not FiLM the conv stem (the paper's VLM)")
     g.add_argument("--no-summary-adaln", action="store_true",
                    help="the expert reads the VLM only through attention, not also its summary in adaLN (the paper's)")
@@ -128,24 +130,40 @@ def recipe_arguments(g):
 # Numeric arguments and their ranges (low, high; None = unbounded), checked before any work.
 RANGES = {"seed": (0, None), "steps": (1, None), "batch_size": (1, None), "lr": (1e-8, 1.0), "demos": (1, None),
           "oat_steps": (1, None), "eval_episodes": (0, None), "width": (8, None), "layers": (1, None),
-          "mem_self_frac": (0.0, 1.0), "ground_weight": (0.0, None), "norm_quantile": (0.0, 0.49),
+          "mem_self_frac": (0.0, 1.0), "ground_weight": (0.0, None),
           "latent_horizon": (1, None), "plus_p": (0.0, 1.0), "save_every": (1, None),
           "minutes": (0.0, None), "patch": (1, 64),
           "consistency": (0.0, None)}
 
 
 # --------------------------------------- 2. the policy and its action normaliser (1: demos.py)
-def build_policy(args, data, device):
-    """The policy, its config and its action normaliser, fitted on relative chunks."""
-    vlm_cfg = VLMConfig(width=args.width, layers=args.layers, film=not args.no_film, patch=args.patch,
-                        image_norm=args.image_norm, vocab=tuple(tasks.instruction_vocabulary(args.task)),
-                        ground_dim=data["objects"].shape[1] if args.ground_weight > 0 else 0)
+def init_folder(args):
+    """--vlm-init's folder: "pretrained" is the one committed beside this file."""
+    return os.path.join(os.path.dirname(os.path.abspath(__file__)), "pretrained") if args.vlm_init == "pretrained" \
+        else args.vlm_init
+
+
+def vlm_config(args, ground_dim):
+    """The VLM's config from the flags; a pretrained VLM (--vlm-init) fixes the tokenizer's vocabulary."""
+    vocab = tuple(tasks.instruction_vocabulary(args.task)) if args.vlm_init == "scratch" else \
+        pretrained_config(init_folder(args)).vocab
+    return VLMConfig(width=args.width, layers=args.layers, film=not args.no_film, patch=args.patch,
+                     image_norm=args.image_norm, vocab=vocab, ground_dim=ground_dim if args.ground_weight > 0 else 0)
+
+
+def build_policy(args, data, device, log=print):
+    """The policy, its config and its action normaliser, fitted on relative chunks. With --vlm-init,
+    the VLM's shared parts are then overwritten by the pretrained ones; the rest keeps its random init."""
+    vlm_cfg = vlm_config(args, data["objects"].shape[1])
     cfg = PolicyConfig(variant=args.variant, vlm=vlm_cfg, action_dim=data["actions"].shape[-1],
                        mem_self_frac=args.mem_self_frac, ground_weight=args.ground_weight,
-                       norm_quantile=args.norm_quantile, horizon=CHUNK, summary_adaln=not args.no_summary_adaln,
+                       horizon=CHUNK, summary_adaln=not args.no_summary_adaln,
                        consistency_weight=args.consistency)
     torch.manual_seed(args.seed)
     policy = CACPolicy(cfg).to(device)
+    if args.vlm_init != "scratch":
+        names = load_pretrained(policy.vlm, init_folder(args))
+        log(f"vlm: {len(names)} pretrained tensors from {init_folder(args)}; fresh: latent queries, z_head, grounding head")
     chunks, masks = relative_chunks(data, policy, CHUNK)
     policy.normalizer.fit(chunks[masks].to(device))          # stats of what the model predicts: relative chunks
     return policy, chunks, masks
@@ -217,6 +235,7 @@ def lr_at(step, args, warm=200):
 def run_key(args):
     """The settings a checkpoint must share with the run that resumes it."""
     skip = {"resume", "overwrite", "save_every", "eval_episodes", "device", "out", "data", "forecast"}
+    skip |= {"vlm_init"} if args.vlm_init == "scratch" else set()     # runs from before the flag read as scratch
     return {k: v for k, v in sorted(vars(args).items()) if k not in skip}
 
 
@@ -338,6 +357,11 @@ def main(argv=None):
     if args.batch_size % world:
         refuse(f"--batch-size {args.batch_size} must divide by the {world} DDP processes")
     try:
+        if args.vlm_init != "scratch":               # a folder that does not fit the flags: refused before any demo
+            load_pretrained(VLM(vlm_config(args, 9)), init_folder(args))
+    except ValueError as e:
+        refuse(f"--vlm-init: {e}")
+    try:
         tasks.training_seeds(args.seed, args.demos)           # disjoint from validation and test seeds
     except ValueError as e:
         refuse(f"--seed/--demos: {e}")
@@ -354,7 +378,7 @@ def main(argv=None):
         say_expected_success(args, log)
     # 1. Demonstrations (demos.py), 2. the policy and its action normaliser, 3. the frozen OAT tokenizer.
     data, key = on_rank0_first(rank, world, lambda: load_or_make_demos(args, log))
-    policy, chunks, masks = build_policy(args, data, device)
+    policy, chunks, masks = build_policy(args, data, device, log)
     z_chunks, z_masks = ((chunks, masks) if args.latent_horizon == CHUNK
                          else relative_chunks(data, policy, args.latent_horizon))
     oat = on_rank0_first(rank, world, lambda: train_oat(z_chunks, z_masks, policy.normalizer, args, key, device, log))
