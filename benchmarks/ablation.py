@@ -71,7 +71,8 @@ def matrix(seeds=3, extra_seeds=5):
 # that loss taken out. A lever on what every variant reads (the perturbed share of the data)
 # runs for the baseline too. The levers their rule rejected left train.py; their records stay in
 # results/ (benchmarks/lever_table.py), and commit 0e565cc runs each of them.
-LEVERS = {"plus": [], "no-consistency": ["--consistency", "0"], "p0.2": ["--plus-p", "0.2"]}
+LEVERS = {"plus": [], "no-consistency": ["--consistency", "0"], "p0.2": ["--plus-p", "0.2"],
+          "pretrained": ["--vlm-init", "pretrained"]}       # stage one (pretrain.py): pretrained against scratch
 
 
 SHARED = ("plus", "p0.2")     # levers on what every variant reads: the baseline gets them too

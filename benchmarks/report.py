@@ -303,11 +303,54 @@ def chains_table(commits=(CHAINS_COMMIT,)):
         "episodes; `python benchmarks/chains_study.py` (results/chains.json).*")
 
 
+PRETRAINED = "pretrain_pretrained.json"       # pretrain.py --eval of the committed pretrained/
+
+
+def pretrain_table():
+    """The stage's own benchmark: grounding and questions on held-out scenes, pretrained against untrained."""
+    r = load(PRETRAINED)
+    lines = ["| held-out scenes | grounding error: pretrained | untrained | questions right: pretrained | untrained | "
+             "commonest answer |", "|---|---|---|---|---|---|"]
+    for cond, p in r["pretrained"].items():
+        u = r["untrained"][cond]
+        lines.append(f"| {cond} | {p['ground_cm']:.1f} cm | {u['ground_cm']:.1f} cm | {p['answer_acc']:.0%} | "
+                     f"{u['answer_acc']:.0%} | {p['answer_majority']:.0%} |")
+    return "\n".join(lines) + (f"\n\n*`python pretrain.py --eval` (results/{PRETRAINED}, at {r['commit']}): {r['scenes']} "
+                               "scenes a condition, half stack and half pick_place, each plus dimension at its test "
+                               "slices; grounding is the mean error over the two objects the scene's instruction names.*")
+
+
+def pretrain_val_table():
+    """Validation pairs of cac from the pretrained VLM against scratch (ablation.py --levers: its
+    `pretrained` and `plus` runs, one commit, the same training seeds and episodes)."""
+    records = [r for r in load("levers.json") if r["variant"] == "cac" and r["kind"] in ("plus", "pretrained")]
+    per = {c: table(records, c) for c in SUITE}
+    cols = ["Clean", *DIMENSIONS, "Avg.", "Unseen words", "Grounding"]
+    lines = ["| task | VLM | seeds | " + " | ".join(cols) + " |", "|---|---|---|" + "---|" * len(cols)]
+    notes = []
+    for task in sorted({r["task"] for r in records}):
+        for kind, name in (("plus", "scratch"), ("pretrained", "pretrained")):
+            key = (task, "cac", kind)
+            cells = [np.mean([v.mean() for v in seed_outcomes(per, key, c).values()]) for c in cols]
+            lines.append(f"| {task} | {name} | {len(seed_outcomes(per, key, 'Avg.'))} | "
+                         + " | ".join(f"**{v:.1%}**" if c == "Avg." else f"{v:.0%}" for c, v in zip(cols, cells)) + " |")
+        a, b = (seed_outcomes(per, (task, "cac", k), "Avg.") for k in ("pretrained", "plus"))
+        if set(a) & set(b):
+            boot = paired_difference(a, b)
+            notes.append(f"{task} pretrained - scratch, Avg.: {fmt_interval(seed_t_interval(a, b))} over "
+                         f"{boot[3]} paired seed(s) (bootstrap over seeds and episodes [{boot[1]:+.1%}, {boot[2]:+.1%}])")
+    commits = ", ".join(sorted({r["commit"] for r in records}))
+    return "\n".join(lines) + "\n\n" + "; ".join(notes) + (
+        f". *Validation seeds (5 x 10^5), 100 episodes per condition, at {commits}: `python benchmarks/ablation.py "
+        "--levers TASK --only TASK/cac/pretrained` and `--only TASK/cac/plus` (results/levers.json).*")
+
+
 BLOCKS = {"clean": clean_table, "comparison": comparison_table, "params": params_line,
           "speed": speed_table, "speed_history": speed_history_table, "shape_cost": shape_cost_line,
           "decisive": decisive_table, "targets": targets_lines,
           "decisive_comparison": decisive_comparison_table, "chains": chains_table,
-          "chains_history": lambda: chains_table(commits=None)}
+          "chains_history": lambda: chains_table(commits=None), "pretrain": pretrain_table,
+          "pretrain_val": pretrain_val_table}
 # Which blocks each document must hold: README today's figures, EXPERIMENTS the tables of the
 # history that README only sums up (the first matrix, the speed pairs, the targets, every chain run).
 EXPERIMENTS = os.path.join(ROOT, "docs", "EXPERIMENTS.md")
