@@ -16,7 +16,8 @@ each switched off by a zero weight:
               stop-gradient of its clean twin read with the plain wording (SODA, arXiv
               2011.13389, with exact pairs): every layer's image K/V, which the expert reads,
               and the summary, which its adaLN reads
-The VLM is the policy's own (vlm.VLMConfig at its defaults, the tokenizer fixed by the
+Grounding trains alone for the first `mix_from` steps: either other term on from the start held
+it at a constant predictor's loss (docs/EXPERIMENTS.md). The VLM is the policy's own (vlm.VLMConfig at its defaults, the tokenizer fixed by the
 corpus vocabulary). What train.py --vlm-init takes from it is the stem with FiLM, the ViT, the
 word embeddings and the transformer blocks; the latent queries, z_head and the grounding head
 are the robot stage's new parameters and start fresh, as the paper's latent queries do.
@@ -70,6 +71,14 @@ class PretrainConfig:
     seed: int = 0
 
 
+HELP = {"scenes": "corpus scenes, rendered once and cached in --data", "steps": "optimisation steps",
+        "batch_size": "scenes a step, one text each", "lr": "peak learning rate (200-step warmup, cosine decay)",
+        "plus_p": "the chance each plus dimension is on in a corpus scene, from its training slices",
+        "ground": "weight of the grounding term (0 = off)", "answer": "weight of the question term (0 = off)",
+        "invariance": "weight of the twin invariance term (0 = off)",
+        "mix_from": "steps of grounding alone before the question and invariance terms join", "seed": "init and batches"}
+
+
 def vlm_config():
     """The policy's VLM (train.py's defaults) with the corpus's tokenizer; no robot heads."""
     return VLMConfig(vocab=tuple(C.vocabulary()), ground_dim=0)
@@ -115,14 +124,15 @@ def load_or_make_corpus(cfg, data_dir, log):
     os.makedirs(folder, exist_ok=True)
     jobs = [(range(CORPUS_SEED0 + i, CORPUS_SEED0 + min(i + SHARD, cfg.scenes)), cfg.plus_p,
              os.path.join(folder, f"shard_{i // SHARD:04d}.npz")) for i in range(0, cfg.scenes, SHARD)]
-    todo = [j for j in jobs if not os.path.exists(j[2])]
+    todo, minutes = [j for j in jobs if not os.path.exists(j[2])], 0.0
     if todo:
         t0, ctx = time.time(), torch.multiprocessing.get_context("spawn")
         bar = Progress("corpus", len(jobs))
         with ctx.Pool(2) as pool:                                    # one worker per core
             for n, _ in enumerate(pool.imap_unordered(_shard_worker, todo)):
                 bar.update(len(jobs) - len(todo) + n + 1, f"shards of {SHARD} scenes")
-        log(f"corpus: rendered {sum(len(j[0]) for j in todo)} scenes in {(time.time() - t0) / 60:.1f} min -> {folder}")
+        minutes = (time.time() - t0) / 60
+        log(f"corpus: rendered {sum(len(j[0]) for j in todo)} scenes in {minutes:.1f} min -> {folder}")
     parts = []
     for _, _, path in jobs:
         with np.load(path) as f:
@@ -130,7 +140,8 @@ def load_or_make_corpus(cfg, data_dir, log):
     facts = [{k: np.array(v) if k in ("present", "pos") or (k == "basket" and v is not None) else v
               for k, v in f.items()} for p in parts for f in p["facts"]]
     return {"images": torch.from_numpy(np.concatenate([p["images"] for p in parts])),
-            "twins": torch.from_numpy(np.concatenate([p["twins"] for p in parts])), "facts": facts}
+            "twins": torch.from_numpy(np.concatenate([p["twins"] for p in parts])), "facts": facts,
+            "minutes": minutes}
 
 
 # ---------------------------------------------------------------- 2. the objectives
@@ -305,6 +316,11 @@ def figure(res, path):
     for ax, key, label in zip(axes, ("ground_cm", "answer_acc"), ("grounding error (cm)", "question accuracy")):
         for k, (name, r) in enumerate(res.items()):
             ax.bar(x + 0.4 * k - 0.2, [r[c][key] for c in CONDITIONS], 0.4, label=name)
+        if key == "answer_acc":        # what answering every question with the commonest answer gets
+            ax.scatter(x, [res["pretrained"][c]["answer_majority"] for c in CONDITIONS], marker="_", s=300, c="k",
+                       label="the commonest answer", zorder=3)
+            ax.set_ylim(0, 1.25)
+            ax.legend(ncol=3, loc="upper center", fontsize=8)
         ax.set_xticks(x, CONDITIONS, rotation=30)
         ax.set_title(f"{label}, held-out scenes, test slices")
     axes[0].legend()
@@ -319,7 +335,7 @@ def parse_args(argv=None):
     d = PretrainConfig()
     for f in fields(PretrainConfig):
         p.add_argument("--" + f.name.replace("_", "-"), type=type(getattr(d, f.name)), default=getattr(d, f.name),
-                       help=f"{f.name} (default {getattr(d, f.name)}; a term's weight 0 switches it off)")
+                       help=f"{HELP[f.name]} (default {getattr(d, f.name)})")
     p.add_argument("--out", default=os.path.join(HERE, "pretrained"), help="folder for the weights and their card")
     p.add_argument("--data", default="data", help="cache folder for the corpus")
     p.add_argument("--resume", action="store_true", help="continue the pretraining checkpoint in out/")
@@ -350,11 +366,13 @@ def main(argv=None):
     t0 = time.time()
     corpus = load_or_make_corpus(cfg, args.data, log)
     vlm, heads, train_min = train(cfg, corpus, ckpt, args.resume and os.path.exists(ckpt), log)
+    corpus_min = corpus.pop("minutes")          # 0 where the corpus came from the cache
     del corpus
     res = benchmark(vlm, heads, args.eval_scenes)
     card = {"commit": git_commit(), "command": " ".join(["python pretrain.py"] + (sys.argv[1:] if argv is None else argv)),
-            "config": asdict(cfg), "corpus_scenes": cfg.scenes, "steps": cfg.steps, "train_minutes": round(train_min, 1),
-            "minutes": round((time.time() - t0) / 60, 1), "cpu": machine_line(0.2), "held_out": res}
+            "config": asdict(cfg), "corpus_scenes": cfg.scenes, "corpus_minutes": round(corpus_min, 1), "steps": cfg.steps,
+            "train_minutes": round(train_min, 1), "minutes": round((time.time() - t0) / 60, 1), "cpu": machine_line(0.2),
+            "held_out": res}
     save_pretrained(vlm, args.out, card)
     save_heads(heads, args.out)
     log(f"pretrained/: {json.dumps(res)}; {card['minutes']} min in all -> {args.out}")

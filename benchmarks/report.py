@@ -309,39 +309,51 @@ PRETRAINED = "pretrain_pretrained.json"       # pretrain.py --eval of the commit
 def pretrain_table():
     """The stage's own benchmark: grounding and questions on held-out scenes, pretrained against untrained."""
     r = load(PRETRAINED)
-    lines = ["| held-out scenes | grounding error: pretrained | untrained | questions right: pretrained | untrained | "
-             "commonest answer |", "|---|---|---|---|---|---|"]
-    for cond, p in r["pretrained"].items():
-        u = r["untrained"][cond]
-        lines.append(f"| {cond} | {p['ground_cm']:.1f} cm | {u['ground_cm']:.1f} cm | {p['answer_acc']:.0%} | "
-                     f"{u['answer_acc']:.0%} | {p['answer_majority']:.0%} |")
+    conds = list(r["pretrained"])
+    row = lambda name, key, who, fmt: f"| {name} | " + " | ".join(fmt(r[who][c][key]) for c in conds) + " |"
+    cm, pct = (lambda v: f"{v:.1f}"), (lambda v: f"{v:.0%}")
+    lines = ["| held-out scenes | " + " | ".join(conds) + " |", "|---|" + "---|" * len(conds),
+             row("grounding error (cm), pretrained", "ground_cm", "pretrained", cm),
+             row("the same, untrained", "ground_cm", "untrained", cm),
+             row("questions right, pretrained", "answer_acc", "pretrained", pct),
+             row("the commonest answer's share", "answer_majority", "pretrained", pct)]
     return "\n".join(lines) + (f"\n\n*`python pretrain.py --eval` (results/{PRETRAINED}, at {r['commit']}): {r['scenes']} "
                                "scenes a condition, half stack and half pick_place, each plus dimension at its test "
-                               "slices; grounding is the mean error over the two objects the scene's instruction names.*")
+                               "slices; grounding: the mean error over the two objects the scene's instruction names "
+                               "(`language`: an instruction of its test wordings); figure: results/pretrain_pretrained.png.*")
 
 
 def pretrain_val_table():
     """Validation pairs of cac from the pretrained VLM against scratch (ablation.py --levers: its
     `pretrained` and `plus` runs, one commit, the same training seeds and episodes)."""
-    records = [r for r in load("levers.json") if r["variant"] == "cac" and r["kind"] in ("plus", "pretrained")]
+    records = [r for r in (load("levers.json") if os.path.exists(os.path.join(ROOT, "results", "levers.json")) else [])
+               if r["variant"] == "cac" and r["kind"] in ("plus", "pretrained")]
+    at = {r["commit"] for r in records if r["kind"] == "pretrained"}        # pairs within one commit
+    records = [r for r in records if r["commit"] in at]
+    if not records:
+        return "*No validation pair of pretrained and scratch is recorded yet.*"
     per = {c: table(records, c) for c in SUITE}
     cols = ["Clean", *DIMENSIONS, "Avg.", "Unseen words", "Grounding"]
-    lines = ["| task | VLM | seeds | " + " | ".join(cols) + " |", "|---|---|---|" + "---|" * len(cols)]
+    lines = ["| task (cac) | seeds | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
     notes = []
+    mean = lambda key, c: np.mean([v.mean() for v in seed_outcomes(per, key, c).values()])
     for task in sorted({r["task"] for r in records}):
-        for kind, name in (("plus", "scratch"), ("pretrained", "pretrained")):
-            key = (task, "cac", kind)
-            cells = [np.mean([v.mean() for v in seed_outcomes(per, key, c).values()]) for c in cols]
-            lines.append(f"| {task} | {name} | {len(seed_outcomes(per, key, 'Avg.'))} | "
-                         + " | ".join(f"**{v:.1%}**" if c == "Avg." else f"{v:.0%}" for c, v in zip(cols, cells)) + " |")
+        old, new = (task, "cac", "plus"), (task, "cac", "pretrained")
+        if not seed_outcomes(per, new, "Avg.") or not seed_outcomes(per, old, "Avg."):
+            continue
+        cell = lambda c: f"{mean(old, c):.0%} -> {mean(new, c):.0%}"
+        lines.append(f"| {task} | {len(set(seed_outcomes(per, old, 'Avg.')) & set(seed_outcomes(per, new, 'Avg.')))} | "
+                     + " | ".join(f"**{cell(c)}**" if c == "Avg." else cell(c) for c in cols) + " |")
         a, b = (seed_outcomes(per, (task, "cac", k), "Avg.") for k in ("pretrained", "plus"))
         if set(a) & set(b):
             boot = paired_difference(a, b)
             notes.append(f"{task} pretrained - scratch, Avg.: {fmt_interval(seed_t_interval(a, b))} over "
                          f"{boot[3]} paired seed(s) (bootstrap over seeds and episodes [{boot[1]:+.1%}, {boot[2]:+.1%}])")
     commits = ", ".join(sorted({r["commit"] for r in records}))
+    if len(lines) == 2:
+        return "*No validation pair of pretrained and scratch is recorded yet.*"
     return "\n".join(lines) + "\n\n" + "; ".join(notes) + (
-        f". *Validation seeds (5 x 10^5), 100 episodes per condition, at {commits}: `python benchmarks/ablation.py "
+        f". *Scratch -> pretrained; validation seeds (5 x 10^5), 100 episodes per condition, at {commits}: `python benchmarks/ablation.py "
         "--levers TASK --only TASK/cac/pretrained` and `--only TASK/cac/plus` (results/levers.json).*")
 
 
