@@ -360,6 +360,9 @@ def plot(records, path):
         other = [k for k in keys if k[0] == task and k[1] in ("cac", "baseline") and k[2] in ("plus", "pure", "zero-shot")]
         if any(k[2] != "plus" for k in other):
             panels.append((f"{task}, by setting", other))
+    panels = [(title, rows) for title, rows in panels if rows]     # a lever study may lack a task's plus row yet
+    if not panels:
+        return
     fig, axes = plt.subplots(len(panels), 1, figsize=(11, 3.2 * len(panels)), squeeze=False)
     for ax, (title, rows) in zip(axes[:, 0], panels):
         width = 0.8 / len(rows)
