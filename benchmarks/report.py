@@ -336,14 +336,15 @@ def pretrain_val_table():
     cols = ["Clean", *DIMENSIONS, "Avg.", "Unseen words", "Grounding"]
     lines = ["| task (cac) | seeds | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
     notes = []
-    mean = lambda key, c: np.mean([v.mean() for v in seed_outcomes(per, key, c).values()])
     for task in sorted({r["task"] for r in records}):
         old, new = (task, "cac", "plus"), (task, "cac", "pretrained")
-        if not seed_outcomes(per, new, "Avg.") or not seed_outcomes(per, old, "Avg."):
+        both = set(seed_outcomes(per, old, "Avg.")) & set(seed_outcomes(per, new, "Avg."))    # paired seeds only
+        if not both:
             continue
+        mean = lambda key, c: np.mean([v.mean() for s, v in seed_outcomes(per, key, c).items() if s in both])
         cell = lambda c: f"{mean(old, c):.0%} -> {mean(new, c):.0%}"
-        lines.append(f"| {task} | {len(set(seed_outcomes(per, old, 'Avg.')) & set(seed_outcomes(per, new, 'Avg.')))} | "
-                     + " | ".join(f"**{cell(c)}**" if c == "Avg." else cell(c) for c in cols) + " |")
+        lines.append(f"| {task} | {len(both)} | " + " | ".join(f"**{cell(c)}**" if c == "Avg." else cell(c)
+                                                               for c in cols) + " |")
         a, b = (seed_outcomes(per, (task, "cac", k), "Avg.") for k in ("pretrained", "plus"))
         if set(a) & set(b):
             boot = paired_difference(a, b)
