@@ -72,7 +72,10 @@ def matrix(seeds=3, extra_seeds=5):
 # runs for the baseline too. The levers their rule rejected left train.py; their records stay in
 # results/ (benchmarks/lever_table.py), and commit 0e565cc runs each of them.
 LEVERS = {"plus": [], "no-consistency": ["--consistency", "0"], "p0.2": ["--plus-p", "0.2"],
-          "pretrained": ["--vlm-init", "pretrained"]}       # stage one (pretrain.py): pretrained against scratch
+          "pretrained": ["--vlm-init", "pretrained"],        # stage one (pretrain.py): pretrained against scratch
+          # stage one with one term left out: `python pretrain.py --invariance 0 --out runs/pre/no_invariance`
+          # (--answer 0; --ground 0 --mix-from 0) in the --code checkout first
+          **{f"pre_no_{t}": ["--vlm-init", f"runs/pre/no_{t}"] for t in ("invariance", "answer", "ground")}}
 
 
 SHARED = ("plus", "p0.2")     # levers on what every variant reads: the baseline gets them too

@@ -1,0 +1,165 @@
+"""The paper's real-robot experiment on its own robot: a UR7e, pick-and-place and stacking,
+50 demonstrations a task (CAC-VLA, real-world section: CAC 64% / 52% against pi0.5's 16% / 36%,
+25 trials each, one run each).
+
+    python benchmarks/fifty_demos.py --validate       # the recipe's step budget, on validation seeds
+    python benchmarks/fifty_demos.py                  # the table: 2 tasks x {cac, baseline} x inits x 5 seeds
+    python benchmarks/fifty_demos.py --analyse-only   # print it from results/fifty_demos.json
+
+Each run is `python train.py --demos 50 --steps STEPS ...` (one recipe for both variants, as
+the paper fine-tunes both "with the same demonstrations ... and task-specific training
+settings"), then `python eval.py` on 200 clean test episodes: Full SR for pick_place,
+Stacking SR for stack, the Task Score beside both. Training seed s draws its own 50 demos
+(world.tasks.training_seeds), and every cell of seed s shares them: the pairs are exact.
+The run order is seed by seed, so a stopped table still pairs; a rerun skips the runs on record
+and resumes an interrupted one from its checkpoint. One run at a time: two 2-thread torch
+processes on 2 cores spin-wait on each other.
+
+The headline is the seed-level t-interval of the per-seed differences (cac - baseline per task
+and init; pretrained - scratch for cac), the seed count fixed in advance (SEEDS).
+"""
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from ablation import fmt_interval, seed_t_interval  # noqa: E402
+from checkpoint import git_commit  # noqa: E402
+from progress import machine_line  # noqa: E402
+from world.tasks import TEST_SEED0, VAL_SEED0  # noqa: E402
+
+DEMOS, SEEDS, EPISODES = 50, 5, 200
+TASKS, VARIANTS, INITS = ("pick_place", "stack"), ("cac", "baseline"), ("scratch", "pretrained")
+METRIC = {"stack": "Stacking SR", "pick_place": "Full SR"}
+# The step budget is the recipe's one choice, made on validation seeds by the rule written in
+# docs/EXPERIMENTS.md before the first result: candidates, and the one chosen (None: not yet).
+CANDIDATE_STEPS, VAL_SEEDS, VAL_EPISODES = (1000, 2000), 2, 100
+STEPS = None
+
+
+def table_runs(steps, seeds=SEEDS, inits=INITS):
+    """(name, train.py flags) of the table, seed by seed."""
+    return [(f"{task}/{variant}/{init}/s{s}", ["--task", task, "--variant", variant, "--seed", str(s),
+                                               "--demos", str(DEMOS), "--steps", str(steps), "--vlm-init", init])
+            for s in range(seeds) for init in inits for task in TASKS for variant in VARIANTS]
+
+
+def validation_runs():
+    """(name, train.py flags) of the step-budget choice: every candidate on both tasks and variants."""
+    return [(f"steps{n}/{task}/{variant}/s{s}", ["--task", task, "--variant", variant, "--seed", str(s),
+                                                "--demos", str(DEMOS), "--steps", str(n)])
+            for s in range(VAL_SEEDS) for n in CANDIDATE_STEPS for task in TASKS for variant in VARIANTS]
+
+
+def run_one(name, flags, args, records):
+    """Train (timed) and evaluate one run; append its record to `records` and save them atomically."""
+    out = os.path.join(args.runs, name.replace("/", "_"))
+    train = [sys.executable, "train.py", *flags, "--out", out, "--data", args.data, "--eval-episodes", "0",
+             *args.train_args.split()] + (["--resume"] if os.path.exists(out) else [])
+    t0 = time.time()
+    subprocess.run(train, cwd=args.code, check=True)
+    minutes = (time.time() - t0) / 60
+    ckpt = next(os.path.join(out, d, "ckpt.pt") for d in sorted(os.listdir(out)) if os.path.isdir(os.path.join(out, d)))
+    subprocess.run([sys.executable, "eval.py", "--checkpoint", ckpt, "--episodes", str(args.episodes),
+                    "--seed", str(args.seed0), "--out", out], cwd=args.code, check=True)
+    with open(os.path.join(out, "eval_clean.json")) as f:
+        row = json.load(f)[0]
+    parts, given = name.split("/"), train[2:]
+    last = lambda flag, default: given[len(given) - 1 - given[::-1].index(flag) + 1] if flag in given else default
+    records.append({"run": name, "task": row["task"], "variant": row["variant"], "seed": int(parts[-1][1:]),
+                    "init": last("--vlm-init", "scratch"), "steps": int(last("--steps", 0)),
+                    "demos": int(last("--demos", 1000)), "episodes": row["episodes"],
+                    "seed0": args.seed0, "success": row["success"], "task_score": row["task_score"],
+                    "outcomes": [bool(o["success"]) for o in row["outcomes"]], "train_minutes": round(minutes, 2),
+                    "commit": git_commit(args.code), "train_args": args.train_args, "machine": machine_line(0.3)})
+    tmp = args.results + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(records, f, indent=0)
+    os.replace(tmp, args.results)
+
+
+def outcomes(records, **match):
+    """{training seed: 0/1 outcomes} of the records that match every key=value."""
+    return {r["seed"]: np.array(r["outcomes"], float) for r in records if all(r[k] == v for k, v in match.items())}
+
+
+def analyse(records):
+    """The table (per cell: mean success over seeds with its t-interval, Task Score, train.py
+    minutes) and the paired differences at the table's step budget; returns Markdown."""
+    lines = ["| task | init | variant | steps | seeds | success | task score | train.py min |",
+             "|---|---|---|---|---|---|---|---|"]
+    key = lambda r: (r["task"], r["init"], r["variant"], r["steps"])
+    for task, init, variant, steps in sorted({key(r) for r in records}, key=lambda c: (c[0], c[1] != "scratch", c[3], c[2])):
+        rs = [r for r in records if key(r) == (task, init, variant, steps)]
+        per_seed = outcomes(rs)
+        level = seed_t_interval(per_seed, {s: np.zeros(1) for s in per_seed})        # the mean and its t-interval
+        lines.append(f"| {task} | {init} | {variant} | {steps} | {len(rs)} | {METRIC[task]} "
+                     f"{fmt_interval(level).replace('+', '')} | {np.mean([r['task_score'] for r in rs]):.2f} | "
+                     f"{np.mean([r['train_minutes'] for r in rs]):.1f} |")
+    lines += ["", "| comparison | steps | seeds | difference (t-interval over seeds) |", "|---|---|---|---|"]
+    for steps in sorted({r["steps"] for r in records}):
+        for task in TASKS:
+            pairs = [(f"{init}: cac - baseline", dict(init=init, variant="cac"), dict(init=init, variant="baseline"))
+                     for init in INITS] + [("cac: pretrained - scratch", dict(init="pretrained", variant="cac"),
+                                            dict(init="scratch", variant="cac"))]
+            for label, a, b in pairs:
+                d = seed_t_interval(outcomes(records, task=task, steps=steps, **a),
+                                    outcomes(records, task=task, steps=steps, **b))
+                if d:
+                    lines.append(f"| {task}, {label} | {steps} | {d[3]} | {fmt_interval(d)} |")
+    return "\n".join(lines)
+
+
+def choose_steps(records):
+    """The validation rule (docs/EXPERIMENTS.md): the candidate with the highest mean clean success
+    over every (task, variant, seed) run; a tie goes to fewer steps. -> (steps, {steps: mean})."""
+    means = {n: np.mean([r["success"] for r in records if r["steps"] == n]) for n in CANDIDATE_STEPS
+             if any(r["steps"] == n for r in records)}
+    return (max(means, key=lambda n: (round(means[n], 4), -n)) if means else None), means
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--validate", action="store_true", help="the step-budget choice on validation seeds instead")
+    ap.add_argument("--steps", type=int, default=STEPS, help="the table's train.py --steps (default: the validated choice)")
+    ap.add_argument("--seeds", type=int, default=SEEDS, help="training seeds per cell (fixed in advance: 5)")
+    ap.add_argument("--inits", nargs="+", default=list(INITS), choices=INITS, help="VLM inits (train.py --vlm-init)")
+    ap.add_argument("--episodes", type=int, default=None, help=f"clean episodes per run (default {EPISODES}; "
+                                                               f"--validate {VAL_EPISODES})")
+    ap.add_argument("--results", default=None, help="records (default results/fifty_demos[_validation].json)")
+    ap.add_argument("--runs", default=os.path.join(ROOT, "runs", "fifty"), help="run folders")
+    ap.add_argument("--data", default=os.path.join(ROOT, "data"), help="demo and tokenizer caches")
+    ap.add_argument("--code", default=ROOT, help="the checkout whose train.py and eval.py run (its commit is recorded)")
+    ap.add_argument("--train-args", default="", help="extra train.py flags for every run (a tiny config in tests)")
+    ap.add_argument("--max-runs", type=int, default=None, help="stop after this many new runs (the rest next time)")
+    ap.add_argument("--analyse-only", action="store_true", help="print the table from the records; train nothing")
+    args = ap.parse_args(argv)
+    args.results = args.results or os.path.join(ROOT, "results", "fifty_demos_validation.json" if args.validate
+                                                else "fifty_demos.json")
+    args.episodes = args.episodes or (VAL_EPISODES if args.validate else EPISODES)
+    args.seed0 = VAL_SEED0 if args.validate else TEST_SEED0
+    records = json.load(open(args.results)) if os.path.exists(args.results) else []
+    if not args.analyse_only:
+        if not args.validate and args.steps is None:
+            raise SystemExit("no step budget chosen yet: run --validate first (or pass --steps)")
+        runs = validation_runs() if args.validate else table_runs(args.steps, args.seeds, args.inits)
+        todo = [(n, f) for n, f in runs if n not in {r["run"] for r in records}][:args.max_runs]
+        for k, (name, flags) in enumerate(todo):
+            print(f"fifty_demos: run {k + 1}/{len(todo)}: {name}", flush=True)
+            run_one(name, flags, args, records)
+    if args.validate:
+        steps, means = choose_steps(records)
+        print("validation, mean clean success by --steps: " + ", ".join(f"{n}: {m:.1%}" for n, m in means.items())
+              + f"; the rule picks {steps}")
+    print(analyse(records))
+
+
+if __name__ == "__main__":
+    main()

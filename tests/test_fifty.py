@@ -1,0 +1,68 @@
+"""The fifty-demonstration benchmark: its run matrix, its statistics on known records, and one
+tiny run end to end (train.py and eval.py as subprocesses, the record they leave)."""
+import json
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks"))
+import fifty_demos as F  # noqa: E402
+
+from test_ablation import TINY_TRAIN  # noqa: E402
+
+
+def _records(variant, p, init="scratch", seeds=5, n=50, steps=1000, rng=None):
+    rng = rng or np.random.default_rng(0)
+    out = []
+    for s in range(seeds):
+        ok = rng.random(n) < p
+        out.append({"run": f"stack/{variant}/{init}/s{s}", "task": "stack", "variant": variant, "init": init, "seed": s,
+                    "steps": steps, "episodes": n, "success": ok.mean(), "task_score": ok.mean(),
+                    "outcomes": ok.tolist(), "train_minutes": 4.0})
+    return out
+
+
+def test_matrix_pairs_every_cell_of_a_seed_on_its_own_fifty_demos():
+    runs = F.table_runs(1500)
+    assert len(runs) == 2 * 2 * 2 * 5 and len({n for n, _ in runs}) == len(runs)
+    seeds = [int(f[f.index("--seed") + 1]) for _, f in runs]
+    assert seeds == sorted(seeds)                              # seed by seed: a stopped table still pairs
+    assert all(f[f.index("--demos") + 1] == "50" and f[f.index("--steps") + 1] == "1500" for _, f in runs)
+    val = F.validation_runs()
+    assert {int(f[f.index("--steps") + 1]) for _, f in val} == set(F.CANDIDATE_STEPS)
+    assert all("--vlm-init" not in f for _, f in val)          # the recipe is chosen from scratch, for both variants
+
+
+def test_analysis_finds_a_real_gap_and_not_a_fake_one():
+    rng = np.random.default_rng(1)
+    report = F.analyse(_records("cac", 0.9, rng=rng) + _records("baseline", 0.3, rng=rng)
+                       + _records("cac", 0.9, "pretrained", rng=rng) + _records("baseline", 0.9, "pretrained", rng=rng))
+    rows = {ln.split(" | ")[0][2:]: ln for ln in report.splitlines() if ": " in ln and ln.startswith("| stack,")}
+    lo = lambda label: float(rows[label].split("[")[1].split("%")[0])
+    hi = lambda label: float(rows[label].split(", ")[-1].split("%")[0])
+    assert lo("stack, scratch: cac - baseline") > 0                       # 90% against 30%: real
+    assert lo("stack, pretrained: cac - baseline") < 0 < hi("stack, pretrained: cac - baseline")   # the same rate
+    assert lo("stack, cac: pretrained - scratch") < 0 < hi("stack, cac: pretrained - scratch")
+    assert "| stack | scratch | cac | 1000 | 5 | Stacking SR" in report
+
+
+def test_the_validation_rule_takes_the_best_mean_and_breaks_ties_toward_fewer_steps():
+    a = _records("cac", 0.5, steps=1000) + _records("cac", 0.8, steps=2000)
+    assert F.choose_steps(a)[0] == 2000
+    tie = [dict(r, success=0.6) for r in a]
+    assert F.choose_steps(tie)[0] == 1000
+    assert F.choose_steps([])[0] is None
+
+
+def test_one_tiny_run_end_to_end_leaves_a_record_and_a_rerun_skips_it(tmp_path, capsys):
+    results = str(tmp_path / "fifty.json")
+    argv = ["--steps", "2", "--seeds", "1", "--inits", "scratch", "--episodes", "2", "--max-runs", "1",
+            "--runs", str(tmp_path / "runs"), "--data", str(tmp_path / "data"), "--results", results,
+            "--train-args", TINY_TRAIN]
+    F.main(argv)
+    (rec,) = json.load(open(results))
+    assert rec["run"] == "pick_place/cac/scratch/s0" and rec["episodes"] == 2 and rec["seed0"] == 10 ** 6
+    assert rec["demos"] == 2 and rec["steps"] == 2 and len(rec["outcomes"]) == 2 and rec["train_minutes"] > 0
+    F.main(argv[:-2] + ["--train-args", TINY_TRAIN, "--analyse-only"])
+    assert len(json.load(open(results))) == 1 and "| pick_place | scratch | cac | 2 | 1 | Full SR" in capsys.readouterr().out
