@@ -25,8 +25,6 @@ are the robot stage's new parameters and start fresh, as the paper's latent quer
 Shapes: B batch, V cameras (2), H, W image size, L text tokens, D width, N prefix tokens.
 """
 import argparse
-import hashlib
-import inspect
 import json
 import math
 import os
@@ -46,11 +44,9 @@ from runtime import refuse
 from vlm import VLM, VLMConfig, random_shifts, shift_images
 from world import corpus as C
 from world import perturbations as P
-from world import scene
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 CORPUS_SEED0, HELD_OUT_SEED0 = 10 ** 7, 2 * 10 ** 7     # far from every episode seed (world.tasks)
-SHARD = 1000                                            # scenes per cached corpus file
 
 
 @dataclass
@@ -85,58 +81,9 @@ def vlm_config():
 
 
 # ---------------------------------------------------------------- 1. the corpus
-def render_scenes(seeds, perturb="plus", split="train", plus_p=0.8, task=None):
-    """Scenes of `seeds`: corpus scenes (world.corpus.random_scene) or, with a task, that task's
-    own after a reset (the benchmark). -> {images, twins (S, V, H, W, 3) u8, facts [dict]}."""
-    task_scenes = task is not None
-    env = sim_ur7e.UR7eEnv(task or "pick_place", perturb=perturb, split=split, plus_p=plus_p)
-    images, twins, facts = [], [], []
-    for s in seeds:
-        env.reset(int(s))
-        f = C.task_scene(env) if task_scenes else C.random_scene(env, np.random.default_rng([s, 2]))
-        if task_scenes:
-            f["instruction"], f["slots"] = env.instruction, (env.target, env.base_block)
-        images.append(env.render())
-        twins.append(env.clean_twin()["images"])
-        facts.append(f)
-    env.close()
-    return {"images": np.stack(images), "twins": np.stack(twins), "facts": facts}
-
-
-def _shard_worker(job):
-    seeds, plus_p, path = job
-    part = render_scenes(seeds, plus_p=plus_p)
-    np.savez(path + ".tmp.npz", images=part["images"], twins=part["twins"],
-             facts=np.array(json.dumps([{k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in f.items()}
-                                        for f in part["facts"]])))
-    os.replace(path + ".tmp.npz", path)
-    return path
-
-
 def load_or_make_corpus(cfg, data_dir, log):
-    """The corpus, rendered on two processes in cached shards (an interrupted run keeps its shards)."""
-    src = hashlib.sha1(inspect.getsource(C.random_scene).encode() + inspect.getsource(C.free_spot).encode())
-    for module in (P, scene, sim_ur7e):         # what draws and renders a scene, not the grammar
-        with open(module.__file__, "rb") as f:
-            src.update(f.read())
-    key = hashlib.sha1(json.dumps([cfg.plus_p, src.hexdigest()]).encode()).hexdigest()[:10]
-    folder = os.path.join(data_dir, f"pretrain_corpus_{key}")
-    os.makedirs(folder, exist_ok=True)
-    jobs = [(range(CORPUS_SEED0 + i, CORPUS_SEED0 + min(i + SHARD, cfg.scenes)), cfg.plus_p,
-             os.path.join(folder, f"shard_{i // SHARD:04d}.npz")) for i in range(0, cfg.scenes, SHARD)]
-    todo, minutes = [j for j in jobs if not os.path.exists(j[2])], 0.0
-    if todo:
-        t0, ctx = time.time(), torch.multiprocessing.get_context("spawn")
-        bar = Progress("corpus", len(jobs))
-        with ctx.Pool(2) as pool:                                    # one worker per core
-            for n, _ in enumerate(pool.imap_unordered(_shard_worker, todo)):
-                bar.update(len(jobs) - len(todo) + n + 1, f"shards of {SHARD} scenes")
-        minutes = (time.time() - t0) / 60
-        log(f"corpus: rendered {sum(len(j[0]) for j in todo)} scenes in {minutes:.1f} min -> {folder}")
-    parts = []
-    for _, _, path in jobs:
-        with np.load(path) as f:
-            parts.append({"images": f["images"], "twins": f["twins"], "facts": json.loads(str(f["facts"]))})
+    """The corpus (world.corpus.corpus_shards: rendered once on two processes, cached) as tensors."""
+    parts, minutes = C.corpus_shards(cfg.scenes, cfg.plus_p, data_dir, CORPUS_SEED0, log)
     facts = [{k: np.array(v) if k in ("present", "pos") or (k == "basket" and v is not None) else v
               for k, v in f.items()} for p in parts for f in p["facts"]]
     return {"images": torch.from_numpy(np.concatenate([p["images"] for p in parts])),
@@ -287,7 +234,7 @@ def benchmark(vlm, heads, scenes=200):
     for cond in CONDITIONS:
         rng, err, hit, answers = np.random.default_rng(0), [], [], []
         for task in sim_ur7e.TASKS:
-            part = render_scenes(range(HELD_OUT_SEED0, HELD_OUT_SEED0 + scenes // 2), {} if cond == "clean" else {cond: 1.0},
+            part = C.render_scenes(range(HELD_OUT_SEED0, HELD_OUT_SEED0 + scenes // 2), {} if cond == "clean" else {cond: 1.0},
                                  "test", task=task)
             part["images"], part["twins"] = torch.from_numpy(part["images"]), torch.from_numpy(part["twins"])
             for lo in range(0, len(part["facts"]), 50):

@@ -24,7 +24,7 @@ TINY_VLM = dict(width=32, layers=1)
 
 @pytest.fixture(scope="module")
 def scenes():
-    part = PT.render_scenes(range(PT.CORPUS_SEED0, PT.CORPUS_SEED0 + 12))
+    part = C.render_scenes(range(PT.CORPUS_SEED0, PT.CORPUS_SEED0 + 12))
     return {"images": torch.from_numpy(part["images"]), "twins": torch.from_numpy(part["twins"]), "facts": part["facts"]}
 
 

@@ -18,8 +18,14 @@ camera sees the table (image left is world -y).
 Shapes: S scenes, V cameras (2), H, W image size; a scene's facts hold 4 block slots in
 COLOURS order.
 """
+import hashlib
+import inspect
 import itertools
+import json
 import math
+import multiprocessing
+import os
+import time
 
 import mujoco
 import numpy as np
@@ -28,6 +34,7 @@ from world import perturbations as P
 from world import tasks as T
 from world.scene import BASKET_IN, COLOURS, FINGER_OPEN, HALF, PARK
 
+SHARD = 1000                                 # scenes per cached corpus file
 NAMES = tuple(COLOURS)                       # block slot i is colour NAMES[i]
 TABLE_X, TABLE_Y = (0.30, 0.64), (-0.28, 0.28)   # the whole table the arm reaches and the front camera sees
 NOUNS = ("block", "piece", "box")
@@ -221,3 +228,65 @@ def _question(f, a, others, rng):
         return (f"is {refer(f, a, rng, False)} on {refer(f, b, rng, False)}",
                 f"is the {c} block on the {NAMES[b]} block", "yes" if f["below"][a] == NAMES[b] else "no")
     return f"what colour is {refer(f, a, rng)}", f"what colour is the {c} block", c
+
+
+# ---------------------------------------------------------------- rendering and caching the corpus
+def render_scenes(seeds, perturb="plus", split="train", plus_p=0.8, task=None):
+    """Scenes of `seeds`: corpus scenes (random_scene) or, with a task, that task's own after a
+    reset (pretrain.py's benchmark). -> {images, twins (S, V, H, W, 3) u8, facts [dict]}."""
+    import sim_ur7e                       # the env sits on top of world/: imported where it is used
+    task_scenes = task is not None
+    env = sim_ur7e.UR7eEnv(task or "pick_place", perturb=perturb, split=split, plus_p=plus_p)
+    images, twins, facts = [], [], []
+    for s in seeds:
+        env.reset(int(s))
+        f = task_scene(env) if task_scenes else random_scene(env, np.random.default_rng([s, 2]))
+        if task_scenes:
+            f["instruction"], f["slots"] = env.instruction, (env.target, env.base_block)
+        images.append(env.render())
+        twins.append(env.clean_twin()["images"])
+        facts.append(f)
+    env.close()
+    return {"images": np.stack(images), "twins": np.stack(twins), "facts": facts}
+
+
+def _shard_worker(job):
+    seeds, plus_p, path = job
+    part = render_scenes(seeds, plus_p=plus_p)
+    np.savez(path + ".tmp.npz", images=part["images"], twins=part["twins"],
+             facts=np.array(json.dumps([{k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in f.items()}
+                                        for f in part["facts"]])))
+    os.replace(path + ".tmp.npz", path)
+    return path
+
+
+def corpus_shards(scenes, plus_p, data_dir, seed0, log=print):
+    """The corpus's `scenes` scenes from seed `seed0` on, in shards of SHARD rendered on two
+    processes and cached under data_dir (an interrupted run keeps its shards; the folder's key
+    hashes what draws and renders a scene, not the grammar, which is drawn per step).
+    -> ([{images, twins, facts}] per shard, minutes spent rendering)."""
+    import sim_ur7e
+    from world import scene
+    src = hashlib.sha1(inspect.getsource(random_scene).encode() + inspect.getsource(free_spot).encode())
+    for module in (P, scene, sim_ur7e):
+        with open(module.__file__, "rb") as f:
+            src.update(f.read())
+    key = hashlib.sha1(json.dumps([plus_p, src.hexdigest()]).encode()).hexdigest()[:10]
+    folder = os.path.join(data_dir, f"pretrain_corpus_{key}")
+    os.makedirs(folder, exist_ok=True)
+    jobs = [(range(seed0 + i, seed0 + min(i + SHARD, scenes)), plus_p, os.path.join(folder, f"shard_{i // SHARD:04d}.npz"))
+            for i in range(0, scenes, SHARD)]
+    todo, minutes = [j for j in jobs if not os.path.exists(j[2])], 0.0
+    if todo:
+        from progress import Progress
+        t0, bar = time.time(), Progress("corpus", len(jobs))
+        with multiprocessing.get_context("spawn").Pool(2) as pool:          # one worker per core
+            for n, _ in enumerate(pool.imap_unordered(_shard_worker, todo)):
+                bar.update(len(jobs) - len(todo) + n + 1, f"shards of {SHARD} scenes")
+        minutes = (time.time() - t0) / 60
+        log(f"corpus: rendered {sum(len(j[0]) for j in todo)} scenes in {minutes:.1f} min -> {folder}")
+    parts = []
+    for _, _, path in jobs:
+        with np.load(path) as f:
+            parts.append({"images": f["images"], "twins": f["twins"], "facts": json.loads(str(f["facts"]))})
+    return parts, minutes
