@@ -323,39 +323,46 @@ def pretrain_table():
                                "(`language`: an instruction of its test wordings); figure: results/pretrain_pretrained.png.*")
 
 
+# Stage one's variants on validation (ablation.LEVERS), each paired with scratch ("plus") on its seeds.
+PRE_KINDS = {"pretrained": "pretrained/ (the shipped recipe)", "pre_global_norm": "+ global token normalised",
+             "pre_no_invariance": "no invariance term", "pre_no_answer": "no question term",
+             "pre_no_ground": "no grounding term"}
+
+
 def pretrain_val_table():
-    """Validation pairs of cac from the pretrained VLM against scratch (ablation.py --levers: its
-    `pretrained` and `plus` runs, one commit, the same training seeds and episodes)."""
+    """Validation pairs of cac from each stage-one VLM against scratch (ablation.py --levers: the
+    PRE_KINDS runs and `plus`, the same training seeds and episodes; the scratch path is the same
+    code at every commit named)."""
     records = [r for r in (load("levers.json") if os.path.exists(os.path.join(ROOT, "results", "levers.json")) else [])
-               if r["variant"] == "cac" and r["kind"] in ("plus", "pretrained")]
-    at = {r["commit"] for r in records if r["kind"] == "pretrained"}        # pairs within one commit
-    records = [r for r in records if r["commit"] in at]
-    if not records:
-        return "*No validation pair of pretrained and scratch is recorded yet.*"
+               if r["variant"] == "cac" and r["kind"] in ("plus", *PRE_KINDS)]
     per = {c: table(records, c) for c in SUITE}
     cols = ["Clean", *DIMENSIONS, "Avg.", "Unseen words", "Grounding"]
-    lines = ["| task (cac) | seeds | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
-    notes = []
+    lines = ["| task (cac) | init | seeds | " + " | ".join(cols) + " |", "|---|---|---|" + "---|" * len(cols)]
+    notes, commits = [], set()
     for task in sorted({r["task"] for r in records}):
-        old, new = (task, "cac", "plus"), (task, "cac", "pretrained")
-        both = set(seed_outcomes(per, old, "Avg.")) & set(seed_outcomes(per, new, "Avg."))    # paired seeds only
-        if not both:
-            continue
-        mean = lambda key, c: np.mean([v.mean() for s, v in seed_outcomes(per, key, c).items() if s in both])
-        cell = lambda c: f"{mean(old, c):.0%} -> {mean(new, c):.0%}"
-        lines.append(f"| {task} | {len(both)} | " + " | ".join(f"**{cell(c)}**" if c == "Avg." else cell(c)
-                                                               for c in cols) + " |")
-        a, b = (seed_outcomes(per, (task, "cac", k), "Avg.") for k in ("pretrained", "plus"))
-        if set(a) & set(b):
-            boot = paired_difference(a, b)
-            notes.append(f"{task} pretrained - scratch, Avg.: {fmt_interval(seed_t_interval(a, b))} over "
-                         f"{boot[3]} paired seed(s) (bootstrap over seeds and episodes [{boot[1]:+.1%}, {boot[2]:+.1%}])")
-    commits = ", ".join(sorted({r["commit"] for r in records}))
+        old = (task, "cac", "plus")
+        for kind, label in PRE_KINDS.items():
+            new = (task, "cac", kind)
+            both = set(seed_outcomes(per, old, "Avg.")) & set(seed_outcomes(per, new, "Avg."))    # paired seeds only
+            if not both:
+                continue
+            commits |= {r["commit"] for r in records if r["task"] == task and r["kind"] in ("plus", kind)
+                        and r["seed"] in both}
+            mean = lambda key, c: np.mean([v.mean() for s, v in seed_outcomes(per, key, c).items() if s in both])
+            cell = lambda c: f"{mean(old, c):.0%} -> {mean(new, c):.0%}"
+            lines.append(f"| {task} | {label} | {', '.join(f's{s}' for s in sorted(both))} | "
+                         + " | ".join(f"**{cell(c)}**" if c == "Avg." else cell(c) for c in cols) + " |")
+            a, b = (seed_outcomes(per, (task, "cac", k), "Avg.") for k in (kind, "plus"))
+            if len(both) > 1:
+                boot = paired_difference(a, b)
+                notes.append(f"{task}, {label} - scratch, Avg.: {fmt_interval(seed_t_interval(a, b))} over "
+                             f"{boot[3]} paired seeds (bootstrap over seeds and episodes [{boot[1]:+.1%}, {boot[2]:+.1%}])")
     if len(lines) == 2:
         return "*No validation pair of pretrained and scratch is recorded yet.*"
-    return "\n".join(lines) + "\n\n" + "; ".join(notes) + (
-        f". *Scratch -> pretrained; validation seeds (5 x 10^5), 100 episodes per condition, at {commits}: `python benchmarks/ablation.py "
-        "--levers TASK --only TASK/cac/pretrained` and `--only TASK/cac/plus` (results/levers.json).*")
+    return "\n".join(lines) + "\n\n" + "".join(n + "; " for n in notes) + (
+        f"*scratch -> pretrained; validation seeds (5 x 10^5), 100 episodes per condition, at {', '.join(sorted(commits))}: "
+        "`python benchmarks/ablation.py --levers TASK --only TASK/cac/KIND` (KIND: `plus` for scratch, or a stage-one "
+        "lever; results/levers.json).*")
 
 
 BLOCKS = {"clean": clean_table, "comparison": comparison_table, "params": params_line,
