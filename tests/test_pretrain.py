@@ -166,3 +166,16 @@ def test_pretrain_command_at_tiny_size(tmp_path):
     r = subprocess.run([sys.executable, cmd[1], "--eval", "--out", out, "--eval-scenes", "2"], cwd=str(tmp_path),
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0 and os.path.exists(tmp_path / "results" / "pretrain_pre.png"), r.stderr[-2000:]
+
+
+def test_feature_probe_reads_what_features_hold_and_not_what_they_lack():
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import feature_probe
+    g = torch.Generator().manual_seed(0)
+    feats, w = torch.randn(3000, 24, generator=g), torch.randn(24, 3, generator=g)
+    y = feats @ w
+    y = (y - y.mean(0)) / y.std(0)
+    held = feature_probe.probe(feats[:2500], y[:2500], feats[2500:], y[2500:], steps=600)
+    blind = feature_probe.probe(torch.randn(2500, 24, generator=g), y[:2500], torch.randn(500, 24, generator=g), y[2500:],
+                                steps=600)
+    assert held.mean() < 0.05 and blind.mean() > 0.9               # linear in the features: found; noise: the constant
