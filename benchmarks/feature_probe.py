@@ -100,6 +100,7 @@ def main(argv=None):
     rows = []
     for name, vlm in vlms(args):
         err = probe(summaries(vlm, data, tr), y[tr], summaries(vlm, data, te), y[te], args.steps)
+        name = name if name in ("untrained", "pretrained") else os.path.relpath(name, ROOT)    # no machine paths
         rows.append({"vlm": name, "mse": float(err.mean()), "per_target": [round(float(e), 3) for e in err]})
         print(f"{name:40s} probe MSE {err.mean():.3f}  (xy of block {err[:2].mean():.2f}, of goal {err[2:4].mean():.2f}, "
               f"block - TCP {err[4:7].mean():.2f}, yaw {err[7:].mean():.2f})", flush=True)
