@@ -27,7 +27,7 @@ FORMAT = "nanovla-2"      # checkpoints of another format are refused, with the 
 # the command line. A checkpoint or a results record holding one at that value reads as made by
 # this code; any other value was made by code this is not.
 RETIRED_CONFIG = {"PolicyConfig": {"align_twin": False, "summary_consistency_weight": 0.0},
-                  "VLMConfig": {"spread": False, "word_pieces": 0}}
+                  "VLMConfig": {"spread": False, "word_pieces": 0, "global_norm": False}}
 RETIRED_FLAGS = {"align_twin": False, "summary_consistency": 0.0, "word_pieces": 0, "word_unk": 0.0,
                  "trust_gate": False, "reword": 0.0, "optimizer": "adamw", "schedule": "cosine", "ema": 0.999,
                  "heads": 4, "mlp_ratio": 2, "stem": [8, 16, 32], "norm_quantile": 0.01}
@@ -151,7 +151,8 @@ def pretrained_config(folder):
         with open(os.path.join(folder, "config.json")) as f:
             d = json.load(f)
         assert d["format"] == VLM_FORMAT
-        return VLMConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["vlm"].items()})
+        vlm = without_retired(d["vlm"], RETIRED_CONFIG["VLMConfig"])
+        return VLMConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in vlm.items()})
     except (OSError, ValueError, KeyError, TypeError, AssertionError) as e:
         raise ValueError(f"{folder} holds no pretrained VLM this code reads ({type(e).__name__}: {e})") from None
 

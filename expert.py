@@ -359,16 +359,10 @@ class CACPolicy(nn.Module):
         return self._queue.popleft()
 
 
-# Config fields added after checkpoints were written, with the value that gives the code those
-# checkpoints were made by: a stored config without one reads as that value.
-ADDED_FIELDS = {"VLMConfig": {"global_norm": False}}
-
-
 def policy_config(d):
-    """A stored config dict -> PolicyConfig. Every field must be there (or be one of ADDED_FIELDS),
-    and no other: a config from other code would otherwise load under today's defaults, silently changed."""
+    """A stored config dict -> PolicyConfig. Every field must be there, and no other: a config from
+    other code would otherwise load under today's defaults, silently changed."""
     tup = lambda x: {k: tuple(v) if isinstance(v, list) else v for k, v in x.items()}
-    d = {**d, "vlm": {**ADDED_FIELDS["VLMConfig"], **d.get("vlm", {})}}
     for cls, got in ((PolicyConfig, d), (VLMConfig, d.get("vlm", {}))):
         want = set(cls.__dataclass_fields__)
         if set(got) != want:

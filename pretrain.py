@@ -64,9 +64,6 @@ class PretrainConfig:
     # the questions' answer priors and the invariance (ignore the image, and the twins agree) are
     # both easier than seeing, and their gradients hold the features where seeing never starts.
     mix_from: int = 2000
-    # The VLM's global token through a LayerNorm (vlm.VLMConfig.global_norm): the stage's heads read
-    # the summary part by part, scale-free, and without the norm that token grew to ~10^4.
-    global_norm: bool = False
     seed: int = 0
 
 
@@ -75,13 +72,12 @@ HELP = {"scenes": "corpus scenes, rendered once and cached in --data", "steps": 
         "plus_p": "the chance each plus dimension is on in a corpus scene, from its training slices",
         "ground": "weight of the grounding term (0 = off)", "answer": "weight of the question term (0 = off)",
         "invariance": "weight of the twin invariance term (0 = off)",
-        "mix_from": "steps of grounding alone before the question and invariance terms join", "seed": "init and batches",
-        "global_norm": "normalise the VLM's global token (train.py --vlm-init then builds the policy so)"}
+        "mix_from": "steps of grounding alone before the question and invariance terms join", "seed": "init and batches"}
 
 
-def vlm_config(cfg):
+def vlm_config():
     """The policy's VLM (train.py's defaults) with the corpus's tokenizer; no robot heads."""
-    return VLMConfig(vocab=tuple(C.vocabulary()), ground_dim=0, global_norm=cfg.global_norm)
+    return VLMConfig(vocab=tuple(C.vocabulary()), ground_dim=0)
 
 
 # ---------------------------------------------------------------- 1. the corpus
@@ -187,7 +183,7 @@ def optimizer(vlm, heads, cfg):
 def train(cfg, corpus, ckpt_path, resume, log):
     """AdamW on the mix, checkpointed atomically every 500 steps; -> (vlm, heads, minutes)."""
     torch.manual_seed(cfg.seed)
-    vlm, heads = VLM(vlm_config(cfg)), Heads(VLMConfig.width)
+    vlm, heads = VLM(vlm_config()), Heads(VLMConfig.width)
     opt, step, minutes = optimizer(vlm, heads, cfg), 0, 0.0
     g, rng = torch.Generator().manual_seed(cfg.seed), np.random.default_rng(cfg.seed)
     if resume:
@@ -285,9 +281,7 @@ def parse_args(argv=None):
     p.error = refuse
     d = PretrainConfig()
     for f in fields(PretrainConfig):
-        kind = {"action": argparse.BooleanOptionalAction} if isinstance(getattr(d, f.name), bool) else \
-            {"type": type(getattr(d, f.name))}
-        p.add_argument("--" + f.name.replace("_", "-"), **kind, default=getattr(d, f.name),
+        p.add_argument("--" + f.name.replace("_", "-"), type=type(getattr(d, f.name)), default=getattr(d, f.name),
                        help=f"{HELP[f.name]} (default {getattr(d, f.name)})")
     p.add_argument("--out", default=os.path.join(HERE, "pretrained"), help="folder for the weights and their card")
     p.add_argument("--data", default="data", help="cache folder for the corpus")

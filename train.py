@@ -144,13 +144,11 @@ def init_folder(args):
 
 
 def vlm_config(args, ground_dim):
-    """The VLM's config from the flags; a pretrained VLM (--vlm-init) fixes the tokenizer's vocabulary
-    and whether the global token is normalised."""
-    theirs = None if args.vlm_init == "scratch" else pretrained_config(init_folder(args))
+    """The VLM's config from the flags; a pretrained VLM (--vlm-init) fixes the tokenizer's vocabulary."""
+    vocab = tuple(tasks.instruction_vocabulary(args.task)) if args.vlm_init == "scratch" else \
+        pretrained_config(init_folder(args)).vocab
     return VLMConfig(width=args.width, layers=args.layers, film=not args.no_film, patch=args.patch,
-                     image_norm=args.image_norm, ground_dim=ground_dim if args.ground_weight > 0 else 0,
-                     vocab=tuple(tasks.instruction_vocabulary(args.task)) if theirs is None else theirs.vocab,
-                     global_norm=False if theirs is None else theirs.global_norm)
+                     image_norm=args.image_norm, vocab=vocab, ground_dim=ground_dim if args.ground_weight > 0 else 0)
 
 
 def build_policy(args, data, device, log=print):

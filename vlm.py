@@ -32,10 +32,6 @@ class VLMConfig:
     # One extra token per camera: the whole stem map, flattened, through one Linear. Its
     # position-specific weights learn "where is the block" faster than attention over patches.
     global_token: bool = True
-    # A LayerNorm on that global token, as vit_ln is on the patch tokens. Without it nothing bounds
-    # its scale: stage one's scale-free heads let it grow to ~10^4 (docs/EXPERIMENTS.md), where the
-    # blocks can no longer change it and a joint LayerNorm over the summary reads nothing else.
-    global_norm: bool = False
     # FiLM (arXiv 1709.07871; RT-1, arXiv 2212.06817): the instruction scales and shifts every
     # stem channel, so the image features already say where *the named* block is.
     film: bool = True
@@ -182,7 +178,6 @@ class VLM(nn.Module):
         self.patchify = nn.Conv2d(c_in, D, rest, rest)          # stem map -> one token per patch
         side = cfg.image_size // 2 ** len(cfg.stem)
         self.global_in = nn.Linear(c_in * side * side, D) if cfg.global_token else None
-        self.global_ln = nn.LayerNorm(D) if cfg.global_token and cfg.global_norm else None
         self.patch_pos = nn.Parameter(torch.randn(P, D) * 0.02)
         self.cam_emb = nn.Parameter(torch.randn(cfg.n_cams, 1, D) * 0.02)
         self.vit = nn.ModuleList([Block(D, cfg.heads, cfg.gelu, cfg.mlp_ratio) for _ in range(cfg.vit_layers)])
@@ -209,8 +204,7 @@ class VLM(nn.Module):
             x, _ = blk(x)
         x = self.vit_ln(x)
         if self.global_in is not None:
-            g = self.global_in(feat.flatten(1))                                           # (B*V, D)
-            x = torch.cat([x, g[:, None] if self.global_ln is None else self.global_ln(g)[:, None]], 1)  # (B*V, P+1, D)
+            x = torch.cat([x, self.global_in(feat.flatten(1))[:, None]], 1)            # (B*V, P+1, D)
         x = x.reshape(B, V, -1, self.cfg.width) + self.cam_emb                            # (B, V, P(+1), D)
         return x.reshape(B, -1, self.cfg.width)
 

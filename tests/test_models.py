@@ -219,24 +219,9 @@ def test_a_config_from_other_code_is_refused_not_filled_with_defaults():
     old["vlm"]["word_pieces"] = 3
     with pytest.raises(ValueError, match="word_pieces"):
         config_from_json(json.dumps({"policy": old}))
-    # A field added later: a config written before it reads as the code it was made by.
-    before = asdict(PolicyConfig(vlm=tiny_vlm()))
-    del before["vlm"]["global_norm"]
-    assert config_from_json(json.dumps({"policy": before})).vlm.global_norm is False
-
-
-def test_global_norm_bounds_the_global_token_whatever_the_scale_of_its_weights():
-    torch.manual_seed(0)
-    images, text = torch.randint(0, 255, (2, 2, 64, 64, 3), dtype=torch.uint8), torch.ones(2, 8, dtype=torch.long)
-    for norm in (False, True):
-        vlm = VLM(tiny_vlm(global_norm=norm)).eval()
-        part = lambda: vlm(images, text, torch.zeros(2, 1))["summary"][:, :vlm.cfg.width].norm(dim=-1)
-        before = part()
-        with torch.no_grad():
-            vlm.global_in.weight.mul_(1000)
-            vlm.global_in.bias.mul_(1000)
-        ratio = (part() / before).min().item()
-        assert (ratio < 2) if norm else (ratio > 10), (norm, ratio)    # the token's scale reaches the summary unless normed
+    old["vlm"].update(word_pieces=0, global_norm=True)       # stage one's rejected global-token norm, on
+    with pytest.raises(ValueError, match="global_norm"):
+        config_from_json(json.dumps({"policy": old}))
 
 
 def test_policy_does_not_change_the_callers_config():

@@ -128,10 +128,8 @@ def test_loading_takes_exactly_the_shared_parameters_and_refuses_a_mismatch(tmp_
 
 def test_train_fine_tunes_from_a_pretrained_folder_and_refuses_a_wrong_shape(tmp_path):
     """--vlm-init FOLDER: the run starts from its weights (logged, and in the run's settings), and
-    a folder of another shape is one line, exit 2, before any demo is made. The folder's
-    global_norm (pretrain.py --global-norm) builds the policy's VLM alike."""
-    torch.manual_seed(0)
-    vlm = VLM(VLMConfig(vocab=tuple(C.vocabulary()), ground_dim=0, global_norm=True, **TINY_VLM))
+    a folder of another shape is one line, exit 2, before any demo is made."""
+    vlm, _, _ = tiny_models()
     folder = str(tmp_path / "pre")
     CK.save_pretrained(vlm, folder, {})
     tiny = ["--task", "stack", "--demos", "2", "--oat-steps", "5", "--batch-size", "4", "--width", "32", "--layers",
@@ -144,7 +142,6 @@ def test_train_fine_tunes_from_a_pretrained_folder_and_refuses_a_wrong_shape(tmp
     ck = torch.load(tmp_path / "o" / "stack_cac" / "ckpt.pt", weights_only=True)
     meta = json.loads(ck["config"])
     assert meta["run"]["vlm_init"] == folder and tuple(meta["policy"]["vlm"]["vocab"]) == tuple(C.vocabulary())
-    assert meta["policy"]["vlm"]["global_norm"] is True and "vlm.global_ln.weight" in ck["model"]
 
 
 def test_pretrain_command_at_tiny_size(tmp_path):
