@@ -72,7 +72,9 @@ def run_one(name, flags, args, records):
     with open(os.path.join(out, "eval_clean.json")) as f:
         row = json.load(f)[0]
     parts, given = name.split("/"), train[2:]
-    last = lambda flag, default: given[len(given) - 1 - given[::-1].index(flag) + 1] if flag in given else default
+    def last(flag, default):          # the value train.py used: its last occurrence (--train-args may override)
+        at = [i for i, a in enumerate(given) if a == flag]
+        return given[at[-1] + 1] if at else default
     records.append({"run": name, "task": row["task"], "variant": row["variant"], "seed": int(parts[-1][1:]),
                     "init": last("--vlm-init", "scratch"), "steps": int(last("--steps", 0)),
                     "demos": int(last("--demos", 1000)), "episodes": row["episodes"],
