@@ -38,9 +38,12 @@ from world.tasks import TEST_SEED0, VAL_SEED0  # noqa: E402
 DEMOS, SEEDS, EPISODES = 50, 5, 200
 TASKS, VARIANTS, INITS = ("pick_place", "stack"), ("cac", "baseline"), ("scratch", "pretrained")
 METRIC = {"stack": "Stacking SR", "pick_place": "Full SR"}
-# The step budget is the recipe's one choice, made on validation seeds by the rule written in
-# docs/EXPERIMENTS.md before the first result: candidates, and the one chosen (None: not yet).
-CANDIDATE_STEPS, VAL_SEEDS, VAL_EPISODES = (1000, 2000), 2, 100
+# The step budget is the recipe's one choice, made on validation seeds by the rules written in
+# docs/EXPERIMENTS.md before their first results: round one's candidates; round two's, which
+# runs seed 0 first and seed 1 only past a gate (GATE_POINTS over round one's best on the same
+# seed-0 runs); and the budget chosen (None: not yet).
+ROUND_ONE, ROUND_TWO, GATE_POINTS = (1000, 2000), (6000,), 0.10
+CANDIDATE_STEPS, VAL_SEEDS, VAL_EPISODES = ROUND_ONE + ROUND_TWO, 2, 100
 STEPS = None
 
 
@@ -51,11 +54,25 @@ def table_runs(steps, seeds=SEEDS, inits=INITS):
             for s in range(seeds) for init in inits for task in TASKS for variant in VARIANTS]
 
 
-def validation_runs():
-    """(name, train.py flags) of the step-budget choice: every candidate on both tasks and variants."""
-    return [(f"steps{n}/{task}/{variant}/s{s}", ["--task", task, "--variant", variant, "--seed", str(s),
-                                                "--demos", str(DEMOS), "--steps", str(n)])
-            for s in range(VAL_SEEDS) for n in CANDIDATE_STEPS for task in TASKS for variant in VARIANTS]
+def validation_runs(records=()):
+    """(name, train.py flags) of the step-budget choice: round one's candidates on both tasks,
+    variants and validation seeds, then round two's seed-0 runs, and their seed-1 runs only for a
+    candidate that passed the gate on the records so far."""
+    run = lambda n, s: [(f"steps{n}/{task}/{variant}/s{s}", ["--task", task, "--variant", variant, "--seed", str(s),
+                                                            "--demos", str(DEMOS), "--steps", str(n)])
+                        for task in TASKS for variant in VARIANTS]
+    runs = [r for s in range(VAL_SEEDS) for n in ROUND_ONE for r in run(n, s)]
+    runs += [r for n in ROUND_TWO for r in run(n, 0)]
+    return runs + [r for n in ROUND_TWO if gate(records, n) for s in range(1, VAL_SEEDS) for r in run(n, s)]
+
+
+def gate(records, n):
+    """Round two's gate: candidate n's mean clean success over its 4 seed-0 runs beats round one's
+    best mean over the same 4 seed-0 runs by GATE_POINTS. False while any of them is missing."""
+    seed0 = lambda m: [r["success"] for r in records if r["steps"] == m and r["seed"] == 0]
+    if any(len(seed0(m)) < len(TASKS) * len(VARIANTS) for m in (*ROUND_ONE, n)):
+        return False
+    return np.mean(seed0(n)) >= max(np.mean(seed0(m)) for m in ROUND_ONE) + GATE_POINTS - 1e-9
 
 
 def run_one(name, flags, args, records):
@@ -120,11 +137,15 @@ def analyse(records):
 
 
 def choose_steps(records):
-    """The validation rule (docs/EXPERIMENTS.md): the candidate with the highest mean clean success
-    over every (task, variant, seed) run; a tie goes to fewer steps. -> (steps, {steps: mean})."""
+    """The validation rule (docs/EXPERIMENTS.md): among the candidates with all their runs (every
+    task, variant and validation seed; a round-two candidate that failed its gate has only seed 0's
+    and does not compete), the highest mean clean success; a tie goes to fewer steps.
+    -> (steps, {steps: mean over every run on record})."""
+    full = len(TASKS) * len(VARIANTS) * VAL_SEEDS
     means = {n: np.mean([r["success"] for r in records if r["steps"] == n]) for n in CANDIDATE_STEPS
              if any(r["steps"] == n for r in records)}
-    return (max(means, key=lambda n: (round(means[n], 4), -n)) if means else None), means
+    complete = {n: m for n, m in means.items() if sum(r["steps"] == n for r in records) >= full}
+    return (max(complete, key=lambda n: (round(complete[n], 4), -n)) if complete else None), means
 
 
 def main(argv=None):
@@ -151,11 +172,15 @@ def main(argv=None):
     if not args.analyse_only:
         if not args.validate and args.steps is None:
             raise SystemExit("no step budget chosen yet: run --validate first (or pass --steps)")
-        runs = validation_runs() if args.validate else table_runs(args.steps, args.seeds, args.inits)
-        todo = [(n, f) for n, f in runs if n not in {r["run"] for r in records}][:args.max_runs]
-        for k, (name, flags) in enumerate(todo):
-            print(f"fifty_demos: run {k + 1}/{len(todo)}: {name}", flush=True)
-            run_one(name, flags, args, records)
+        done = 0
+        while args.max_runs is None or done < args.max_runs:     # the gate can add runs as records come
+            runs = validation_runs(records) if args.validate else table_runs(args.steps, args.seeds, args.inits)
+            todo = [(n, f) for n, f in runs if n not in {r["run"] for r in records}]
+            if not todo:
+                break
+            print(f"fifty_demos: run {done + 1}, {len(todo)} to go: {todo[0][0]}", flush=True)
+            run_one(*todo[0], args, records)
+            done += 1
     if args.validate:
         steps, means = choose_steps(records)
         print("validation, mean clean success by --steps: " + ", ".join(f"{n}: {m:.1%}" for n, m in means.items())

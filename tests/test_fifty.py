@@ -30,7 +30,7 @@ def test_matrix_pairs_every_cell_of_a_seed_on_its_own_fifty_demos():
     assert seeds == sorted(seeds)                              # seed by seed: a stopped table still pairs
     assert all(f[f.index("--demos") + 1] == "50" and f[f.index("--steps") + 1] == "1500" for _, f in runs)
     val = F.validation_runs()
-    assert {int(f[f.index("--steps") + 1]) for _, f in val} == set(F.CANDIDATE_STEPS)
+    assert {int(f[f.index("--steps") + 1]) for _, f in val} == set(F.CANDIDATE_STEPS) == {1000, 2000, 6000}
     assert all("--vlm-init" not in f for _, f in val)          # the recipe is chosen from scratch, for both variants
 
 
@@ -47,12 +47,30 @@ def test_analysis_finds_a_real_gap_and_not_a_fake_one():
     assert "| stack | scratch | cac | 1000 | 5 | Stacking SR" in report
 
 
+def _validation(steps, p, seeds=(0, 1)):
+    """Records of a full validation candidate: every task, variant and seed at success p."""
+    return [{"run": f"steps{steps}/{t}/{v}/s{s}", "task": t, "variant": v, "seed": s, "steps": steps,
+             "success": p} for s in seeds for t in F.TASKS for v in F.VARIANTS]
+
+
 def test_the_validation_rule_takes_the_best_mean_and_breaks_ties_toward_fewer_steps():
-    a = _records("cac", 0.5, steps=1000) + _records("cac", 0.8, steps=2000)
+    a = _validation(1000, 0.5) + _validation(2000, 0.8)
     assert F.choose_steps(a)[0] == 2000
-    tie = [dict(r, success=0.6) for r in a]
-    assert F.choose_steps(tie)[0] == 1000
+    assert F.choose_steps(_validation(1000, 0.6) + _validation(2000, 0.6))[0] == 1000
     assert F.choose_steps([])[0] is None
+    assert F.choose_steps(a + _validation(6000, 0.9, seeds=(0,)))[0] == 2000     # seed 0 alone does not compete
+
+
+def test_round_two_runs_its_second_seed_only_past_the_gate():
+    names = lambda records: {n for n, _ in F.validation_runs(records)}
+    one = _validation(1000, 0.03) + _validation(2000, 0.04)
+    assert {n for n in names(one) if n.startswith("steps6000")} == {f"steps6000/{t}/{v}/s0" for t in F.TASKS
+                                                                  for v in F.VARIANTS}
+    assert not F.gate(one, 6000)                                           # its seed-0 runs not on record yet
+    assert not F.gate(one + _validation(6000, 0.13, seeds=(0,)), 6000)     # +9 points over 4%: stops at seed 0
+    passed = one + _validation(6000, 0.14, seeds=(0,))
+    assert F.gate(passed, 6000) and "steps6000/stack/cac/s1" in names(passed)
+    assert F.choose_steps(passed + _validation(6000, 0.14, seeds=(1,)))[0] == 6000
 
 
 def test_one_tiny_run_end_to_end_leaves_a_record_and_a_rerun_skips_it(tmp_path, capsys):
