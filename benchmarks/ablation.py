@@ -75,7 +75,9 @@ LEVERS = {"plus": [], "no-consistency": ["--consistency", "0"], "p0.2": ["--plus
           "pretrained": ["--vlm-init", "pretrained"],        # stage one (pretrain.py): pretrained against scratch
           # stage one with one term left out: `python pretrain.py --invariance 0 --out runs/pre/no_invariance`
           # (--answer 0; --ground 0 --mix-from 0) in the --code checkout first
-          **{f"pre_no_{t}": ["--vlm-init", f"runs/pre/no_{t}"] for t in ("invariance", "answer", "ground")}}
+          **{f"pre_no_{t}": ["--vlm-init", f"runs/pre/no_{t}"] for t in ("invariance", "answer", "ground")},
+          # the warm-start control: `python benchmarks/shrink_perturb.py pretrained runs/pre/shrink_perturb`
+          "pre_shrink_perturb": ["--vlm-init", "runs/pre/shrink_perturb"]}
 # Rejected on its first seed and gone from the code: "pre_global_norm" (a LayerNorm on the VLM's
 # global token, pretrain.py --global-norm at bda856e, which runs it; results/levers.json).
 

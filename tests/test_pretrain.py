@@ -176,3 +176,23 @@ def test_feature_probe_reads_what_features_hold_and_not_what_they_lack():
     blind = feature_probe.probe(torch.randn(2500, 24, generator=g), y[:2500], torch.randn(500, 24, generator=g), y[2500:],
                                 steps=600)
     assert held.mean() < 0.05 and blind.mean() > 0.9               # linear in the features: found; noise: the constant
+
+
+def test_shrink_perturb_mixes_every_shared_tensor_and_stays_loadable(tmp_path):
+    """The warm-start control (benchmarks/shrink_perturb.py): each shared tensor becomes exactly
+    shrink * pretrained + perturb * the seeded fresh init, and the folder loads like pretrain.py's."""
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    from shrink_perturb import shrink_perturb
+    vlm, _, _ = tiny_models()
+    src, out = str(tmp_path / "src"), str(tmp_path / "out")
+    CK.save_pretrained(vlm, src, {})
+    names = shrink_perturb(src, out, shrink=0.25, perturb=0.5, seed=3)
+    torch.manual_seed(3)
+    fresh = VLM(vlm.cfg).state_dict()
+    robot = VLM(vlm.cfg)
+    assert CK.load_pretrained(robot, out) == names
+    mixed, theirs = robot.state_dict(), vlm.state_dict()
+    for k in names:
+        if theirs[k].is_floating_point():
+            assert torch.allclose(mixed[k], 0.25 * theirs[k] + 0.5 * fresh[k], atol=1e-6), k
+    assert not torch.allclose(mixed["stem.film_text.0.weight"], theirs["stem.film_text.0.weight"])
