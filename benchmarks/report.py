@@ -365,12 +365,34 @@ def pretrain_val_table():
         "lever; results/levers.json).*")
 
 
+def fifty_table():
+    """The fifty-demonstration experiment (benchmarks/fifty_demos.py): the step budget's validation
+    runs by candidate, the rule's choice, and the 5-seed table on test seeds once it has runs."""
+    import fifty_demos as FD
+    val = load("fifty_demos_validation.json") if os.path.exists(os.path.join(ROOT, "results", "fifty_demos_validation.json")) else []
+    cols = [(t, v) for t in FD.TASKS for v in FD.VARIANTS]
+    lines = ["| train.py --steps (50 demos, scratch) | " + " | ".join(f"{t} {v}" for t, v in cols) + " | mean |",
+             "|---" * (len(cols) + 2) + "|"]
+    for n in sorted({r["steps"] for r in val}):
+        cell = lambda t, v: [r["success"] for r in val if (r["steps"], r["task"], r["variant"]) == (n, t, v)]
+        lines.append(f"| {n} | " + " | ".join(f"{np.mean(cell(t, v)):.1%} ({len(cell(t, v))})" if cell(t, v) else "-"
+                                            for t, v in cols) + f" | {np.mean([r['success'] for r in val if r['steps'] == n]):.1%} |")
+    steps, _ = FD.choose_steps(val)
+    note = (f"*Validation: mean clean success (runs) on 100 episodes a run from seed 5 x 10^5, "
+            f"`python benchmarks/fifty_demos.py --validate` (results/fifty_demos_validation.json); the rule "
+            + (f"picks {steps} steps.*" if steps else "has not picked yet (runs still to come).*"))
+    test = load("fifty_demos.json") if os.path.exists(os.path.join(ROOT, "results", "fifty_demos.json")) else []
+    table = FD.analyse(test) + ("\n\n*200 clean test episodes a run from seed 10^6, `python benchmarks/fifty_demos.py`"
+                                " (results/fifty_demos.json).*") if test else "*The 5-seed table on test seeds is still to run.*"
+    return "\n".join(lines) + "\n\n" + note + "\n\n" + table
+
+
 BLOCKS = {"clean": clean_table, "comparison": comparison_table, "params": params_line,
           "speed": speed_table, "speed_history": speed_history_table, "shape_cost": shape_cost_line,
           "decisive": decisive_table, "targets": targets_lines,
           "decisive_comparison": decisive_comparison_table, "chains": chains_table,
           "chains_history": lambda: chains_table(commits=None), "pretrain": pretrain_table,
-          "pretrain_val": pretrain_val_table}
+          "pretrain_val": pretrain_val_table, "fifty": fifty_table}
 # Which blocks each document must hold: README today's figures, EXPERIMENTS the tables of the
 # history that README only sums up (the first matrix, the speed pairs, the targets, every chain run).
 EXPERIMENTS = os.path.join(ROOT, "docs", "EXPERIMENTS.md")
