@@ -136,6 +136,30 @@ def analyse(records):
     return "\n".join(lines)
 
 
+def summary(records):
+    """README's compact table at each step budget on record: per task and init, cac and baseline
+    (the mean over seeds, "k seeds"), cac - baseline with its seed-level t-interval, and cac's
+    pretrained - scratch; -> Markdown."""
+    lines = ["| task | init | steps | cac | baseline | cac - baseline (t 95%, seeds) |", "|---|---|---|---|---|---|"]
+    rate = lambda **m: (lambda o: f"{np.mean([v.mean() for v in o.values()]):.1%} ({len(o)})" if o else "-")(outcomes(records, **m))
+    diffs = []
+    for steps in sorted({r["steps"] for r in records}):
+        for task in TASKS:
+            for init in INITS:
+                if not outcomes(records, task=task, init=init, steps=steps):
+                    continue
+                d = seed_t_interval(outcomes(records, task=task, init=init, steps=steps, variant="cac"),
+                                    outcomes(records, task=task, init=init, steps=steps, variant="baseline"))
+                lines.append(f"| {task} | {init} | {steps} | {rate(task=task, init=init, steps=steps, variant='cac')} | "
+                             f"{rate(task=task, init=init, steps=steps, variant='baseline')} | "
+                             f"{fmt_interval(d) + f', {d[3]}' if d else '-'} |")
+            d = seed_t_interval(outcomes(records, task=task, steps=steps, variant="cac", init="pretrained"),
+                                outcomes(records, task=task, steps=steps, variant="cac", init="scratch"))
+            if d:
+                diffs.append(f"{task} {fmt_interval(d)} ({d[3]} seeds)")
+    return "\n".join(lines) + ("\n\ncac, pretrained - scratch: " + "; ".join(diffs) + "." if diffs else "")
+
+
 def choose_steps(records):
     """The validation rule (docs/EXPERIMENTS.md): among the candidates with all their runs (every
     task, variant and validation seed; a round-two candidate that failed its gate has only seed 0's

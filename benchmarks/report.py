@@ -382,8 +382,10 @@ def fifty_table():
             f"`python benchmarks/fifty_demos.py --validate` (results/fifty_demos_validation.json); the rule "
             + (f"picks {steps} steps.*" if steps else "has not picked yet (runs still to come).*"))
     test = load("fifty_demos.json") if os.path.exists(os.path.join(ROOT, "results", "fifty_demos.json")) else []
-    table = FD.analyse(test) + ("\n\n*200 clean test episodes a run from seed 10^6, `python benchmarks/fifty_demos.py`"
-                                " (results/fifty_demos.json).*") if test else "*The 5-seed table on test seeds is still to run.*"
+    table = FD.summary(test) + ("\n\n*Success (Full SR / Stacking SR, training seeds), 200 clean test episodes a run "
+                                "from seed 10^6: `python benchmarks/fifty_demos.py` (results/fifty_demos.json; "
+                                "`--analyse-only` adds the Task Score and minutes).*") if test else \
+        "*The 5-seed table on test seeds is still to run.*"
     return "\n".join(lines) + "\n\n" + note + "\n\n" + table
 
 

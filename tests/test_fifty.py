@@ -45,6 +45,11 @@ def test_analysis_finds_a_real_gap_and_not_a_fake_one():
     assert lo("stack, pretrained: cac - baseline") < 0 < hi("stack, pretrained: cac - baseline")   # the same rate
     assert lo("stack, cac: pretrained - scratch") < 0 < hi("stack, cac: pretrained - scratch")
     assert "| stack | scratch | cac | 1000 | 5 | Stacking SR" in report
+    short = F.summary(_records("cac", 0.9, rng=rng) + _records("baseline", 0.3, rng=rng)
+                      + _records("cac", 0.3, "pretrained", rng=rng))
+    row = next(ln for ln in short.splitlines() if ln.startswith("| stack | scratch |"))
+    assert "(5)" in row and float(row.split(" | ")[-1].split("[")[1].split("%")[0]) > 0      # README's row: a real gap
+    assert "| stack | pretrained | 1000 |" in short and "pretrained - scratch: stack -" in short
 
 
 def _validation(steps, p, seeds=(0, 1)):
