@@ -169,7 +169,10 @@ def choose_steps(records):
     means = {n: np.mean([r["success"] for r in records if r["steps"] == n]) for n in CANDIDATE_STEPS
              if any(r["steps"] == n for r in records)}
     complete = {n: m for n, m in means.items() if sum(r["steps"] == n for r in records) >= full}
-    return (max(complete, key=lambda n: (round(complete[n], 4), -n)) if complete else None), means
+    pending = [r for r in validation_runs(records) if r[0] not in {x["run"] for x in records}]
+    if pending:                                  # the choice is made once every run the rules ask for is in
+        return None, means
+    return max(complete, key=lambda n: (round(complete[n], 4), -n)), means
 
 
 def main(argv=None):

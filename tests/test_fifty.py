@@ -60,10 +60,12 @@ def _validation(steps, p, seeds=(0, 1)):
 
 def test_the_validation_rule_takes_the_best_mean_and_breaks_ties_toward_fewer_steps():
     a = _validation(1000, 0.5) + _validation(2000, 0.8)
-    assert F.choose_steps(a)[0] == 2000
-    assert F.choose_steps(_validation(1000, 0.6) + _validation(2000, 0.6))[0] == 1000
+    assert F.choose_steps(a)[0] is None                                         # round two not run: no choice yet
+    stopped = _validation(6000, 0.85, seeds=(0,))                               # round two short of its gate
+    assert F.choose_steps(a + stopped)[0] == 2000                               # seed 0 alone does not compete
+    assert F.choose_steps(_validation(1000, 0.6) + _validation(2000, 0.6) + _validation(6000, 0.65, seeds=(0,)))[0] == 1000
     assert F.choose_steps([])[0] is None
-    assert F.choose_steps(a + _validation(6000, 0.9, seeds=(0,)))[0] == 2000     # seed 0 alone does not compete
+    assert F.choose_steps(a + _validation(6000, 0.9, seeds=(0,)))[0] is None    # past the gate: seed 1 to come
 
 
 def test_round_two_runs_its_second_seed_only_past_the_gate():
@@ -75,6 +77,7 @@ def test_round_two_runs_its_second_seed_only_past_the_gate():
     assert not F.gate(one + _validation(6000, 0.13, seeds=(0,)), 6000)     # +9 points over 4%: stops at seed 0
     passed = one + _validation(6000, 0.14, seeds=(0,))
     assert F.gate(passed, 6000) and "steps6000/stack/cac/s1" in names(passed)
+    assert F.choose_steps(passed)[0] is None
     assert F.choose_steps(passed + _validation(6000, 0.14, seeds=(1,)))[0] == 6000
 
 
