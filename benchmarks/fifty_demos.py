@@ -160,6 +160,27 @@ def summary(records):
     return "\n".join(lines) + ("\n\ncac, pretrained - scratch: " + "; ".join(diffs) + "." if diffs else "")
 
 
+def readme_block(val, test):
+    """README's block: the validation runs by step budget (mean clean success, runs), the rule's
+    choice, and the test table (summary) once `test` has records; -> Markdown."""
+    cols = [(t, v) for t in TASKS for v in VARIANTS]
+    lines = ["| train.py --steps (50 demos, scratch) | " + " | ".join(f"{t} {v}" for t, v in cols) + " | mean |",
+             "|---" * (len(cols) + 2) + "|"]
+    for n in sorted({r["steps"] for r in val}):
+        cell = lambda t, v: [r["success"] for r in val if (r["steps"], r["task"], r["variant"]) == (n, t, v)]
+        lines.append(f"| {n} | " + " | ".join(f"{np.mean(cell(t, v)):.1%} ({len(cell(t, v))})" if cell(t, v) else "-"
+                                            for t, v in cols) + f" | {np.mean([r['success'] for r in val if r['steps'] == n]):.1%} |")
+    steps = choose_steps(val)[0]
+    note = ("*Validation: mean clean success (runs) on 100 episodes a run from seed 5 x 10^5, `python "
+            "benchmarks/fifty_demos.py --validate` (results/fifty_demos_validation.json); the rule "
+            + (f"picks {steps} steps.*" if steps else "has not picked yet (runs still to come).*"))
+    table = summary(test) + ("\n\n*Success (Full SR / Stacking SR, training seeds), 200 clean test episodes a run "
+                             "from seed 10^6: `python benchmarks/fifty_demos.py` (results/fifty_demos.json; "
+                             "`--analyse-only` adds the Task Score and minutes).*") if test else \
+        "*The 5-seed table on test seeds is still to run.*"
+    return "\n".join(lines) + "\n\n" + note + "\n\n" + table
+
+
 def choose_steps(records):
     """The validation rule (docs/EXPERIMENTS.md): among the candidates with all their runs (every
     task, variant and validation seed; a round-two candidate that failed its gate has only seed 0's

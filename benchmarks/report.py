@@ -366,27 +366,11 @@ def pretrain_val_table():
 
 
 def fifty_table():
-    """The fifty-demonstration experiment (benchmarks/fifty_demos.py): the step budget's validation
-    runs by candidate, the rule's choice, and the 5-seed table on test seeds once it has runs."""
+    """The fifty-demonstration experiment: its validation and, once it has runs, its test table."""
     import fifty_demos as FD
-    val = load("fifty_demos_validation.json") if os.path.exists(os.path.join(ROOT, "results", "fifty_demos_validation.json")) else []
-    cols = [(t, v) for t in FD.TASKS for v in FD.VARIANTS]
-    lines = ["| train.py --steps (50 demos, scratch) | " + " | ".join(f"{t} {v}" for t, v in cols) + " | mean |",
-             "|---" * (len(cols) + 2) + "|"]
-    for n in sorted({r["steps"] for r in val}):
-        cell = lambda t, v: [r["success"] for r in val if (r["steps"], r["task"], r["variant"]) == (n, t, v)]
-        lines.append(f"| {n} | " + " | ".join(f"{np.mean(cell(t, v)):.1%} ({len(cell(t, v))})" if cell(t, v) else "-"
-                                            for t, v in cols) + f" | {np.mean([r['success'] for r in val if r['steps'] == n]):.1%} |")
-    steps, _ = FD.choose_steps(val)
-    note = (f"*Validation: mean clean success (runs) on 100 episodes a run from seed 5 x 10^5, "
-            f"`python benchmarks/fifty_demos.py --validate` (results/fifty_demos_validation.json); the rule "
-            + (f"picks {steps} steps.*" if steps else "has not picked yet (runs still to come).*"))
-    test = load("fifty_demos.json") if os.path.exists(os.path.join(ROOT, "results", "fifty_demos.json")) else []
-    table = FD.summary(test) + ("\n\n*Success (Full SR / Stacking SR, training seeds), 200 clean test episodes a run "
-                                "from seed 10^6: `python benchmarks/fifty_demos.py` (results/fifty_demos.json; "
-                                "`--analyse-only` adds the Task Score and minutes).*") if test else \
-        "*The 5-seed table on test seeds is still to run.*"
-    return "\n".join(lines) + "\n\n" + note + "\n\n" + table
+    exists = lambda name: os.path.exists(os.path.join(ROOT, "results", name))
+    return FD.readme_block(load("fifty_demos_validation.json") if exists("fifty_demos_validation.json") else [],
+                           load("fifty_demos.json") if exists("fifty_demos.json") else [])
 
 
 BLOCKS = {"clean": clean_table, "comparison": comparison_table, "params": params_line,
