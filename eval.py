@@ -248,6 +248,9 @@ def run_chains(paths, loaded, args):
         save_beside(path, f"eval_chains_seed{args.seed}.json", rec)
         rows.append((f"{policy.cfg.variant} ({rec['checkpoint']})", rec))
         print(f"{path}: by subtask kind (success, tries): {res['by_kind']}", flush=True)
+        print(f"{path}: each chain's failed subtask, by kind and cause (world.tasks.failure): "
+              + "; ".join(f"{k}: " + ", ".join(f"{c} {n}" for c, n in why.items() if n)
+                          for k, why in res["failures"].items() if any(why.values())), flush=True)
     table = chain_table(rows)
     print(table)
     write_tables(args.out, "eval_chains", [r for _, r in rows], table)

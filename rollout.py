@@ -70,8 +70,9 @@ def rollout(policy, envs, seed0, keep_frames=False, on_step=None, z_source=None)
             if keep_frames:
                 movie[j].append(obs[j]["images"])
             obs[j], _, term, trunc, info = e.step(act)
-            if term or trunc:
-                tried[j].append(info)
+            if term or trunc:                      # a chain's subtask also keeps its states for tasks.failure
+                tried[j].append(info if e.chain is None else {**info, "start": e.symbolic, "goal": e.goal_state,
+                                                               "end": e.read_state()})
                 live[j] = info["success"] and e.chain is not None and len(tried[j]) < len(e.chain)
                 if live[j]:                        # a chain's next subtask, in the same scene
                     obs[j] = e.next_subtask()[0]
@@ -154,7 +155,9 @@ def evaluate_chains(policy, n_chains=100, seed0=TEST_SEED0, lockstep=25, perturb
         group = envs[:min(lockstep, n_chains - s)]
         tried = rollout(policy, group, seed0 + s)[0]
         recs += [{"seed": seed0 + s + j, "chain": [list(sub) for sub in e.chain], "instructions": [i["instruction"] for i in t],
-                  "steps": [i["steps"] for i in t], "completed": sum(i["success"] for i in t)}
+                  "steps": [i["steps"] for i in t], "completed": sum(i["success"] for i in t),
+                  "failure": None if t[-1]["success"] else tasks.failure(t[-1]["start"], t[-1]["goal"], t[-1]["end"],
+                                                                         tuple(e.chain[len(t) - 1]))}
                  for j, (e, t) in enumerate(zip(group, tried))]
         bar.update(len(recs), f"average length {np.mean([r['completed'] for r in recs]):.2f}")
     for e in envs:
@@ -162,12 +165,15 @@ def evaluate_chains(policy, n_chains=100, seed0=TEST_SEED0, lockstep=25, perturb
     done = np.array([r["completed"] for r in recs])
     rates = [float((done >= k).mean()) for k in range(1, tasks.CHAIN_LENGTH + 1)]
     kinds = {k: [0, 0] for k in tasks.KINDS}                 # per subtask kind: [successes, tries]
+    why = {k: dict.fromkeys(tasks.FAILURES, 0) for k in tasks.KINDS}     # per kind: its failures by cause
     for r in recs:
         for i, sub in enumerate(r["chain"][:len(r["steps"])]):
             kinds[sub[0]][0] += i < r["completed"]
             kinds[sub[0]][1] += 1
+        if r["failure"]:
+            why[r["chain"][r["completed"]][0]][r["failure"]] += 1
     return {"chains": len(recs), "seed0": seed0, "rates": rates, "avg_len": float(sum(rates)),
-            "by_kind": {k: (n / t if t else None, t) for k, (n, t) in kinds.items()}, "records": recs}
+            "by_kind": {k: (n / t if t else None, t) for k, (n, t) in kinds.items()}, "failures": why, "records": recs}
 
 
 def chain_table(rows):

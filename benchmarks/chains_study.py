@@ -77,6 +77,7 @@ def run_one(name, flags, seed0, per_task, args, results):
                  for r in json.load(open(os.path.join(out, "eval_clean.json")))}
     results.append({"run": name, "variant": flags[1], "seed": int(flags[3]), "flags": flags, "extra": args.extra,
                     "seed0": seed0, "rates": rec["rates"], "avg_len": rec["avg_len"], "by_kind": rec["by_kind"],
+                    "failures": rec.get("failures"),            # each stop's cause by kind (world.tasks.failure)
                     "completed": [r["completed"] for r in sorted(rec["records"], key=lambda r: r["seed"])],
                     "tasks": tasks, "phases_min": phases, "commit": args.commit, "machine": machine_line(0.3)})
     tmp = args.results + ".tmp"

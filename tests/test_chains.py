@@ -25,6 +25,20 @@ def test_preconditions_and_effects():
         tasks.apply(t, ("pick_place", "red", None))
 
 
+def test_a_failed_subtask_is_told_apart_by_what_the_scene_became():
+    start = {"red": "table", "green": "table", "blue": "table", "yellow": "basket"}
+    sub = ("stack", "red", "green")
+    goal = tasks.apply(start, sub)
+    why = lambda **end: tasks.failure(start, goal, {**start, **end}, sub)
+    assert why() == "nothing moved"
+    assert why(blue="green") == "another block moved"                 # the instruction's other block
+    assert why(red="basket") == "named block elsewhere"                # heading to the basket instead
+    assert why(red="blue") == "named block elsewhere"                  # onto the wrong base
+    assert why(red=None) == "named block held or fallen"
+    assert why(red="green") == "at its goal, not settled"              # there, but the judge said no
+    assert set(tasks.FAILURES) == {why(), why(blue="green"), why(red="basket"), why(red=None), why(red="green")}
+
+
 def test_sampled_chains_follow_the_rules():
     rng = np.random.default_rng(0)
     for _ in range(200):
@@ -133,6 +147,10 @@ def test_task_all_trains_one_policy_that_runs_chains_and_each_task(tmp_path, cap
     assert rec["chains"] == 2 and len(rec["records"]) == 2 and len(rec["rates"]) == 5
     assert all(1 <= len(r["instructions"]) <= 5 and len(r["steps"]) == len(r["instructions"]) for r in rec["records"])
     assert rec["avg_len"] == pytest.approx(np.mean([r["completed"] for r in rec["records"]]))
+    for r in rec["records"]:                  # each chain's stop has a cause, counted under its kind
+        assert (r["failure"] in tasks.FAILURES) == (r["completed"] < 5)
+    assert sum(n for why in rec["failures"].values() for n in why.values()) == sum(r["completed"] < 5 for r in rec["records"])
+    assert "by kind and cause" in capsys.readouterr().out
     row = next(ln for ln in (out / "eval_chains.md").read_text().splitlines() if "all_cac" in ln)
     assert row.rstrip(" |").endswith(f"{rec['avg_len']:.3f}")               # the table's length is the records'
     assert [f"{x:.1%}" for x in rec["rates"]] == row.split(" | ")[2:7]

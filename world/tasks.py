@@ -142,6 +142,25 @@ def sample_chain(rng, state, n=CHAIN_LENGTH):
     return extend(dict(state), [])
 
 
+FAILURES = ("nothing moved", "another block moved", "named block elsewhere", "named block held or fallen",
+            "at its goal, not settled")
+
+
+def failure(start, goal, end, sub):
+    """Why a subtask failed, read from the symbolic states before it, of its goal and where the
+    scene ended (rests_on): the instruction ignored (another block moved; the named block
+    taken elsewhere, e.g. into the basket when told to stack) or the right act done badly (held,
+    tilted or fallen; at its goal but not at rest, or the gripper still on it), or nothing done."""
+    a = sub[1]
+    if end[a] == goal[a]:
+        return FAILURES[4]
+    if end[a] is None:
+        return FAILURES[3]
+    if end[a] != start[a]:
+        return FAILURES[2]
+    return FAILURES[1] if any(end[x] != start[x] for x in start if x != a) else FAILURES[0]
+
+
 def towers(state):
     """The towers bottom-up (lists of blocks on the table), and the blocks in the basket."""
     out = []
