@@ -44,7 +44,7 @@ METRIC = {"stack": "Stacking SR", "pick_place": "Full SR"}
 # seed-0 runs); and the budget chosen (None: not yet).
 ROUND_ONE, ROUND_TWO, GATE_POINTS = (1000, 2000), (6000,), 0.10
 CANDIDATE_STEPS, VAL_SEEDS, VAL_EPISODES = ROUND_ONE + ROUND_TWO, 2, 100
-STEPS = None
+STEPS = 2000            # the rule's choice (docs/EXPERIMENTS.md, 2026-12-24): round one's best; 6000 missed its gate
 
 
 def table_runs(steps, seeds=SEEDS, inits=INITS):
@@ -173,7 +173,9 @@ def readme_block(val, test):
     steps = choose_steps(val)[0]
     note = ("*Validation: mean clean success (runs) on 100 episodes a run from seed 5 x 10^5, `python "
             "benchmarks/fifty_demos.py --validate` (results/fifty_demos_validation.json); the rule "
-            + (f"picks {steps} steps.*" if steps else "has not picked yet (runs still to come).*"))
+            + (f"picks {steps} steps" if steps else "has not picked yet (runs still to come)")
+            + "".join(f"; {n}, on seed 0 alone, missed its gate (+{100 * GATE_POINTS:.0f} points over round one's best on the same runs)"
+                      for n in ROUND_TWO if steps and not gate(val, n)) + ".*")
     table = summary(test) + ("\n\n*Success (Full SR / Stacking SR, training seeds), 200 clean test episodes a run "
                              "from seed 10^6: `python benchmarks/fifty_demos.py` (results/fifty_demos.json; "
                              "`--analyse-only` adds the Task Score and minutes).*") if test else \
