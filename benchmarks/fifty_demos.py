@@ -138,49 +138,43 @@ def analyse(records):
 
 def summary(records):
     """README's compact table at each step budget on record: per task and init, cac and baseline
-    (the mean over seeds, "k seeds"), cac - baseline with its seed-level t-interval, and cac's
-    pretrained - scratch; -> Markdown."""
-    lines = ["| task | init | steps | cac | baseline | cac - baseline (t 95%, seeds) |", "|---|---|---|---|---|---|"]
+    (the mean over seeds, with the seed count), cac - baseline with its seed-level t-interval, and
+    on the pretrained row cac's pretrained - scratch; -> Markdown."""
+    lines = ["| task | init | steps | cac | baseline | cac - baseline (t 95%, seeds) | cac: pretrained - scratch |",
+             "|---|---|---|---|---|---|---|"]
     rate = lambda **m: (lambda o: f"{np.mean([v.mean() for v in o.values()]):.1%} ({len(o)})" if o else "-")(outcomes(records, **m))
-    diffs = []
+    gap = lambda a, b: (lambda d: f"{fmt_interval(d)}, {d[3]}" if d else "-")(seed_t_interval(outcomes(records, **a),
+                                                                                             outcomes(records, **b)))
     for steps in sorted({r["steps"] for r in records}):
         for task in TASKS:
             for init in INITS:
                 if not outcomes(records, task=task, init=init, steps=steps):
                     continue
-                d = seed_t_interval(outcomes(records, task=task, init=init, steps=steps, variant="cac"),
-                                    outcomes(records, task=task, init=init, steps=steps, variant="baseline"))
-                lines.append(f"| {task} | {init} | {steps} | {rate(task=task, init=init, steps=steps, variant='cac')} | "
-                             f"{rate(task=task, init=init, steps=steps, variant='baseline')} | "
-                             f"{fmt_interval(d) + f', {d[3]}' if d else '-'} |")
-            d = seed_t_interval(outcomes(records, task=task, steps=steps, variant="cac", init="pretrained"),
-                                outcomes(records, task=task, steps=steps, variant="cac", init="scratch"))
-            if d:
-                diffs.append(f"{task} {fmt_interval(d)} ({d[3]} seeds)")
-    return "\n".join(lines) + ("\n\ncac, pretrained - scratch: " + "; ".join(diffs) + "." if diffs else "")
+                at = dict(task=task, steps=steps)
+                lines.append(f"| {task} | {init} | {steps} | {rate(**at, init=init, variant='cac')} | "
+                             f"{rate(**at, init=init, variant='baseline')} | "
+                             f"{gap(dict(at, init=init, variant='cac'), dict(at, init=init, variant='baseline'))} | "
+                             + (gap(dict(at, init=init, variant="cac"), dict(at, init="scratch", variant="cac"))
+                                if init == "pretrained" else "") + " |")
+    return "\n".join(lines)
 
 
 def readme_block(val, test):
-    """README's block: the validation runs by step budget (mean clean success, runs), the rule's
-    choice, and the test table (summary) once `test` has records; -> Markdown."""
-    cols = [(t, v) for t in TASKS for v in VARIANTS]
-    lines = ["| train.py --steps (50 demos, scratch) | " + " | ".join(f"{t} {v}" for t, v in cols) + " | mean |",
-             "|---" * (len(cols) + 2) + "|"]
-    for n in sorted({r["steps"] for r in val}):
-        cell = lambda t, v: [r["success"] for r in val if (r["steps"], r["task"], r["variant"]) == (n, t, v)]
-        lines.append(f"| {n} | " + " | ".join(f"{np.mean(cell(t, v)):.1%} ({len(cell(t, v))})" if cell(t, v) else "-"
-                                            for t, v in cols) + f" | {np.mean([r['success'] for r in val if r['steps'] == n]):.1%} |")
-    steps = choose_steps(val)[0]
-    note = ("*Validation: mean clean success (runs) on 100 episodes a run from seed 5 x 10^5, `python "
-            "benchmarks/fifty_demos.py --validate` (results/fifty_demos_validation.json); the rule "
-            + (f"picks {steps} steps" if steps else "has not picked yet (runs still to come)")
-            + "".join(f"; {n}, on seed 0 alone, missed its gate (+{100 * GATE_POINTS:.0f} points over round one's best on the same runs)"
+    """README's block: one line of the step budget's validation (mean clean success by budget, the
+    rule's choice), then the test table (summary) once `test` has records; -> Markdown."""
+    steps, means = choose_steps(val)
+    seeds = lambda n: len({r["seed"] for r in val if r["steps"] == n})
+    line = ("*Validation (`--validate`, results/fifty_demos_validation.json; scratch, 100 clean episodes a run from "
+            "seed 5 x 10^5): mean success " + ", ".join(f"{m:.1%} at {n} steps ({seeds(n)} seed{'s' * (seeds(n) > 1)})"
+                                                        for n, m in means.items())
+            + (f"; the rule picks {steps}" if steps else "; the rule has not picked yet (runs still to come)")
+            + "".join(f" ({n} missed its gate: +{100 * GATE_POINTS:.0f} points over round one's best on seed 0)"
                       for n in ROUND_TWO if steps and not gate(val, n)) + ".*")
     table = summary(test) + ("\n\n*Success (Full SR / Stacking SR, training seeds), 200 clean test episodes a run "
                              "from seed 10^6: `python benchmarks/fifty_demos.py` (results/fifty_demos.json; "
                              "`--analyse-only` adds the Task Score and minutes).*") if test else \
         "*The 5-seed table on test seeds is still to run.*"
-    return "\n".join(lines) + "\n\n" + note + "\n\n" + table
+    return line + "\n\n" + table
 
 
 def choose_steps(records):

@@ -2,6 +2,7 @@
 tiny run end to end (train.py and eval.py as subprocesses, the record they leave)."""
 import json
 import os
+import re
 import sys
 
 import numpy as np
@@ -47,9 +48,12 @@ def test_analysis_finds_a_real_gap_and_not_a_fake_one():
     assert "| stack | scratch | cac | 1000 | 5 | Stacking SR" in report
     short = F.summary(_records("cac", 0.9, rng=rng) + _records("baseline", 0.3, rng=rng)
                       + _records("cac", 0.3, "pretrained", rng=rng))
-    row = next(ln for ln in short.splitlines() if ln.startswith("| stack | scratch |"))
-    assert "(5)" in row and float(row.split(" | ")[-1].split("[")[1].split("%")[0]) > 0      # README's row: a real gap
-    assert "| stack | pretrained | 1000 |" in short and "pretrained - scratch: stack -" in short
+    cols = lambda start: [c.strip() for c in next(ln for ln in short.splitlines() if ln.startswith(start)).split("|")]
+    bounds = lambda cell: [float(v) for v in re.findall(r"[-+]\d+\.\d", cell)[1:3]]          # "+m% [lo%, hi%], n"
+    row = cols("| stack | scratch |")
+    assert row[4].endswith("(5)") and bounds(row[6])[0] > 0                  # README's row: a real gap, lower end > 0
+    pre = cols("| stack | pretrained | 1000 |")
+    assert pre[6] == "-" and bounds(pre[7])[1] < 0                           # no pretrained baseline; pretrained worse
 
 
 def _validation(steps, p, seeds=(0, 1)):
