@@ -142,9 +142,13 @@ def summary(records):
     on the pretrained row cac's pretrained - scratch; -> Markdown."""
     lines = ["| task | init | steps | cac | baseline | cac - baseline (t 95%, seeds) | cac: pretrained - scratch |",
              "|---|---|---|---|---|---|---|"]
-    rate = lambda **m: (lambda o: f"{np.mean([v.mean() for v in o.values()]):.1%} ({len(o)})" if o else "-")(outcomes(records, **m))
-    gap = lambda a, b: (lambda d: f"{fmt_interval(d)}, {d[3]}" if d else "-")(seed_t_interval(outcomes(records, **a),
-                                                                                             outcomes(records, **b)))
+    def rate(**match):                 # the mean over seeds, with their count
+        o = outcomes(records, **match)
+        return f"{np.mean([v.mean() for v in o.values()]):.1%} ({len(o)})" if o else "-"
+
+    def gap(a, b):                     # a - b, the seed-level t-interval, with the seed count
+        d = seed_t_interval(outcomes(records, **a), outcomes(records, **b))
+        return f"{fmt_interval(d)}, {d[3]}" if d else "-"
     for steps in sorted({r["steps"] for r in records}):
         for task in TASKS:
             for init in INITS:
@@ -186,7 +190,8 @@ def choose_steps(records):
     means = {n: np.mean([r["success"] for r in records if r["steps"] == n]) for n in CANDIDATE_STEPS
              if any(r["steps"] == n for r in records)}
     complete = {n: m for n, m in means.items() if sum(r["steps"] == n for r in records) >= full}
-    pending = [r for r in validation_runs(records) if r[0] not in {x["run"] for x in records}]
+    have = {x["run"] for x in records}
+    pending = [name for name, _ in validation_runs(records) if name not in have]
     if pending:                                  # the choice is made once every run the rules ask for is in
         return None, means
     return max(complete, key=lambda n: (round(complete[n], 4), -n)), means
@@ -219,7 +224,8 @@ def main(argv=None):
         done = 0
         while args.max_runs is None or done < args.max_runs:     # the gate can add runs as records come
             runs = validation_runs(records) if args.validate else table_runs(args.steps, args.seeds, args.inits)
-            todo = [(n, f) for n, f in runs if n not in {r["run"] for r in records}]
+            have = {r["run"] for r in records}
+            todo = [(n, f) for n, f in runs if n not in have]
             if not todo:
                 break
             print(f"fifty_demos: run {done + 1}, {len(todo)} to go: {todo[0][0]}", flush=True)
