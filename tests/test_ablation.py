@@ -305,3 +305,22 @@ def test_closed_loop_seed_rows_pair_each_intervention_with_deployed_by_training_
     rows = C.seed_rows([rec(0, [1, 1, 0, 0], [1, 1, 1, 0]), rec(1, [1, 0, 0, 0], [1, 1, 1, 0])])
     assert len(rows) == 1 and "| stack | cac | 2 seeds | Clean | 37.5% | held-gate | 75.0% | +37.5% [" in rows[0]
     assert C.seed_rows([rec(0, [1], [0])]) == []                 # one seed: no seed-level interval
+
+
+def test_layout_parts_keep_only_their_part_of_the_same_draw():
+    import layout_parts
+    import sim_ur7e
+    env, clean = sim_ur7e.UR7eEnv("stack", perturb={"layout": 1.0}, render=False), sim_ur7e.UR7eEnv("stack", render=False)
+    for seed in (500_000, 500_001, 500_002):
+        seen = {}
+        for mode in layout_parts.MODES:
+            log = []
+            with layout_parts.layout_mode(mode, log):
+                env.reset(seed=seed)
+            seen[mode] = env.block_pose(env.target)[0][:2].copy(), log[-1][1]
+        clean.reset(seed=seed)
+        assert np.allclose(seen["shift"][0], seen["both"][0]) and seen["shift"][1] == []     # the shift alone
+        assert np.allclose(seen["distractors"][0], clean.block_pose(clean.target)[0][:2])     # the block unmoved
+        assert sorted(seen["distractors"][1]) == sorted(seen["both"][1]) != []                 # the same kinds
+        assert not np.allclose(seen["both"][0], seen["distractors"][0])
+    assert layout_parts.P.layout_plan.__name__ == "layout_plan"                                  # restored
