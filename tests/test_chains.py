@@ -1,5 +1,7 @@
 """The chain world: its symbolic model (world/tasks.py) and the sim's scene, predicates and expert."""
 import json
+import os
+import sys
 
 import numpy as np
 import pytest
@@ -160,3 +162,10 @@ def test_task_all_trains_one_policy_that_runs_chains_and_each_task(tmp_path, cap
     with pytest.raises(SystemExit):
         E.main(["--checkpoint", str(ckpt), "--chains", "2", "--suite", "plus"])
     assert "drop --suite" in capsys.readouterr().err
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks"))
+    import chain_losses                     # the diagnosis reads the same run back: frames and losses by kind
+    chain_losses.main([str(ckpt), "--data", str(data), "--batches", "2", "--batch-size", "4"])
+    rows = [ln.split(" | ") for ln in capsys.readouterr().out.splitlines() if ln.startswith("| ") and " | all | " in ln]
+    assert {r[0][2:] for r in rows} == set(demos["kinds"].tolist())
+    assert sum(int(r[2].split()[0]) for r in rows) == len(demos["episode"])
+    assert all(float(r[5].split()[0]) > 0 for r in rows)                   # an L_act was measured for each kind
