@@ -77,7 +77,9 @@ LEVERS = {"plus": [], "no-consistency": ["--consistency", "0"], "p0.2": ["--plus
           # (--answer 0; --ground 0 --mix-from 0) in the --code checkout first
           **{f"pre_no_{t}": ["--vlm-init", f"runs/pre/no_{t}"] for t in ("invariance", "answer", "ground")},
           # the warm-start control: `python benchmarks/shrink_perturb.py pretrained runs/pre/shrink_perturb`
-          "pre_shrink_perturb": ["--vlm-init", "runs/pre/shrink_perturb"]}
+          "pre_shrink_perturb": ["--vlm-init", "runs/pre/shrink_perturb"],
+          # a corpus of varied clutter: `python pretrain.py --clutter 0.8 --out runs/pre/clutter`
+          "pre_clutter": ["--vlm-init", "runs/pre/clutter"]}
 # Rejected on its first seed and gone from the code: "pre_global_norm" (a LayerNorm on the VLM's
 # global token, pretrain.py --global-norm at bda856e, which runs it; results/levers.json).
 
