@@ -64,9 +64,6 @@ class PretrainConfig:
     # the questions' answer priors and the invariance (ignore the image, and the twins agree) are
     # both easier than seeing, and their gradients hold the features where seeing never starts.
     mix_from: int = 2000
-    # The chance a corpus scene's distractors are clutter of random size and colour (world/corpus.py
-    # add_clutter) instead of the brick and can as the robot sees them; 0: the shipped corpus.
-    clutter: float = 0.0
     seed: int = 0
 
 
@@ -75,8 +72,7 @@ HELP = {"scenes": "corpus scenes, rendered once and cached in --data", "steps": 
         "plus_p": "the chance each plus dimension is on in a corpus scene, from its training slices",
         "ground": "weight of the grounding term (0 = off)", "answer": "weight of the question term (0 = off)",
         "invariance": "weight of the twin invariance term (0 = off)",
-        "mix_from": "steps of grounding alone before the question and invariance terms join",
-        "clutter": "the chance a corpus scene holds 1-2 distractors of random size and colour", "seed": "init and batches"}
+        "mix_from": "steps of grounding alone before the question and invariance terms join", "seed": "init and batches"}
 
 
 def vlm_config():
@@ -87,7 +83,7 @@ def vlm_config():
 # ---------------------------------------------------------------- 1. the corpus
 def load_or_make_corpus(cfg, data_dir, log):
     """The corpus (world.corpus.corpus_shards: rendered once on two processes, cached) as tensors."""
-    parts, minutes = C.corpus_shards(cfg.scenes, cfg.plus_p, data_dir, CORPUS_SEED0, log, cfg.clutter)
+    parts, minutes = C.corpus_shards(cfg.scenes, cfg.plus_p, data_dir, CORPUS_SEED0, log)
     facts = [{k: np.array(v) if k in ("present", "pos") or (k == "basket" and v is not None) else v
               for k, v in f.items()} for p in parts for f in p["facts"]]
     return {"images": torch.from_numpy(np.concatenate([p["images"] for p in parts])),
@@ -295,10 +291,8 @@ def parse_args(argv=None):
     p.add_argument("--eval-scenes", type=int, default=200, help="held-out scenes per condition")
     args = p.parse_args(argv)
     if args.scenes < 1 or args.steps < 1 or args.batch_size < 1 or min(args.ground, args.answer, args.invariance,
-                                                                           args.mix_from) < 0 \
-            or not 0 <= args.clutter <= 1:
-        refuse("--scenes, --steps and --batch-size must be positive, the weights and --mix-from not negative, "
-               "--clutter in [0, 1]")
+                                                                           args.mix_from) < 0:
+        refuse("--scenes, --steps and --batch-size must be positive, the weights and --mix-from not negative")
     return args
 
 

@@ -77,11 +77,10 @@ LEVERS = {"plus": [], "no-consistency": ["--consistency", "0"], "p0.2": ["--plus
           # (--answer 0; --ground 0 --mix-from 0) in the --code checkout first
           **{f"pre_no_{t}": ["--vlm-init", f"runs/pre/no_{t}"] for t in ("invariance", "answer", "ground")},
           # the warm-start control: `python benchmarks/shrink_perturb.py pretrained runs/pre/shrink_perturb`
-          "pre_shrink_perturb": ["--vlm-init", "runs/pre/shrink_perturb"],
-          # a corpus of varied clutter: `python pretrain.py --clutter 0.8 --out runs/pre/clutter`
-          "pre_clutter": ["--vlm-init", "runs/pre/clutter"]}
-# Rejected on its first seed and gone from the code: "pre_global_norm" (a LayerNorm on the VLM's
-# global token, pretrain.py --global-norm at bda856e, which runs it; results/levers.json).
+          "pre_shrink_perturb": ["--vlm-init", "runs/pre/shrink_perturb"]}
+# Rejected on their first seed and gone from the code (results/levers.json): "pre_global_norm" (a
+# LayerNorm on the VLM's global token, pretrain.py --global-norm at bda856e, which runs it) and
+# "pre_clutter" (a corpus of distractors of random size and colour, pretrain.py --clutter 0.8 at fd8f2f2).
 
 
 SHARED = ("plus", "p0.2")     # levers on what every variant reads: the baseline gets them too

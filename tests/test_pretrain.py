@@ -5,7 +5,6 @@ import os
 import subprocess
 import sys
 
-import mujoco
 import numpy as np
 import pytest
 import torch
@@ -17,7 +16,6 @@ import train as T
 from vlm import VLM, VLMConfig
 from world import corpus as C
 from world import perturbations as P
-from world import scene
 from world import tasks
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -49,36 +47,6 @@ def test_corpus_scenes_use_only_training_slices_and_training_distractors(monkeyp
                                                                 m.qpos0[env._distractor_q[n]:][:3])}
         assert 1 <= f["present"].sum() <= 4
     assert splits and set(splits) == {"train"} and shown == {"brick", "can"}
-
-
-def test_clutter_keeps_to_the_training_bodies_shapes_and_colours_and_leaves_clutter_0_unchanged():
-    """--clutter restyles only the brick and the can (a box and a cylinder, never the test kinds'
-    sphere and capsule), in colours far from a block's and the test distractors'; its scenes
-    place them clear of the blocks; with clutter 0 the scenes are the shipped corpus's."""
-    seeds = range(PT.CORPUS_SEED0, PT.CORPUS_SEED0 + 6)
-    plain, none = C.render_scenes(seeds), C.render_scenes(seeds, clutter=0.0)
-    assert np.array_equal(plain["images"], none["images"])
-    env = sim_ur7e.UR7eEnv("pick_place", perturb="plus", plus_p=0.8, render=False)
-    m, size0 = env.model, env.model.geom_size.copy()
-    test_rgba = [P.DISTRACTORS[n][0].split('rgba="')[1].split('"')[0] for n in P.LAYOUT_DISTRACTORS["test"]]
-    test_rgb = [np.array([float(x) for x in t.split()[:3]]) for t in test_rgba]
-    for s in range(30):
-        env.reset(PT.CORPUS_SEED0 + s)
-        f = C.random_scene(env, np.random.default_rng(s))
-        placed = C.add_clutter(env, f, np.random.default_rng([s, 3]))
-        assert 1 <= len(placed) <= 2 and set(placed) <= set(C.CLUTTER_KINDS)
-        for name in placed:
-            g = m.body(name).geomadr[0]
-            assert m.geom_type[g] in (mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_CYLINDER)
-            rgb = m.geom_rgba[g][:3]
-            assert min(np.linalg.norm(rgb - c) for c in [*map(np.array, scene.COLOURS.values()), *test_rgb]) > 0.3
-            xy = env.data.qpos[env._distractor_q[name]:][:2]
-            assert all(np.linalg.norm(xy - f["pos"][i, :2]) > 0.06 for i in range(4)
-                       if f["present"][i] and f["below"][i] != "basket")
-        for name in P.LAYOUT_DISTRACTORS["test"]:
-            a = env._distractor_q[name]
-            assert np.allclose(env.data.qpos[a:a + 3], m.qpos0[a:a + 3])
-        m.geom_size[:] = size0
 
 
 def test_corpus_text_is_fair_and_fixes_the_tokenizer(scenes):

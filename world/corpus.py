@@ -107,44 +107,6 @@ def random_scene(env, rng):
     return {"present": present, "pos": pos, "below": below, "basket": basket, "opening": opening}
 
 
-# Clutter (pretrain.py --clutter): the training distractor bodies (the brick, a box, and the can, a
-# cylinder) given a random size and colour, so that stage one sees many unnamed objects and not
-# two fixed looks. Never the test kinds' shapes (a sphere, a capsule), and no colour near theirs or
-# a block's (tests/test_pretrain.py).
-CLUTTER_KINDS = ("brick", "can")
-CLUTTER_AVOID = [np.array(c) for c in COLOURS.values()] + [np.array([1, .5, 0]), np.array([.2, .8, .8])]
-
-
-def add_clutter(env, f, rng):
-    """Replace the scene's distractors by 1-2 clutter objects of random looks, clear of its blocks
-    and basket (f: random_scene's facts). Returns the names placed."""
-    m, d = env.model, env.data
-    for name in CLUTTER_KINDS:
-        a = env._distractor_q[name]
-        d.qpos[a:a + 7] = m.qpos0[a:a + 7]
-    spots = [(f["basket"], BASKET_IN + 0.04)] if f["basket"] is not None else []
-    spots += [(f["pos"][i, :2], 0.03) for i in range(4) if f["present"][i] and f["below"][i] != "basket"]
-    placed = list(rng.choice(CLUTTER_KINDS, rng.integers(1, 3), replace=False))
-    for name in placed:
-        g = m.body(name).geomadr[0]
-        if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX:
-            size = rng.uniform([0.008, 0.008, 0.008], [0.04, 0.04, 0.03])
-            m.geom_size[g], z = size, size[2]
-        else:                                                       # the can: radius, half-height
-            size = rng.uniform([0.01, 0.008], [0.035, 0.04])
-            m.geom_size[g][:2], z = size, size[1]
-        m.geom_rbound[g] = float(np.linalg.norm(size))
-        while True:
-            rgb = rng.uniform(0, 1, 3)
-            if min(np.linalg.norm(rgb - c) for c in CLUTTER_AVOID) > 0.3:
-                break
-        m.geom_rgba[g] = [*rgb, 1.0]
-        xy, yaw, a = free_spot(rng, spots), rng.uniform(-math.pi, math.pi), env._distractor_q[name]
-        d.qpos[a:a + 7] = [*xy, z, math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)]
-    mujoco.mj_forward(m, d)
-    return placed
-
-
 def task_scene(env):
     """The facts of a task scene just reset (the held-out benchmark's scenes: the robot's own)."""
     present = np.array([c in env.active for c in NAMES])
@@ -269,22 +231,16 @@ def _question(f, a, others, rng):
 
 
 # ---------------------------------------------------------------- rendering and caching the corpus
-def render_scenes(seeds, perturb="plus", split="train", plus_p=0.8, task=None, clutter=0.0):
-    """Scenes of `seeds`: corpus scenes (random_scene; with probability `clutter` their distractors
-    made clutter, add_clutter) or, with a task, that task's own after a reset (pretrain.py's
-    benchmark). -> {images, twins (S, V, H, W, 3) u8, facts [dict]}."""
+def render_scenes(seeds, perturb="plus", split="train", plus_p=0.8, task=None):
+    """Scenes of `seeds`: corpus scenes (random_scene) or, with a task, that task's own after a
+    reset (pretrain.py's benchmark). -> {images, twins (S, V, H, W, 3) u8, facts [dict]}."""
     import sim_ur7e                       # the env sits on top of world/: imported where it is used
     task_scenes = task is not None
     env = sim_ur7e.UR7eEnv(task or "pick_place", perturb=perturb, split=split, plus_p=plus_p)
     images, twins, facts = [], [], []
-    size0, rbound0 = env.model.geom_size.copy(), env.model.geom_rbound.copy()     # what add_clutter edits
     for s in seeds:
-        env.model.geom_size[:], env.model.geom_rbound[:] = size0, rbound0
         env.reset(int(s))
         f = task_scene(env) if task_scenes else random_scene(env, np.random.default_rng([s, 2]))
-        crng = np.random.default_rng([s, 3])               # its own stream: clutter 0 leaves the scenes as they were
-        if not task_scenes and clutter > 0 and crng.random() < clutter:
-            f["clutter"] = add_clutter(env, f, crng)
         if task_scenes:
             f["instruction"], f["slots"] = env.instruction, (env.target, env.base_block)
         images.append(env.render())
@@ -295,8 +251,8 @@ def render_scenes(seeds, perturb="plus", split="train", plus_p=0.8, task=None, c
 
 
 def _shard_worker(job):
-    seeds, plus_p, clutter, path = job
-    part = render_scenes(seeds, plus_p=plus_p, clutter=clutter)
+    seeds, plus_p, path = job
+    part = render_scenes(seeds, plus_p=plus_p)
     np.savez(path + ".tmp.npz", images=part["images"], twins=part["twins"],
              facts=np.array(json.dumps([{k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in f.items()}
                                         for f in part["facts"]])))
@@ -304,7 +260,7 @@ def _shard_worker(job):
     return path
 
 
-def corpus_shards(scenes, plus_p, data_dir, seed0, log=print, clutter=0.0):
+def corpus_shards(scenes, plus_p, data_dir, seed0, log=print):
     """The corpus's `scenes` scenes from seed `seed0` on, in shards of SHARD rendered on two
     processes and cached under data_dir (an interrupted run keeps its shards; the folder's key
     hashes what draws and renders a scene, not the grammar, which is drawn per step).
@@ -315,14 +271,12 @@ def corpus_shards(scenes, plus_p, data_dir, seed0, log=print, clutter=0.0):
     for module in (P, scene, sim_ur7e):
         with open(module.__file__, "rb") as f:
             src.update(f.read())
-    if clutter > 0:
-        src.update(inspect.getsource(add_clutter).encode())
-    key = hashlib.sha1(json.dumps([plus_p, src.hexdigest()] + [clutter] * (clutter > 0)).encode()).hexdigest()[:10]
+    key = hashlib.sha1(json.dumps([plus_p, src.hexdigest()]).encode()).hexdigest()[:10]
     folder = os.path.join(data_dir, f"pretrain_corpus_{key}")
     os.makedirs(folder, exist_ok=True)
-    jobs = [(range(seed0 + i, seed0 + min(i + SHARD, scenes)), plus_p, clutter,
-             os.path.join(folder, f"shard_{i // SHARD:04d}.npz")) for i in range(0, scenes, SHARD)]
-    todo, minutes = [j for j in jobs if not os.path.exists(j[-1])], 0.0
+    jobs = [(range(seed0 + i, seed0 + min(i + SHARD, scenes)), plus_p, os.path.join(folder, f"shard_{i // SHARD:04d}.npz"))
+            for i in range(0, scenes, SHARD)]
+    todo, minutes = [j for j in jobs if not os.path.exists(j[2])], 0.0
     if todo:
         from progress import Progress
         t0, bar = time.time(), Progress("corpus", len(jobs))
@@ -332,7 +286,7 @@ def corpus_shards(scenes, plus_p, data_dir, seed0, log=print, clutter=0.0):
         minutes = (time.time() - t0) / 60
         log(f"corpus: rendered {sum(len(j[0]) for j in todo)} scenes in {minutes:.1f} min -> {folder}")
     parts = []
-    for *_, path in jobs:
+    for _, _, path in jobs:
         with np.load(path) as f:
             parts.append({"images": f["images"], "twins": f["twins"], "facts": json.loads(str(f["facts"]))})
     return parts, minutes
