@@ -47,6 +47,7 @@ STEPS = {"stack": 6000, "pick_place": 6000, "all": 12000}
 # The EMA of the weights that checkpoints keep and eval reads: its decay ramps up as (1 + step) / (10 + step),
 # so the first steps are not averaged with the random init, to this cap (~1000 steps averaged).
 EMA = 0.999
+SAVE_EVERY = 500          # steps between the atomically written checkpoints that --resume continues from
 
 
 def parse_args(argv=None):
@@ -63,6 +64,8 @@ def parse_args(argv=None):
     if args.consistency > 0 and not applies:
         refuse("--consistency acts on z_hat in the plus setting: it needs --setting plus and a variant with "
                "latent queries (cac, no_gate, no_latent)")
+    if args.displace > 0 and args.task != "all":
+        refuse("--displace acts on the chain world's later subtasks: it needs --task all")
     if args.resume and args.overwrite:
         refuse("--resume continues the run in --out and --overwrite starts it again: choose one")
     return args
@@ -90,7 +93,6 @@ def run_arguments(g):
     g.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     g.add_argument("--overwrite", action="store_true",
                    help="start again over a run already in --out (its checkpoint and log are replaced)")
-    g.add_argument("--save-every", type=int, default=500, help="checkpoint interval in steps")
     g.add_argument("--forecast", action="store_true",
                    help="first time one demo and a few steps of each model here, and print the run's expected minutes")
 
@@ -121,6 +123,9 @@ def recipe_arguments(g):
                         "or fixed grey levels to [-1, 1]")
     g.add_argument("--plus-p", type=float, default=perturbations.PLUS_P,
                    help="plus setting: the chance each perturbation dimension is on in a demo scene")
+    g.add_argument("--displace", type=float, default=0.0,
+                   help="task all: the chance that a subtask demo after a chain's first starts from the arm driven to "
+                        "a random pose near the expert's last end (world.scripted.displace_arm; 0 = off)")
     g.add_argument("--consistency", type=float, default=None,
                    help="weight of a loss pulling z_hat on a perturbed frame to a stop-gradient copy of its clean "
                         f"twin's (SODA, arXiv 2011.13389; demos gain twins; 0 = off). Default in the plus setting for a "
@@ -131,7 +136,7 @@ def recipe_arguments(g):
 RANGES = {"seed": (0, None), "steps": (1, None), "batch_size": (1, None), "lr": (1e-8, 1.0), "demos": (1, None),
           "oat_steps": (1, None), "eval_episodes": (0, None), "width": (8, None), "layers": (1, None),
           "mem_self_frac": (0.0, 1.0), "ground_weight": (0.0, None),
-          "latent_horizon": (1, None), "plus_p": (0.0, 1.0), "save_every": (1, None),
+          "latent_horizon": (1, None), "plus_p": (0.0, 1.0), "displace": (0.0, 1.0),
           "minutes": (0.0, None), "patch": (1, 64),
           "consistency": (0.0, None)}
 
@@ -234,8 +239,9 @@ def lr_at(step, args, warm=200):
 
 def run_key(args):
     """The settings a checkpoint must share with the run that resumes it."""
-    skip = {"resume", "overwrite", "save_every", "eval_episodes", "device", "out", "data", "forecast"}
+    skip = {"resume", "overwrite", "eval_episodes", "device", "out", "data", "forecast"}
     skip |= {"vlm_init"} if args.vlm_init == "scratch" else set()     # runs from before the flag read as scratch
+    skip |= {"displace"} if args.displace == 0 else set()             # and from before this one as 0
     return {k: v for k, v in sorted(vars(args).items()) if k not in skip}
 
 
@@ -289,7 +295,7 @@ class Trainer:
 
 
 def train_loop(trainer, model, tensors, args, log_f, log):
-    """The optimisation steps; a log.jsonl record every 50 steps, a checkpoint every save_every."""
+    """The optimisation steps; a log.jsonl record every 50 steps, a checkpoint every SAVE_EVERY."""
     policy, opt, step0 = trainer.policy, trainer.opt, trainer.step
     local_b, device = args.batch_size // trainer.world, policy.normalizer.low.device
     bar, t0, losses = Progress("policy", args.steps), time.time(), ""
@@ -317,7 +323,7 @@ def train_loop(trainer, model, tensors, args, log_f, log):
             losses = (f"loss {fmt(rec['loss'])} l_act {fmt(rec['l_act'])} l_align {fmt(rec['l_align'])} "
                       f"l_ground {fmt(rec['l_ground'])}{cons} gate {[round(g, 4) for g in rec['gate']]}")
         bar.update(step, losses)
-        if step % args.save_every == 0 or step == args.steps:
+        if step % SAVE_EVERY == 0 or step == args.steps:
             trainer.save()
     if trainer.rank == 0:             # the EMA policy in the field's form, to hand on (eval.py reads either)
         meta = json.loads(trainer.config_json)

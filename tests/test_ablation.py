@@ -11,7 +11,7 @@ import ablation as A  # noqa: E402
 import failure_phases  # noqa: E402
 import gate_figure  # noqa: E402
 
-TINY_TRAIN = ("--demos 2 --oat-steps 5 --batch-size 4 --width 32 --layers 1 --steps 2 --save-every 2")
+TINY_TRAIN = ("--demos 2 --oat-steps 5 --batch-size 4 --width 32 --layers 1 --steps 2")
 
 
 def _records(variant, p, seeds=3, n=40, rng=None, lifted=0.0, kind="plus"):

@@ -19,7 +19,13 @@ from vlm import augment_images
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = ["--task", "stack", "--demos", "2", "--oat-steps", "5", "--batch-size", "4", "--width", "32",
-        "--layers", "1", "--eval-episodes", "0", "--save-every", "3"]
+        "--layers", "1", "--eval-episodes", "0"]
+
+
+@pytest.fixture(autouse=True)
+def save_often(monkeypatch):
+    """A checkpoint every 3 steps, so that a tiny run has one to resume from mid-run."""
+    monkeypatch.setattr(T, "SAVE_EVERY", 3)
 
 
 # Rarely a torchrun launch aborts a gloo rank with "terminate called without an active
@@ -230,7 +236,7 @@ def test_the_consistency_default_follows_the_task_and_applies_only_where_a_laten
 
 
 @pytest.mark.parametrize("flag, value", [("--steps", "-5"), ("--steps", "0"), ("--demos", "0"), ("--batch-size", "0"),
-                                         ("--oat-steps", "-1"), ("--save-every", "0"), ("--lr", "-0.001"), ("--steps", "many"),
+                                         ("--oat-steps", "-1"), ("--displace", "1.5"), ("--lr", "-0.001"), ("--steps", "many"),
                                          ("--plus-p", "1.5"), ("--mem-self-frac", "2"), ("--latent-horizon", "0"),
                                          ("--eval-episodes", "-1")])
 def test_train_refuses_out_of_range_numbers_in_one_line_before_any_work(flag, value, capsys, tmp_path):
