@@ -78,8 +78,9 @@ def gate(records, n):
 def run_one(name, flags, args, records):
     """Train (timed) and evaluate one run; append its record to `records` and save them atomically."""
     out = os.path.join(args.runs, name.replace("/", "_"))
+    resumed = os.path.exists(out)     # then train_minutes covers only the resumed part
     train = [sys.executable, "train.py", *flags, "--out", out, "--data", args.data, "--eval-episodes", "0",
-             *args.train_args.split()] + (["--resume"] if os.path.exists(out) else [])
+             *args.train_args.split()] + (["--resume"] if resumed else [])
     t0 = time.time()
     subprocess.run(train, cwd=args.code, check=True)
     minutes = (time.time() - t0) / 60
@@ -97,7 +98,7 @@ def run_one(name, flags, args, records):
                     "demos": int(last("--demos", 1000)), "episodes": row["episodes"],
                     "seed0": args.seed0, "success": row["success"], "task_score": row["task_score"],
                     "outcomes": [bool(o["success"]) for o in row["outcomes"]], "train_minutes": round(minutes, 2),
-                    "commit": git_commit(args.code), "train_args": args.train_args, "machine": machine_line(0.3)})
+                    "resumed": resumed, "commit": git_commit(args.code), "train_args": args.train_args, "machine": machine_line(0.3)})
     tmp = args.results + ".tmp"
     with open(tmp, "w") as f:
         json.dump(records, f, indent=0)
@@ -109,9 +110,16 @@ def outcomes(records, **match):
     return {r["seed"]: np.array(r["outcomes"], float) for r in records if all(r[k] == v for k, v in match.items())}
 
 
+def minutes(records):
+    """The mean train.py minutes of the runs that trained from step 0 (a resumed run's record
+    times only its remainder); '-' if every run was resumed."""
+    whole = [r["train_minutes"] for r in records if not r.get("resumed")]
+    return f"{np.mean(whole):.1f}" if whole else "-"
+
+
 def analyse(records):
     """The table (per cell: mean success over seeds with its t-interval, Task Score, train.py
-    minutes) and the paired differences at the table's step budget; returns Markdown."""
+    minutes of the unresumed runs) and the paired differences at the table's step budget; returns Markdown."""
     lines = ["| task | init | variant | steps | seeds | success | task score | train.py min |",
              "|---|---|---|---|---|---|---|---|"]
     key = lambda r: (r["task"], r["init"], r["variant"], r["steps"])
@@ -121,7 +129,7 @@ def analyse(records):
         level = seed_t_interval(per_seed, {s: np.zeros(1) for s in per_seed})        # the mean and its t-interval
         lines.append(f"| {task} | {init} | {variant} | {steps} | {len(rs)} | {METRIC[task]} "
                      f"{fmt_interval(level).replace('+', '')} | {np.mean([r['task_score'] for r in rs]):.2f} | "
-                     f"{np.mean([r['train_minutes'] for r in rs]):.1f} |")
+                     f"{minutes(rs)} |")
     lines += ["", "| comparison | steps | seeds | difference (t-interval over seeds) |", "|---|---|---|---|"]
     for steps in sorted({r["steps"] for r in records}):
         for task in TASKS:

@@ -56,6 +56,11 @@ def test_analysis_finds_a_real_gap_and_not_a_fake_one():
     assert pre[6] == "-" and bounds(pre[7])[1] < 0                           # no pretrained baseline; pretrained worse
 
 
+def test_minutes_leave_out_resumed_runs_whose_record_times_only_the_remainder():
+    rs = [{"train_minutes": 4.0}, {"train_minutes": 3.0, "resumed": False}, {"train_minutes": 0.5, "resumed": True}]
+    assert F.minutes(rs) == "3.5" and F.minutes(rs[2:]) == "-"
+
+
 def _validation(steps, p, seeds=(0, 1)):
     """Records of a full validation candidate: every task, variant and seed at success p."""
     return [{"run": f"steps{steps}/{t}/{v}/s{s}", "task": t, "variant": v, "seed": s, "steps": steps,
@@ -94,5 +99,6 @@ def test_one_tiny_run_end_to_end_leaves_a_record_and_a_rerun_skips_it(tmp_path, 
     (rec,) = json.load(open(results))
     assert rec["run"] == "pick_place/cac/scratch/s0" and rec["episodes"] == 2 and rec["seed0"] == 10 ** 6
     assert rec["demos"] == 2 and rec["steps"] == 2 and len(rec["outcomes"]) == 2 and rec["train_minutes"] > 0
+    assert rec["resumed"] is False                                  # a run from step 0: its minutes are whole
     F.main(argv[:-2] + ["--train-args", TINY_TRAIN, "--analyse-only"])
     assert len(json.load(open(results))) == 1 and "| pick_place | scratch | cac | 2 | 1 | Full SR" in capsys.readouterr().out
