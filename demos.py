@@ -33,7 +33,7 @@ SIM_MODULES = (sim_ur7e, scene, scripted, tasks, perturbations)
 
 
 def generate_demos(task, seeds, setting="clean", plus_p=perturbations.PLUS_P, image_size=64, noise=0.005, counter=None,
-                   twins=False, displace=0.0):
+                   twins=False):
     """Run the scripted expert on each seed; keep successes. Returns a dict of arrays. The plus
     setting perturbs a random subset of dimensions per scene, from the training ranges.
     twins: also the clean twin (sim_ur7e.UR7eEnv.clean_twin) of every frame of a scene with a
@@ -44,8 +44,7 @@ def generate_demos(task, seeds, setting="clean", plus_p=perturbations.PLUS_P, im
     kinds (E,): the episode's subtask kind (its task, or in the chain world's "all" tasks.KINDS).
     task "all": each seed is a chain of the chain world (sim_ur7e, task="chain"), and each
     subtask the expert finishes is one episode with its own instruction, CALVIN style, until the
-    chain's end or its first failure; displace: the chance a later subtask starts from a displaced
-    arm (world.scripted.displace_arm)."""
+    chain's end or its first failure."""
     env = sim_ur7e.UR7eEnv("chain" if task == "all" else task, image_size=image_size,
                            perturb="plus" if setting == "plus" else None, plus_p=plus_p)
     cols = {k: [] for k in ("images", "state", "actions", "episode", "phase", "objects", "twin_of")}
@@ -63,7 +62,7 @@ def generate_demos(task, seeds, setting="clean", plus_p=perturbations.PLUS_P, im
             twin = env.clean_twin()["images"] if about[env.subtask][0] else None
             rows.setdefault(env.subtask, []).append((obs["images"], obs["state"], expert.clean_action.astype(np.float32),
                                                      expert.phase, where, twin))
-        tried = run_expert(env, expert, seed, record, displace)
+        tried = run_expert(env, expert, seed, record)
         for sub, (_, info) in enumerate(tried):
             if not info["success"]:
                 break
@@ -118,8 +117,8 @@ def _init_worker(counter):
 
 
 def _demo_worker(job):
-    task, seeds, setting, plus_p, twins, displace = job
-    return generate_demos(task, seeds, setting, plus_p, counter=_COUNTER, twins=twins, displace=displace)
+    task, seeds, setting, plus_p, twins = job
+    return generate_demos(task, seeds, setting, plus_p, counter=_COUNTER, twins=twins)
 
 
 def demo_cache(args):
@@ -131,8 +130,7 @@ def demo_cache(args):
             sim_src.update(f.read())
     sim_src = sim_src.hexdigest()
     key = hashlib.sha1(json.dumps([DATA_VERSION, args.task, args.demos, args.seed, sim_src]
-                                  + ([args.setting, args.plus_p] if args.setting != "clean" else [])
-                                  + ([args.displace] if getattr(args, "displace", 0) > 0 else [])).encode()).hexdigest()[:10]
+                                  + ([args.setting, args.plus_p] if args.setting != "clean" else [])).encode()).hexdigest()[:10]
     # The twins are extra arrays beside the same demos: their own file, and the same key, so the
     # tokenizer cached for these demos serves both, and a run without twins can read that file.
     twins = "_twins" if wants_twins(args) else ""
@@ -166,8 +164,8 @@ def load_or_make_demos(args, log):
     t0, ctx = time.time(), torch.multiprocessing.get_context("spawn")
     counter, bar = ctx.Value("i", 0), Progress("demos" if args.task != "all" else "demo chains", len(seeds))
     with ctx.Pool(2, initializer=_init_worker, initargs=(counter,)) as pool:       # one worker per core
-        job = pool.map_async(_demo_worker, [(args.task, seeds[i::2], args.setting, args.plus_p, wants_twins(args),
-                                             getattr(args, "displace", 0.0)) for i in range(2)])
+        job = pool.map_async(_demo_worker, [(args.task, seeds[i::2], args.setting, args.plus_p, wants_twins(args))
+                                            for i in range(2)])
         while not job.ready():
             job.wait(1.0)
             bar.update(min(counter.value, len(seeds) - 1))

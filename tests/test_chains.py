@@ -8,7 +8,7 @@ import pytest
 
 import sim_ur7e as S
 from world import scene, tasks
-from world.scripted import displace_arm, run_expert
+from world.scripted import run_expert
 
 
 def test_preconditions_and_effects():
@@ -102,34 +102,6 @@ def test_success_needs_the_whole_scene():
     env.data.qpos[qo:qo + 3] = [*env.basket_xy, 0.005 + scene.HALF]        # ... and another block moved away
     infos = [env.step(hold)[-1] for _ in range(8)]
     assert not any(i["success"] for i in infos) and env.read_state()[other] == "basket"
-
-
-def test_a_displaced_arm_leaves_the_scene_as_it_was_and_the_chain_goes_on(capsys):
-    """train.py --displace: a later subtask's demo starts from displace_arm's pose, above every
-    block, and the expert still finishes its chains from there."""
-    env = S.UR7eEnv("chain", render=False)
-    starts = {}
-    for displace in (0.0, 1.0):
-        def first_of_each(obs, d=displace):
-            if env.steps == 0:
-                starts.setdefault(d, []).append(env.tcp_pose()[0])
-        done = run_expert(env, S.ScriptedExpert(env, seed=3), seed=3, each_step=first_of_each, displace=displace)
-        assert len(done) == 5 and all(i["success"] for _, i in done)
-    plain, moved = np.array(starts[0.0]), np.array(starts[1.0])
-    assert np.allclose(plain[0], moved[0])                                   # the first subtask starts from home
-    assert (np.linalg.norm(plain[1:] - moved[1:], axis=1) > 0.01).all()       # the later ones elsewhere
-    env.reset(seed=3)
-    run_expert(env, S.ScriptedExpert(env), seed=3)                          # a chain's end: a scene with towers
-    state, top = env.read_state(), max(env.block_pose(c)[0][2] for c in scene.COLOURS) + scene.HALF
-    displace_arm(env, np.random.default_rng(0))
-    assert env.read_state() == state and env.tcp_pose()[0][2] > top + 0.02
-    import train as T
-    with pytest.raises(SystemExit):
-        T.parse_args(["--task", "stack", "--displace", "0.5"])
-    assert "needs --task all" in capsys.readouterr().err
-    import demos
-    keys = {demos.demo_cache(T.parse_args(["--task", "all", "--displace", d]))[0] for d in ("0", "0.5", "1")}
-    assert len(keys) == 3
 
 
 def _chain_rollouts(env, seeds, noise):

@@ -236,7 +236,7 @@ def test_the_consistency_default_follows_the_task_and_applies_only_where_a_laten
 
 
 @pytest.mark.parametrize("flag, value", [("--steps", "-5"), ("--steps", "0"), ("--demos", "0"), ("--batch-size", "0"),
-                                         ("--oat-steps", "-1"), ("--displace", "1.5"), ("--lr", "-0.001"), ("--steps", "many"),
+                                         ("--oat-steps", "-1"), ("--plus-p", "-0.1"), ("--lr", "-0.001"), ("--steps", "many"),
                                          ("--plus-p", "1.5"), ("--mem-self-frac", "2"), ("--latent-horizon", "0"),
                                          ("--eval-episodes", "-1")])
 def test_train_refuses_out_of_range_numbers_in_one_line_before_any_work(flag, value, capsys, tmp_path):

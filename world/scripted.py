@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from world.scene import ACTION_HIGH, ACTION_LOW, COLOURS, HALF
+from world.scene import ACTION_HIGH, ACTION_LOW, HALF
 
 
 class ScriptedExpert:
@@ -111,40 +111,14 @@ class ScriptedExpert:
         return np.clip(act, ACTION_LOW, ACTION_HIGH)
 
 
-def displace_arm(env, rng, max_steps=30):
-    """Drive the arm, gripper open, to a random pose near where the last subtask left it: up to
-    10 cm aside, up to 10 cm higher than the tallest block's top + 3 cm (first straight up, so
-    that no tower is swept), the yaw up to 0.5 rad off. In the chain world a policy starts each
-    later subtask wherever its own last one ended; the expert's chains show only the expert's
-    own ends, and the chain diagnosis (docs/EXPERIMENTS.md, 2026-12-24) measured every subtask
-    kind ~20 points below its first-subtask rate there. Steps through env.step; the caller goes
-    on with env.next_subtask(), which restarts the episode's step count."""
-    tcp, yaw = env.tcp_pose()
-    safe = max(env.block_pose(c)[0][2] for c in COLOURS) + HALF + 0.03
-    goal = np.array([*(tcp[:2] + rng.uniform(-0.1, 0.1, 2)), safe + rng.uniform(0.0, 0.1)])
-    goal = np.clip(goal, ACTION_LOW[:3], ACTION_HIGH[:3])
-    yaw_goal = float(np.clip(yaw + rng.uniform(-0.5, 0.5), ACTION_LOW[3], ACTION_HIGH[3]))
-    cmd = np.array([*tcp, yaw])
-    for waypoint in (np.array([*tcp[:2], max(tcp[2], goal[2])]), goal):
-        for _ in range(max_steps // 2):
-            delta = waypoint - cmd[:3]
-            cmd[:3] += delta * min(1.0, 0.04 / max(np.linalg.norm(delta), 1e-9))
-            cmd[3] += np.clip(yaw_goal - cmd[3], -0.15, 0.15)
-            env.step(np.array([*cmd, 0.0]))
-            if np.linalg.norm(waypoint - env.tcp_pose()[0]) < 0.01:
-                break
-
-
-def run_expert(env, expert, seed, each_step=None, displace=0.0):
+def run_expert(env, expert, seed, each_step=None):
     """The scripted expert's episode loop: the scene of `seed`, and in the chain world its
     subtasks one after the other in that scene until the first failure (the expert restarts
     itself at every subtask). each_step(obs), if given, is called once the expert has chosen its
     action for obs and before the world steps (demos.py records the frames there).
-    displace: in the chain world, the chance that a subtask after the first starts from
-    displace_arm's pose rather than from the expert's own end (its own stream of draws).
     Returns [(subtask kind, final info)] for the subtasks tried."""
     obs, _ = env.reset(seed=seed)
-    tried, drng = [], np.random.default_rng([seed, 2])
+    tried = []
     while True:
         for _ in range(env.cfg.max_steps):
             act = expert.act(obs)
@@ -156,12 +130,4 @@ def run_expert(env, expert, seed, each_step=None, displace=0.0):
         tried.append((env.kind, info))
         if not info["success"] or env.chain is None or len(tried) == len(env.chain):
             return tried
-        moved = displace > 0 and drng.random() < displace
-        if moved:
-            displace_arm(env, drng)
-        try:
-            obs, _ = env.next_subtask()
-        except ValueError:
-            if not moved:
-                raise
-            return tried                    # the displaced arm disturbed the scene: the chain ends here
+        obs, _ = env.next_subtask()
