@@ -169,3 +169,27 @@ def test_task_all_trains_one_policy_that_runs_chains_and_each_task(tmp_path, cap
     assert {r[0][2:] for r in rows} == set(demos["kinds"].tolist())
     assert sum(int(r[2].split()[0]) for r in rows) == len(demos["episode"])
     assert all(float(r[5].split()[0]) > 0 for r in rows)                   # an L_act was measured for each kind
+    import chain_starts                     # and the later-start split: one chain seed, its five positions
+    chain_starts.main([str(ckpt), "--chains", "1", "--out", str(out / "starts.json")])
+    starts = json.load(open(out / "starts.json"))["records"]
+    assert [r["position"] for r in starts] == [1, 2, 3, 4, 5] and all(r["kind"] in tasks.KINDS for r in starts)
+    assert "after the expert's prefix" in capsys.readouterr().out
+
+
+def test_the_expert_prefix_hands_over_at_subtask_k_with_the_chains_own_words_and_goal():
+    """benchmarks/chain_starts.py: the expert does subtasks 1..k-1 and the policy's episode is
+    subtask k alone, with the instruction and goal that subtask has in a whole chain."""
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks"))
+    import chain_starts
+    env, seen = S.UR7eEnv("chain", render=False), {}
+
+    def note(obs):
+        seen.setdefault(env.subtask, (env.instruction, env.goal_state, env.kind))
+    run_expert(env, S.ScriptedExpert(env, noise=0.005, seed=500000), seed=500000, each_step=note)
+    assert len(seen) == 5
+    for k in (1, 3, 5):
+        wrapped = chain_starts.ExpertPrefix(env, 500000, k)
+        obs, _ = wrapped.reset(seed=123)                  # rollout's seed is not the chain's
+        assert wrapped.ready and env.subtask == k - 1 and env.steps == 0
+        assert (obs["instruction"], env.goal_state, wrapped.kind) == seen[k - 1]
+        assert len(wrapped.chain) == 1 and wrapped.chain[0] == env.chain[k - 1]
