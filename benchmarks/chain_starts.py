@@ -21,7 +21,6 @@ import json
 import os
 import sys
 
-
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 import sim_ur7e  # noqa: E402
