@@ -8,6 +8,7 @@
     python benchmarks/ablation.py --code ../matrix   # train and evaluate a checkout of the recorded commit
     python benchmarks/ablation.py --decisive --code ../pin --runs runs/decisive   # the 8-seed comparison, at 0e565cc
     python benchmarks/ablation.py --analyse-only --commit 5cb0408                 # the matrix's count and chart
+    python benchmarks/ablation.py --stage-one --code ../pin1 --runs runs/stage_one   # pretrained/ against scratch
 
 Every run trains `python train.py --setting plus ...` into runs/<name>/ and evaluates it with
 `python eval.py --suite plus` on the held-out test seeds; the zero-shot rows train on clean
@@ -110,6 +111,17 @@ def decisive(seeds=8, other_seeds=5):
     return runs
 
 
+def stage_one(seeds=8, scratch_seeds=5):
+    """(name, train.py flags, required) of the pretraining issue's comparison, on one recorded
+    commit: per task cac and baseline from `pretrained/` on 8 training seeds, and cac from scratch
+    on 5 (what the stage buys); seed by seed, so that a stopped comparison still pairs."""
+    cells = [("cac", "pretrained"), ("baseline", "pretrained"), ("cac", "plus")]
+    return [(f"{task}/{variant}/{kind}/s{s}", ["--task", task, "--variant", variant, "--seed", str(s), "--setting",
+                                                "plus", *LEVERS[kind]], True)
+            for s in range(seeds) for task in ("stack", "pick_place") for variant, kind in cells
+            if kind != "plus" or s < scratch_seeds]
+
+
 def run_one(name, flags, args, results):
     """Train and evaluate one run; append its records to `results` (saved atomically)."""
     out = os.path.join(args.runs, name.replace("/", "_"))
@@ -130,6 +142,7 @@ def run_one(name, flags, args, results):
     machine = machine_line(0.3)                    # the matrix spans days and machines: say which
     for cond, c in rec["conditions"].items():
         results.append({"run": name, "task": task, "variant": variant, "kind": kind, "seed": int(seed[1:]),
+                        "init": flags[flags.index("--vlm-init") + 1] if "--vlm-init" in flags else "scratch",
                         "condition": cond, "episodes": c["episodes"], "successes": round(c["success"] * c["episodes"]),
                         "outcomes": c["outcomes"], "commit": args.commit, "checkpoint": os.path.relpath(ckpt, args.runs),
                         "train_args": args.train_args, "machine": machine})
@@ -413,6 +426,9 @@ def main(argv=None):
     ap.add_argument("--decisive", action="store_true",
                     help="the robust-latent comparison instead of the matrix: 8 seeds of cac and baseline per task, "
                          "5 of stack no_gate and no_latent, at the --code checkout's commit")
+    ap.add_argument("--stage-one", action="store_true",
+                    help="the pretraining comparison instead of the matrix: 8 seeds of cac and baseline from "
+                         "pretrained/ per task, 5 of cac from scratch, at the --code checkout's commit")
     ap.add_argument("--analyse-only", action="store_true", help="skip training; print the analysis")
     ap.add_argument("--commit", dest="basis", default=None,
                     help="the recorded commit whose runs the count and the chart speak for (default: the --code "
@@ -430,7 +446,8 @@ def main(argv=None):
     args.code, args.runs, args.data = (os.path.abspath(p) for p in (args.code, args.runs, args.data))  # train runs in code
     args.commit = commit(args.code)
     results = json.load(open(args.results)) if os.path.exists(args.results) else []
-    runs = levers(args.levers) if args.levers else decisive() if args.decisive else matrix()
+    runs = (levers(args.levers) if args.levers else decisive() if args.decisive else stage_one() if args.stage_one
+            else matrix())
     done = {r["run"] for r in results if r.get("commit") == args.commit}      # a run is done at this commit
     if not args.analyse_only:
         todo = [(name, flags) for name, flags, required in runs
@@ -454,7 +471,8 @@ def write_report(args, results, runs, quiet=False):
     left = [name for name in required if name not in done]
     report = "\n\n".join((f"## records of commit {c}\n\n" if len(commits) > 1 else "")
                          + analyse([r for r in results if r.get("commit") == c]) for c in commits)
-    study = "lever study" if args.levers else "comparison" if args.decisive else "matrix"
+    study = ("lever study" if args.levers else "comparison" if args.decisive else "stage-one comparison"
+             if args.stage_one else "matrix")
     report += (f"\n\nruns: {len(required) - len(left)} of the {len(required)} the {study} requires (commit {basis}); "
                f"next: {', '.join(left[:4]) or 'none'}{' ...' * (len(left) > 4)}")
     if not quiet:

@@ -113,6 +113,19 @@ def test_the_matrix_pairs_every_stack_variant_seed_by_seed():
                                    for s in (3, 4))
 
 
+def test_the_stage_one_comparison_has_its_fixed_seed_counts_and_pairs_seed_by_seed():
+    runs = A.stage_one()
+    names = [name for name, _, _ in runs]
+    assert len(names) == len(set(names)) == 2 * (8 + 8 + 5) and all(req for *_, req in runs)
+    for name, flags, _ in runs:
+        task, variant, kind, seed = name.split("/")
+        assert flags[flags.index("--task") + 1] == task and flags[flags.index("--seed") + 1] == seed[1:]
+        assert ("--vlm-init" in flags) == (kind == "pretrained") and (kind == "pretrained" or variant == "cac")
+    seeds = [int(n.rsplit("/s", 1)[1]) for n in names]
+    assert seeds == sorted(seeds)                     # every cell of seed s before any of seed s + 1
+    assert {int(n[-1]) for n in names if "/plus/" in n} == set(range(5))
+
+
 def test_one_tiny_run_records_every_condition_and_is_skipped_next_time(tmp_path):
     res = tmp_path / "ablation.json"
     argv = ["--results", str(res), "--runs", str(tmp_path / "runs"), "--data", str(tmp_path / "data"),
@@ -121,6 +134,7 @@ def test_one_tiny_run_records_every_condition_and_is_skipped_next_time(tmp_path)
     recs = json.load(open(res))
     assert {r["condition"] for r in recs} == set(A.SUITE) and all(r["run"] == "stack/cac/plus/s0" for r in recs)
     assert all(len(r["outcomes"]) == 1 and r["commit"] and "GFLOP/s" in r["machine"] for r in recs)
+    assert all(r["init"] == "scratch" for r in recs)            # the VLM the policy started from
     mtime = os.path.getmtime(res)
     A.main(argv + ["--only", "stack/cac/plus/s0"])             # finished runs are skipped
     assert os.path.getmtime(res) == mtime and len(json.load(open(res))) == len(recs)
