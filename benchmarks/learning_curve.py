@@ -38,16 +38,23 @@ def checkpoints(run):
     return [p for p in paths if os.path.exists(p)]
 
 
+def line_of(r):
+    """The line a record belongs to: records that name their VLM init are end points of runs of
+    different lengths, one line per (task, init); older ones are a run's snapshots, a line each."""
+    if "init" in r:
+        return f"{r['task']}, --vlm-init {r['init']}, end points of runs"
+    return f"{r['task']}, --steps {r['steps']} --batch-size {r['batch_size']}"
+
+
 def plot(records, path):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(6, 3.5))
-    for run in sorted({r["run"] for r in records}):
-        rs = sorted((r for r in records if r["run"] == run), key=lambda r: r["step"])
+    for label in sorted({line_of(r) for r in records}):
+        rs = sorted((r for r in records if line_of(r) == label), key=lambda r: r["step"])
         steps, sr = [r["step"] for r in rs], [100 * r["success"] for r in rs]
         err = [[100 * (r["success"] - r["ci95"][0]) for r in rs], [100 * (r["ci95"][1] - r["success"]) for r in rs]]
-        label = f"{rs[0]['task']}, --steps {rs[0]['steps']} --batch-size {rs[0]['batch_size']}"
         ax.errorbar(steps, sr, yerr=err, marker="o", capsize=3, label=label)
     ax.set_xlabel("policy training step")
     ax.set_ylabel(f"validation success (%), {records[0]['episodes']} episodes")
@@ -78,7 +85,7 @@ def main():
             torch.manual_seed(0)
             res = evaluate(policy, ck["meta"]["task"], args.episodes, args.seed)
             records.append({"run": run, "step": ck["step"], "steps": meta["steps"], "batch_size": meta["batch_size"],
-                            "task": ck["meta"]["task"], "commit": commit(),
+                            "task": ck["meta"]["task"], "init": meta.get("vlm_init", "scratch"), "commit": commit(),
                             "episodes": res["episodes"], "seed0": args.seed, "success": res["success"],
                             "ci95": res["ci95"], "outcomes": res["outcomes"]})
             print(f"{path}: step {ck['step']} of {meta['steps']}: {res['success']:.0%} "
