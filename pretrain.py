@@ -206,6 +206,12 @@ def train(cfg, corpus, ckpt_path, resume, log):
             gp["lr"] = lr
         idx = torch.randint(len(corpus["images"]), (cfg.batch_size,), generator=g)
         loss, terms = losses(vlm, heads, make_batch(corpus, idx, vlm, rng, g, banned), cfg, step)
+        # A diverged mix stops before the optimiser steps on it (without grounding, the invariance
+        # term fell to 0, then overflowed to inf and NaN: docs/EXPERIMENTS.md, 2026-12-24).
+        if not torch.isfinite(loss):
+            refuse(f"pretrain: the loss is {loss.item()} at step {step + 1} "
+                   f"({', '.join(f'{k} {v.item():.3g}' for k, v in terms.items())}); stopped, the last "
+                   f"checkpoint ({ckpt_path}, every 500 steps) holds the last finite weights")
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(list(vlm.parameters()) + list(heads.parameters()), 1.0)

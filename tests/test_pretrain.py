@@ -165,6 +165,25 @@ def test_pretrain_command_at_tiny_size(tmp_path):
     assert r.returncode == 0 and os.path.exists(tmp_path / "results" / "pretrain_pre.png"), r.stderr[-2000:]
 
 
+def test_a_diverged_mix_stops_with_one_line_before_any_step_on_it(tmp_path, monkeypatch, capsys):
+    """A non-finite loss (the grounding term's leave-one-out overflowed so) stops the run with exit
+    2 before the optimiser steps on it, so no later checkpoint holds NaN weights."""
+    stepped = []
+
+    def fake_losses(vlm, heads, batch, cfg, step):
+        loss = sum(p.sum() * 0 for p in vlm.parameters()) + (float("inf") if step >= 2 else 1.0)
+        return loss, {"invariance": loss}
+    monkeypatch.setattr(PT, "make_batch", lambda *a, **k: None)
+    monkeypatch.setattr(PT, "losses", fake_losses)
+    monkeypatch.setattr(PT, "vlm_config", lambda: VLMConfig(**TINY_VLM))
+    monkeypatch.setattr(torch.optim.AdamW, "step", lambda self, *a, **k: stepped.append(1))
+    with pytest.raises(SystemExit) as e:
+        PT.train(PT.PretrainConfig(steps=10, batch_size=2), {"images": torch.zeros(4)}, str(tmp_path / "ck.pt"),
+                 False, print)
+    assert e.value.code == 2 and len(stepped) == 2
+    assert "the loss is inf at step 3 (invariance inf)" in capsys.readouterr().err
+
+
 def test_feature_probe_reads_what_features_hold_and_not_what_they_lack():
     sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
     import feature_probe
