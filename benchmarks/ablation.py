@@ -75,8 +75,9 @@ def matrix(seeds=3, extra_seeds=5):
 LEVERS = {"plus": [], "no-consistency": ["--consistency", "0"], "p0.2": ["--plus-p", "0.2"],
           "pretrained": ["--vlm-init", "pretrained"],        # stage one (pretrain.py): pretrained against scratch
           # stage one with one term left out: `python pretrain.py --invariance 0 --out runs/pre/no_invariance`
-          # (--answer 0; --ground 0 --mix-from 0) in the --code checkout first
-          **{f"pre_no_{t}": ["--vlm-init", f"runs/pre/no_{t}"] for t in ("invariance", "answer", "ground")},
+          # (or --answer 0) in the --code checkout first; without grounding (--ground 0 --mix-from 0) the
+          # stage diverges to NaN and gives no VLM to fine-tune (docs/EXPERIMENTS.md, 2026-12-24)
+          **{f"pre_no_{t}": ["--vlm-init", f"runs/pre/no_{t}"] for t in ("invariance", "answer")},
           # the warm-start control: `python benchmarks/shrink_perturb.py pretrained runs/pre/shrink_perturb`
           "pre_shrink_perturb": ["--vlm-init", "runs/pre/shrink_perturb"]}
 # Rejected on their first seed and gone from the code (results/levers.json): "pre_global_norm" (a

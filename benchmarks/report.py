@@ -326,7 +326,7 @@ def pretrain_table():
 # Stage one's variants on validation (ablation.LEVERS), each paired with scratch ("plus") on its seeds.
 PRE_KINDS = {"pretrained": "pretrained/ (the shipped recipe)", "pre_global_norm": "+ global token normalised",
              "pre_no_invariance": "no invariance term", "pre_no_answer": "no question term",
-             "pre_no_ground": "no grounding term", "pre_shrink_perturb": "shrunk and perturbed (warm-start control)",
+             "pre_shrink_perturb": "shrunk and perturbed (warm-start control)",
              "pre_clutter": "a corpus of varied clutter"}
 
 
