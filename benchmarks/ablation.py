@@ -278,8 +278,9 @@ def setting_effects(per, rows):
 
 
 def reference(key):
-    """The cac row that (task, variant, kind) is compared with: the same setting; H_l rows against H_l = 10."""
-    return key[0], "cac", key[2] if key[2] in ("pure", "zero-shot") else "plus"
+    """The cac row that (task, variant, kind) is compared with: the same setting (a baseline from the
+    pretrained VLM against cac from it); H_l rows against H_l = 10."""
+    return key[0], "cac", key[2] if key[2] in ("pure", "zero-shot", "pretrained") else "plus"
 
 
 def analyse(records):

@@ -17,7 +17,7 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
-from ablation import decisive, fmt_interval, paired_difference, reference, seed_outcomes, seed_t_interval, suite_averages, table  # noqa: E402
+from ablation import decisive, fmt_interval, stage_one, paired_difference, reference, seed_outcomes, seed_t_interval, suite_averages, table  # noqa: E402
 from eval import DIMENSIONS, SUITE  # noqa: E402
 
 README = os.path.join(ROOT, "README.md")
@@ -366,6 +366,67 @@ def pretrain_val_table():
         "lever; results/levers.json).*")
 
 
+STAGE_ONE_COMMIT = "fc171b7"   # the pretraining comparison (ablation.py --stage-one)
+STAGE_ONE_CELLS = {("cac", "pretrained"): "cac, pretrained/", ("baseline", "pretrained"): "baseline, pretrained/",
+                   ("cac", "plus"): "cac, scratch"}
+
+
+def stage_one_table():
+    """The pretraining comparison at STAGE_ONE_COMMIT on test seeds: per task cac and baseline from
+    pretrained/ and cac from scratch ("k of n" while seeds are to come), the two paired differences
+    (seed-level t) and the issue's targets for cac from pretrained/."""
+    records = [r for r in load("ablation.json") if r["commit"] == STAGE_ONE_COMMIT]
+    command = f"`python benchmarks/ablation.py --stage-one --analyse-only --commit {STAGE_ONE_COMMIT}`"
+    if not records:
+        return f"*No run of the stage-one comparison at {STAGE_ONE_COMMIT} is recorded yet ({command}).*"
+    per = {c: table(records, c) for c in SUITE}
+    planned = {}
+    for name, _, _ in stage_one():
+        task, variant, kind, _ = name.split("/")
+        planned[task, variant, kind] = planned.get((task, variant, kind), 0) + 1
+    cols = ["Clean", *DIMENSIONS, "Avg.", "Grounding"]
+    mean = lambda key, c: float(np.mean([v.mean() for v in seed_outcomes(per, key, c).values()]))
+    lines = ["| task | cell | seeds | " + " | ".join(cols) + " |", "|---|---|---|" + "---|" * len(cols)]
+    verdicts = []
+    for task in sorted({r["task"] for r in records}):
+        for (variant, kind), label in STAGE_ONE_CELLS.items():
+            key = (task, variant, kind)
+            n = len(seed_outcomes(per, key, "Avg."))
+            if n:
+                lines.append(f"| {task} | {label} | {n} of {planned[key]} | "
+                             + " | ".join(f"**{mean(key, c):.1%}**" if c == "Avg." else f"{mean(key, c):.0%}"
+                                          for c in cols) + " |")
+        verdicts.append(stage_one_verdict(task, per, planned, mean))
+    return "\n".join(lines) + "\n\n" + " ".join(v for v in verdicts if v) + (
+        f" *{len({r['run'] for r in records})} of the {len(stage_one())} runs recorded: test seeds, 100 episodes per "
+        f"condition, at {STAGE_ONE_COMMIT} ({command}; results/ablation.json).*")
+
+
+def stage_one_verdict(task, per, planned, mean):
+    """One task's paired differences and targets (cac from pretrained/: average >= 90%, every dimension
+    >= 80%, clean and grounding >= 95%, cac - baseline's lower end > -1 point, pretrained - scratch's > 0)."""
+    cac = (task, "cac", "pretrained")
+    if not seed_outcomes(per, cac, "Avg."):
+        return ""
+    mark = lambda ok: "met" if ok else "missed"
+    parts = []
+    for other, name, bar, say in (((task, "baseline", "pretrained"), "cac - baseline", -0.01, "-1 point"),
+                                  ((task, "cac", "plus"), "pretrained - scratch", 0.0, "0")):
+        res = seed_t_interval(seed_outcomes(per, cac, "Avg."), seed_outcomes(per, other, "Avg."))
+        if res:
+            waiting = res[3] < min(planned[cac], planned[other])
+            judged = "" if np.isnan(res[1]) else f"; lower end > {say}: {mark(res[1] > bar)}"
+            parts.append(f"{name} {fmt_interval(res)} ({res[3]} paired seed{'s' * (res[3] != 1)}"
+                         f"{', provisional' if waiting else ''}{judged})")
+    low = min(DIMENSIONS, key=lambda d: mean(cac, d))
+    avg = round(mean(cac, "Avg."), 9)          # rates of whole episodes meet a bar exactly
+    early = " (provisional)" if len(seed_outcomes(per, cac, "Avg.")) < planned[cac] else ""
+    parts.append(f"targets for cac from pretrained/{early}: average >= 90% {mark(avg >= 0.9)}, lowest dimension "
+                 f"({low.lower()} {mean(cac, low):.0%}) >= 80% {mark(round(mean(cac, low), 9) >= 0.8)}, clean and "
+                 f"grounding >= 95% {mark(round(min(mean(cac, 'Clean'), mean(cac, 'Grounding')), 9) >= 0.95)}")
+    return f"**{task}**: " + "; ".join(parts) + "."
+
+
 def fifty_table():
     """The fifty-demonstration experiment: its validation and, once it has runs, its test table."""
     import fifty_demos as FD
@@ -379,11 +440,12 @@ BLOCKS = {"clean": clean_table, "comparison": comparison_table, "params": params
           "decisive": decisive_table, "targets": targets_lines,
           "decisive_comparison": decisive_comparison_table, "chains": chains_table,
           "chains_history": lambda: chains_table(commits=None), "pretrain": pretrain_table,
-          "pretrain_val": pretrain_val_table, "fifty": fifty_table}
+          "pretrain_val": pretrain_val_table, "stage_one": stage_one_table, "fifty": fifty_table}
 # Which blocks each document must hold: README today's figures, EXPERIMENTS the tables of the
-# history that README only sums up (the first matrix, the speed pairs, the targets, every chain run).
+# history that README only sums up (the first matrix, the speed pairs, the targets, every chain run, stage one's
+# validation).
 EXPERIMENTS = os.path.join(ROOT, "docs", "EXPERIMENTS.md")
-HISTORY = {"comparison", "speed_history", "targets", "chains_history"}
+HISTORY = {"comparison", "speed_history", "targets", "chains_history", "pretrain_val"}
 DOCS = {README: set(BLOCKS) - HISTORY, EXPERIMENTS: HISTORY}
 
 

@@ -62,6 +62,32 @@ def test_decisive_rows_wait_for_their_planned_seeds(monkeypatch):
     assert "provisional" not in targets and "clears zero" not in targets
 
 
+def test_stage_one_block_pairs_within_each_question_and_waits_for_its_seeds(monkeypatch):
+    """cac from pretrained/ is set against the baseline from pretrained/ and against cac from
+    scratch, each paired by seed; "k of n" and "provisional" until the seeds fixed in advance are in."""
+    import sys
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import report
+    from eval import SUITE
+    rate = {("cac", "pretrained"): 0.8, ("baseline", "pretrained"): 0.7, ("cac", "plus"): 0.9}
+
+    def records(seeds):
+        return [{"run": f"stack/{v}/{k}/s{s}", "task": "stack", "variant": v, "kind": k, "seed": s, "condition": c,
+                 "commit": report.STAGE_ONE_COMMIT,
+                 "outcomes": [{"seed": e, "success": e < round(100 * rate[v, k]) + s} for e in range(100)]}
+                for s in range(seeds) for (v, k) in rate if k == "pretrained" or s < 5 for c in SUITE]
+    monkeypatch.setattr(report, "load", lambda name: records(3))
+    part = report.stage_one_table()
+    assert "| stack | cac, pretrained/ | 3 of 8 | 81% |" in part and "| stack | cac, scratch | 3 of 5 |" in part
+    assert "cac - baseline +10.0% [+10.0%, +10.0%] (3 paired seeds, provisional;" in part
+    assert "pretrained - scratch -10.0%" in part and "from pretrained/ (provisional)" in part
+    monkeypatch.setattr(report, "load", lambda name: records(8))
+    full = report.stage_one_table()
+    assert "| stack | cac, pretrained/ | 8 of 8 |" in full and "provisional" not in full
+    assert "(8 paired seeds; lower end > -1 point: met)" in full and "(5 paired seeds; lower end > 0: missed)" in full
+    assert "21 of the 42 runs recorded" in full      # stack only: 8 + 8 + 5 of the 42
+
+
 def test_target_bars_are_met_by_a_mean_exactly_on_them(monkeypatch):
     """Clean 93, 97 and 95 of 100 over three seeds is 95.0%: the 95% bar is met, not missed by a
     float's last digit; 94.7% is shown as such and misses it."""
