@@ -300,7 +300,12 @@ def train_loop(trainer, model, tensors, args, log_f, log):
         info, loss = model(get_batch(tensors, i, trainer.gen, device))
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+        norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+        # A diverged step stops before the optimiser takes it; the norm of the averaged gradients is
+        # the same on every DDP rank, so all ranks stop together, and the last checkpoint stays finite.
+        if not torch.isfinite(norm):
+            refuse(f"policy: the loss is {loss.item():.4g}, the gradient norm {norm.item()}, at step {trainer.step + 1}; "
+                   f"stopped, the last checkpoint ({trainer.path}, every {SAVE_EVERY} steps) holds finite weights")
         opt.step()
         trainer.step += 1
         trainer.update_ema()

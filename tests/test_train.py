@@ -592,6 +592,27 @@ def test_the_ema_ramps_up_to_its_cap():
             assert torch.allclose(e, decay * o + (1 - decay) * p, atol=1e-5)
 
 
+def test_a_diverged_step_stops_with_one_line_before_the_optimiser_takes_it(monkeypatch, capsys):
+    """A non-finite gradient (here from step 3 on) ends training with exit 2 before opt.step, so
+    neither the weights nor a checkpoint ever hold it."""
+    args = T.parse_args(TINY + ["--steps", "10"])
+    torch.manual_seed(0)
+    policy = CACPolicy(T.PolicyConfig(vlm=T.VLMConfig(width=32, heads=2, layers=1, vocab=("stack",))))
+    trainer = T.Trainer(policy, args, "stack", 0, 1, "unused.pt")
+    stepped = []
+    monkeypatch.setattr(trainer.opt, "step", lambda *a, **k: stepped.append(1))
+    monkeypatch.setattr(T, "get_batch", lambda *a, **k: None)
+    scale = lambda: float("inf") if trainer.step >= 2 else 1.0
+
+    def model(batch):
+        loss = sum(p.sum() for p in policy.parameters()) * scale() * 1e-9
+        return {k: None for k in ("l_act", "l_align", "l_ground", "l_cons")} | {"gate": torch.zeros(1)}, loss
+    with pytest.raises(SystemExit) as e:
+        T.train_loop(trainer, model, {"images": torch.zeros(4)}, args, None, print)
+    assert e.value.code == 2 and len(stepped) == 2 and trainer.step == 2
+    assert "the loss is inf, the gradient norm inf, at step 3" in capsys.readouterr().err
+
+
 def test_a_policy_in_the_fields_format_round_trips_and_bad_files_are_one_line(data_dir, tmp_path):
     """train.py writes the EMA policy as config.json + model.safetensors beside ckpt.pt; loaded back
     it gives the very actions of the torch checkpoint, and eval.py reads it like one."""
