@@ -30,7 +30,7 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from ablation import fmt_interval, seed_t_interval  # noqa: E402
+from paired import fmt_interval, seed_t_interval  # noqa: E402
 from checkpoint import git_commit  # noqa: E402
 from progress import machine_line  # noqa: E402
 from world.tasks import TEST_SEED0, VAL_SEED0  # noqa: E402

@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from ablation import paired_difference, seed_t_interval  # noqa: E402
+from paired import paired_difference, seed_t_interval  # noqa: E402
 import sim_ur7e  # noqa: E402
 from eval import SUITE, checkpoint_record, refuse_training_seeds, write_tables  # noqa: E402
 from rollout import TEST_SEED0, groups, rollout_group  # noqa: E402

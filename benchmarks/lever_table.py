@@ -21,7 +21,7 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
-from ablation import fmt_interval, seed_t_interval  # noqa: E402
+from paired import fmt_interval, seed_t_interval  # noqa: E402
 from eval import DIMENSIONS  # noqa: E402
 
 V = "suite_plus_val_"

@@ -18,7 +18,8 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
 sys.path.insert(0, ROOT)
-from ablation import reference, seed_outcomes, seed_t_interval  # noqa: E402
+from ablation import reference  # noqa: E402
+from paired import seed_outcomes, seed_t_interval  # noqa: E402
 from report import DECISIVE_COMMIT, matrix, planned_seeds  # noqa: E402
 
 

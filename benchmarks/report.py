@@ -17,7 +17,8 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
-from ablation import decisive, fmt_interval, stage_one, paired_difference, reference, seed_outcomes, seed_t_interval, suite_averages, table  # noqa: E402
+from ablation import decisive, reference, stage_one  # noqa: E402
+from paired import fmt_interval, paired_difference, seed_outcomes, seed_t_interval, suite_averages, table  # noqa: E402
 from eval import DIMENSIONS, SUITE  # noqa: E402
 
 README = os.path.join(ROOT, "README.md")

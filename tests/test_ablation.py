@@ -8,6 +8,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks"))
 import ablation as A  # noqa: E402
+import paired as P  # noqa: E402
 import failure_phases  # noqa: E402
 import gate_figure  # noqa: E402
 
@@ -28,11 +29,11 @@ def _records(variant, p, seeds=3, n=40, rng=None, lifted=0.0, kind="plus"):
 
 
 def test_paired_difference_finds_a_real_gap_and_not_a_fake_one():
-    assert A.paired_difference({0: np.ones(20), 1: np.ones(20)}, {0: np.zeros(20), 1: np.zeros(20)})[:3] == (1, 1, 1)
+    assert P.paired_difference({0: np.ones(20), 1: np.ones(20)}, {0: np.zeros(20), 1: np.zeros(20)})[:3] == (1, 1, 1)
     rng = np.random.default_rng(1)
     same = {s: (rng.random(100) < 0.7).astype(float) for s in range(3)}
     other = {s: (rng.random(100) < 0.7).astype(float) for s in range(3)}
-    mean, lo, hi, n = A.paired_difference(same, other)
+    mean, lo, hi, n = P.paired_difference(same, other)
     assert lo < 0 < hi and n == 3                              # same rate: the interval straddles zero
     report = A.analyse(_records("cac", 0.95) + _records("baseline", 0.5))
     assert "| stack | baseline | plus | Avg. | 3 |" in report and "cac better" in report
@@ -59,13 +60,13 @@ def test_setting_effects_find_what_the_summary_path_hides():
 def test_seed_level_t_interval_is_the_t_interval_of_the_per_seed_differences():
     a = {s: np.full(10, p) for s, p in enumerate((0.8, 0.6, 0.9))}
     b = {s: np.full(10, 0.5) for s in range(4)}                              # seed 3 has no partner
-    mean, lo, hi, n = A.seed_t_interval(a, b)
+    mean, lo, hi, n = P.seed_t_interval(a, b)
     d = np.array([0.3, 0.1, 0.4])
     half = 4.303 * d.std(ddof=1) / np.sqrt(3)
     assert n == 3 and np.isclose(mean, d.mean()) and np.isclose(lo, d.mean() - half) and np.isclose(hi, d.mean() + half)
-    boot = A.paired_difference(a, b)                                         # no episode noise here, yet...
+    boot = P.paired_difference(a, b)                                         # no episode noise here, yet...
     assert hi - lo > boot[2] - boot[1]                                       # ... the bootstrap over 3 seeds is narrower
-    assert np.isnan(A.seed_t_interval({0: np.ones(5)}, {0: np.zeros(5)})[1])  # one seed: no interval
+    assert np.isnan(P.seed_t_interval({0: np.ones(5)}, {0: np.zeros(5)})[1])  # one seed: no interval
 
 
 def test_failures_split_by_whether_the_block_was_lifted():
