@@ -17,19 +17,14 @@ per-episode outcomes and the commit included), and a run with records is skipped
 so the matrix can go on over days. One run at a time: two 2-thread torch processes on 2 cores
 slow each other down.
 
-The analysis (its statistics in benchmarks/paired.py) pairs everything it can: a training seed gives the same demos and tokenizer to
-every variant, and every condition runs the same episode seeds. The headline of cac - other is
-the mean of the per-seed differences with a Student-t interval over the training seeds; beside
-it, a bootstrap over training seeds and episodes, both resampled jointly for the two variants.
-The number of seeds is fixed before the first result (the matrix: 3 per stack variant, 2 for
-the setting and H_l rows; pick_place's seeds 3-4 were added because its interval straddled
-zero, which the protocol no longer allows).
-"""
-import argparse
-import json
-import os
-import subprocess
-import sys
+The analysis (its statistics in benchmarks/paired.py) pairs everything it can: a training seed
+gives the same demos and tokenizer to every variant, and every condition runs the same episode
+seeds. The headline of cac - other is the mean of the per-seed differences with a Student-t
+interval over the training seeds; beside it, a bootstrap over training seeds and episodes, both
+resampled jointly for the two variants. The number of seeds is fixed before the first result
+(the matrix: 3 per stack variant, 2 for the setting and H_l rows; pick_place's seeds 3-4 were
+added because its interval straddled zero, which the protocol no longer allows). """ import
+argparse import json import os import subprocess import sys
 
 import numpy as np
 
