@@ -23,8 +23,13 @@ seeds. The headline of cac - other is the mean of the per-seed differences with 
 interval over the training seeds; beside it, a bootstrap over training seeds and episodes, both
 resampled jointly for the two variants. The number of seeds is fixed before the first result
 (the matrix: 3 per stack variant, 2 for the setting and H_l rows; pick_place's seeds 3-4 were
-added because its interval straddled zero, which the protocol no longer allows). """ import
-argparse import json import os import subprocess import sys
+added because its interval straddled zero, which the protocol no longer allows).
+"""
+import argparse
+import json
+import os
+import subprocess
+import sys
 
 import numpy as np
 
