@@ -32,7 +32,10 @@ DATA_VERSION = 9          # part of the demo cache's key: bump it when the demo 
 SIM_MODULES = (sim_ur7e, scene, scripted, tasks, perturbations)
 
 
-def generate_demos(task, seeds, setting="clean", plus_p=perturbations.PLUS_P, image_size=64, noise=0.005, counter=None,
+DEMO_NOISE = 0.005        # the expert's DART noise in every demo (world/scripted.py)
+
+
+def generate_demos(task, seeds, setting="clean", plus_p=perturbations.PLUS_P, image_size=64, noise=DEMO_NOISE, counter=None,
                    twins=False):
     """Run the scripted expert on each seed; keep successes. Returns a dict of arrays. The plus
     setting perturbs a random subset of dimensions per scene, from the training ranges.
@@ -47,51 +50,102 @@ def generate_demos(task, seeds, setting="clean", plus_p=perturbations.PLUS_P, im
     chain's end or its first failure."""
     env = sim_ur7e.UR7eEnv("chain" if task == "all" else task, image_size=image_size,
                            perturb="plus" if setting == "plus" else None, plus_p=plus_p)
-    cols = {k: [] for k in ("images", "state", "actions", "episode", "phase", "objects", "twin_of")}
-    instructions, perturbed, canonical, twin_images, slots, kinds = [], [], [], [], [], []
+    acc = {k: [] for k in FRAME_KEYS + EPISODE_KEYS + ("twin_images",)}
     for seed in seeds:
-        expert = sim_ur7e.ScriptedExpert(env, noise=noise, seed=seed)
-        rows, about = {}, {}                  # per subtask of the scene: its frames, and what it said
-
-        def record(obs):
-            if env.subtask not in rows:
-                visual = twins and any(env.perturbed.get(k, 0) > 0 for k in perturbations.VISUAL)
-                about[env.subtask] = (visual, env.instruction, ",".join(env.perturbed), env.canonical_instruction,
-                                      [env.slots[k] or "" for k in "abc"], env.kind)
-            where = grounding_targets(env)
-            twin = env.clean_twin()["images"] if about[env.subtask][0] else None
-            rows.setdefault(env.subtask, []).append((obs["images"], obs["state"], expert.clean_action.astype(np.float32),
-                                                     expert.phase, where, twin))
-        tried = run_expert(env, expert, seed, record)
-        for sub, (_, info) in enumerate(tried):
-            if not info["success"]:
-                break
-            for img, st, a, ph, where, twin in rows[sub]:
-                twin_of = -1 if twin is None else len(twin_images)
-                twin_images += [] if twin is None else [twin]
-                phase = ("approach", "grasp", "move", "drop").index(ph)
-                for k, v in zip(cols, (img, st, a, len(instructions), phase, where, twin_of)):
-                    cols[k].append(v)
-            _, instruction, dims, clean, blocks, kind = about[sub]
-            instructions.append(instruction)
-            perturbed.append(dims)
-            canonical.append(clean)
-            slots.append(blocks)
-            kinds.append(kind)
+        scene_demos(env, sim_ur7e.ScriptedExpert(env, noise=noise, seed=seed), seed, twins, acc)
         if counter is not None:
             with counter.get_lock():
                 counter.value += 1
     env.close()
-    out = {k: np.stack(v) for k, v in cols.items()}
-    out["instructions"], out["perturbed"], out["kinds"] = np.array(instructions), np.array(perturbed), np.array(kinds)
-    out["slots"] = np.array(slots).reshape(-1, 3)                # (E, 3): the blocks {a} {b} {c} of its wording
+    return finish_demos(acc, twins)
+
+
+FRAME_KEYS = ("images", "state", "actions", "episode", "phase", "objects", "twin_of")       # one row a frame
+EPISODE_KEYS = ("instructions", "perturbed", "canonical", "slots", "kinds")                   # one row an episode
+
+
+def scene_demos(env, expert, seed, twins, acc, obs=None):
+    """The expert on the scene of `seed` (or, given obs, from where the environment stands: a
+    chain's subtask a policy reached); each subtask it finishes, up to its first failure, is
+    appended to `acc` as one episode."""
+    rows, about = {}, {}                  # per subtask of the scene: its frames, and what it said
+
+    def record(obs):
+        if env.subtask not in rows:
+            visual = twins and any(env.perturbed.get(k, 0) > 0 for k in perturbations.VISUAL)
+            about[env.subtask] = (visual, env.instruction, ",".join(env.perturbed), env.canonical_instruction,
+                                  [env.slots[k] or "" for k in "abc"], env.kind)
+        where = grounding_targets(env)
+        twin = env.clean_twin()["images"] if about[env.subtask][0] else None
+        rows.setdefault(env.subtask, []).append((obs["images"], obs["state"], expert.clean_action.astype(np.float32),
+                                                 expert.phase, where, twin))
+    tried = run_expert(env, expert, seed, record, obs)
+    for sub, (_, info) in zip(sorted(rows), tried):
+        if not info["success"]:
+            break
+        for img, st, a, ph, where, twin in rows[sub]:
+            twin_of = -1 if twin is None else len(acc["twin_images"])
+            acc["twin_images"] += [] if twin is None else [twin]
+            phase = ("approach", "grasp", "move", "drop").index(ph)
+            for k, v in zip(FRAME_KEYS, (img, st, a, len(acc["instructions"]), phase, where, twin_of)):
+                acc[k].append(v)
+        for k, v in zip(EPISODE_KEYS, about[sub][1:]):
+            acc[k].append(v)
+
+
+def finish_demos(acc, twins):
+    """The lists scene_demos filled as the demos' arrays (without the twins unless asked)."""
+    out = {k: np.stack(acc[k]) for k in FRAME_KEYS}
+    out.update({k: np.array(acc[k]) for k in ("instructions", "perturbed", "kinds")})
+    out["slots"] = np.array(acc["slots"]).reshape(-1, 3)        # (E, 3): the blocks {a} {b} {c} of its wording
     if not twins:
         del out["twin_of"]
         return out
     out["twin_of"] = out["twin_of"].astype(np.int32)
-    out["twin_images"] = np.stack(twin_images) if twin_images else np.zeros((0,) + out["images"].shape[1:], np.uint8)
-    out["canonical"] = np.array(canonical)
+    out["twin_images"] = (np.stack(acc["twin_images"]) if acc["twin_images"]
+                          else np.zeros((0,) + out["images"].shape[1:], np.uint8))
+    out["canonical"] = np.array(acc["canonical"])
     return out
+
+
+def merge_demos(parts):
+    """Demo dicts one after the other: episode indices and twin rows offset to stay their own."""
+    data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    episodes = np.cumsum([0] + [len(p["instructions"]) for p in parts[:-1]])
+    data["episode"] = np.concatenate([p["episode"] + e for p, e in zip(parts, episodes)])
+    if "twin_of" in data:
+        rows = np.cumsum([0] + [len(p["twin_images"]) for p in parts[:-1]])
+        data["twin_of"] = np.concatenate([np.where(p["twin_of"] < 0, -1, p["twin_of"] + r).astype(np.int32)
+                                          for p, r in zip(parts, rows)])
+    return data
+
+
+def dagger_demos(policy, args, lockstep=25):
+    """Chains round three's lever (`train.py --dagger N`): DAgger (arXiv 1011.0686) as a roll-in by
+    the policy and a roll-out by the expert. The policy runs N training chains, on the seeds after
+    the demos' own, each cut after k subtasks (k uniform in 1..4); where it finished its k, the
+    expert finishes the chain from the scene the policy left, a scene its own chains never show.
+    Returns (the expert's finished subtasks as demos, or None; the roll-ins that reached their cut)."""
+    from rollout import rollout                   # the policy's loop (rollout.py reads no demos)
+    first = -(-args.demos // tasks.CHAIN_LENGTH)
+    seeds = list(tasks.training_seeds(args.seed, first + args.dagger))[first:]
+    cuts = np.random.default_rng([args.seed, 1]).integers(1, tasks.CHAIN_LENGTH, len(seeds))
+    envs = [sim_ur7e.UR7eEnv("chain", perturb="plus" if args.setting == "plus" else None, plus_p=args.plus_p)
+            for _ in range(min(lockstep, len(seeds)))]
+    acc, reached = {k: [] for k in FRAME_KEYS + EPISODE_KEYS + ("twin_images",)}, 0
+    bar = Progress("dagger chains", len(seeds))
+    for s in range(0, len(seeds), lockstep):
+        group = envs[:min(lockstep, len(seeds) - s)]
+        tried = rollout(policy, group, seeds[s], stop_after=cuts[s:s + len(group)])[0]
+        for j, (env, t) in enumerate(zip(group, tried)):
+            if len(t) == cuts[s + j] and t[-1]["success"]:
+                reached += 1
+                expert = sim_ur7e.ScriptedExpert(env, noise=DEMO_NOISE, seed=seeds[s + j])
+                scene_demos(env, expert, seeds[s + j], wants_twins(args), acc, obs=env.next_subtask()[0])
+        bar.update(s + len(group))
+    for env in envs:
+        env.close()
+    return (finish_demos(acc, wants_twins(args)) if acc["instructions"] else None), reached
 
 
 def demo_seeds(task, seed, demos):
@@ -171,12 +225,7 @@ def load_or_make_demos(args, log):
             bar.update(min(counter.value, len(seeds) - 1))
         parts = job.get()
     bar.update(len(seeds))
-    data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    data["episode"] = np.concatenate([parts[0]["episode"], parts[1]["episode"] + len(parts[0]["instructions"])])
-    if "twin_of" in data:                        # rows of the second worker's twins follow the first's
-        second = parts[1]["twin_of"]
-        second = np.where(second < 0, -1, second + len(parts[0]["twin_images"]))
-        data["twin_of"] = np.concatenate([parts[0]["twin_of"], second])
+    data = merge_demos(parts)                    # the second worker's episodes and twins follow the first's
     os.makedirs(args.data, exist_ok=True)
     tmp = path + ".tmp.npz"
     np.savez(tmp, **data)

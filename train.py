@@ -20,12 +20,13 @@ import os
 import time
 from dataclasses import asdict
 
+import numpy as np
 import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel as DDP
 
 import sim_ur7e
-from demos import demo_cache, get_batch, load_or_make_demos, relative_chunks, training_tensors
+from demos import dagger_demos, demo_cache, get_batch, load_or_make_demos, merge_demos, relative_chunks, training_tensors
 from progress import Progress, machine_line
 from rollout import evaluate, evaluate_chains
 from runtime import (budget_steps, check_ranges, expected_success, forecast_minutes, on_rank0_first,
@@ -64,6 +65,8 @@ def parse_args(argv=None):
     if args.consistency > 0 and not applies:
         refuse("--consistency acts on z_hat in the plus setting: it needs --setting plus and a variant with "
                "latent queries (cac, no_gate, no_latent)")
+    if args.dagger and args.task != "all":
+        refuse("--dagger rolls the policy out on chains: it needs --task all")
     if args.resume and args.overwrite:
         refuse("--resume continues the run in --out and --overwrite starts it again: choose one")
     return args
@@ -83,6 +86,10 @@ def run_arguments(g):
                    help="a time budget for the whole run: --steps then follow from a training step timed here, after "
                         "the demos and the tokenizer (0 = off: the fixed --steps, the same on every machine)")
     g.add_argument("--demos", type=int, default=1000, help="scripted demonstrations to generate")
+    g.add_argument("--dagger", type=int, default=0,
+                   help="--task all: after 2/3 of the steps the policy runs this many training chains, each cut after "
+                        "1-4 subtasks, and the expert finishes them from the scenes it left; the last third trains on "
+                        "the demos and these (DAgger's roll-in, chains round three's lever; 0 = off)")
     g.add_argument("--oat-steps", type=int, default=1500, help="OAT tokenizer training steps")
     g.add_argument("--eval-episodes", type=int, default=20, help="held-out episodes at the end (0 = skip)")
     g.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"), help="auto picks CUDA if present")
@@ -129,7 +136,7 @@ def recipe_arguments(g):
 
 # Numeric arguments and their ranges (low, high; None = unbounded), checked before any work.
 RANGES = {"seed": (0, None), "steps": (1, None), "batch_size": (1, None), "lr": (1e-8, 1.0), "demos": (1, None),
-          "oat_steps": (1, None), "eval_episodes": (0, None), "width": (8, None), "layers": (1, None),
+          "oat_steps": (1, None), "dagger": (0, None), "eval_episodes": (0, None), "width": (8, None), "layers": (1, None),
           "mem_self_frac": (0.0, 1.0), "ground_weight": (0.0, None),
           "latent_horizon": (1, None), "plus_p": (0.0, 1.0),
           "minutes": (0.0, None), "patch": (1, 64),
@@ -236,6 +243,7 @@ def run_key(args):
     """The settings a checkpoint must share with the run that resumes it."""
     skip = {"resume", "overwrite", "eval_episodes", "device", "out", "data", "forecast"}
     skip |= {"vlm_init"} if args.vlm_init == "scratch" else set()     # runs from before the flag read as scratch
+    skip |= set() if args.dagger else {"dagger"}                         # and as --dagger 0
     return {k: v for k, v in sorted(vars(args).items()) if k not in skip}
 
 
@@ -288,12 +296,13 @@ class Trainer:
             torch._foreach_lerp_(list(self.ema.parameters()), list(self.policy.parameters()), 1 - d)
 
 
-def train_loop(trainer, model, tensors, args, log_f, log):
-    """The optimisation steps; a log.jsonl record every 50 steps, a checkpoint every SAVE_EVERY."""
-    policy, opt, step0 = trainer.policy, trainer.opt, trainer.step
+def train_loop(trainer, model, tensors, args, log_f, log, until=None):
+    """The optimisation steps up to `until` (default: all of them); a log.jsonl record every 50
+    steps, a checkpoint every SAVE_EVERY; after the last step, the policy in the field's form."""
+    policy, opt, step0, until = trainer.policy, trainer.opt, trainer.step, until or args.steps
     local_b, device = args.batch_size // trainer.world, policy.normalizer.low.device
     bar, t0, losses = Progress("policy", args.steps), time.time(), ""
-    while trainer.step < args.steps:
+    while trainer.step < until:
         for gp in opt.param_groups:
             gp["lr"] = lr_at(trainer.step, args)
         i = torch.randint(len(tensors["images"]), (local_b,), generator=trainer.gen)
@@ -322,14 +331,42 @@ def train_loop(trainer, model, tensors, args, log_f, log):
             losses = (f"loss {fmt(rec['loss'])} l_act {fmt(rec['l_act'])} l_align {fmt(rec['l_align'])} "
                       f"l_ground {fmt(rec['l_ground'])}{cons} gate {[round(g, 4) for g in rec['gate']]}")
         bar.update(step, losses)
-        if step % SAVE_EVERY == 0 or step == args.steps:
+        if step % SAVE_EVERY == 0 or step == until:
             trainer.save()
+    if trainer.step < args.steps:
+        return
     if trainer.rank == 0:             # the EMA policy in the field's form, to hand on (eval.py reads either)
         meta = json.loads(trainer.config_json)
         trainer.ema.save_pretrained(os.path.join(os.path.dirname(trainer.path), "policy"), task=meta["task"],
                                     run=meta["run"], step=trainer.step, commit=trainer.commit)
     log(f"trained {args.steps} steps in {(time.time() - t0) / 60:.1f} min; checkpoint {trainer.path} "
         f"(and {os.path.join(os.path.dirname(trainer.path), 'policy')}/)")
+
+
+def with_dagger(trainer, data, oat, args, run_dir, rank, world, log):
+    """--dagger: the expert's subtasks from the scenes the EMA policy's roll-ins left (demos.dagger_demos),
+    made once and kept in the run folder, so that --resume past this point trains on the same; then
+    the tensors of the demos and these, with the tokenizer and the normaliser of the demos alone."""
+    path, t0 = os.path.join(run_dir, "dagger_demos.npz"), time.time()
+
+    def make():
+        if not os.path.exists(path):
+            rng = torch.get_rng_state()               # the rollouts seed torch: a resumed run must not differ
+            extra, reached = dagger_demos(trainer.ema.eval(), args)
+            torch.set_rng_state(rng)
+            tmp = path + ".tmp.npz"
+            np.savez(tmp, **(extra or {}))
+            os.replace(tmp, path)
+            log(f"dagger: {reached} of {args.dagger} roll-ins reached their cut; the expert finished "
+                f"{0 if extra is None else len(extra['instructions'])} subtasks from them in {(time.time() - t0) / 60:.1f} min")
+        with np.load(path) as f:
+            return {k: f[k] for k in f.files}
+    extra = on_rank0_first(rank, world, make)
+    if extra:
+        data = merge_demos([data, extra])
+    chunks, masks = relative_chunks(data, trainer.policy, CHUNK)
+    z_chunks = chunks if args.latent_horizon == CHUNK else relative_chunks(data, trainer.policy, args.latent_horizon)[0]
+    return training_tensors(data, trainer.policy, oat, chunks, masks, z_chunks, trainer.policy.normalizer.low.device)
 
 
 # ---------------------------------------------------------- the pipeline (5: eval.evaluate)
@@ -356,8 +393,9 @@ def main(argv=None):
     run_dir = os.path.join(args.out, f"{args.task}_{args.variant}")
     refuse_to_replace(run_dir, args)
     os.makedirs(run_dir, exist_ok=True)
-    if args.overwrite and rank == 0 and os.path.exists(os.path.join(run_dir, "ckpt.pt")):
-        os.remove(os.path.join(run_dir, "ckpt.pt"))     # never resumed by mistake, should this run stop early
+    for name in ("ckpt.pt", "dagger_demos.npz"):      # never resumed by mistake, should this run stop early
+        if args.overwrite and rank == 0 and os.path.exists(os.path.join(run_dir, name)):
+            os.remove(os.path.join(run_dir, name))
     log = (lambda msg: print(msg, flush=True)) if rank == 0 else (lambda msg: None)
     if args.batch_size % world:
         refuse(f"--batch-size {args.batch_size} must divide by the {world} DDP processes")
@@ -388,7 +426,6 @@ def main(argv=None):
                          else relative_chunks(data, policy, args.latent_horizon))
     oat = on_rank0_first(rank, world, lambda: train_oat(z_chunks, z_masks, policy.normalizer, args, key, device, log))
     tensors = training_tensors(data, policy, oat, chunks, masks, z_chunks, device)
-    del oat, data
     if args.minutes > 0:
         steps = [budget_steps(policy, tensors, args, time.time() - t_start, os.path.join(run_dir, "ckpt.pt"), device,
                               make_optimizer)]
@@ -409,6 +446,11 @@ def main(argv=None):
     log_f = open(os.path.join(run_dir, "log.jsonl"), "a" if args.resume else "w") if rank == 0 else None
     log(f"policy: {args.variant}, {sum(p.numel() for p in policy.parameters()) / 1e6:.2f}M params, "
         f"{len(tensors['images'])} frames, batch {args.batch_size} on {world} x {device}, {args.steps} steps")
+    if args.dagger:                                   # chains round three's lever: the policy's own scenes
+        train_loop(trainer, model, tensors, args, log_f, log, until=round(args.steps * 2 / 3))
+        tensors = with_dagger(trainer, data, oat, args, run_dir, rank, world, log)
+        log(f"policy: {len(tensors['images'])} frames from here on")
+    del oat, data
     train_loop(trainer, model, tensors, args, log_f, log)
     if rank == 0 and args.eval_episodes > 0:
         if args.task == "all":
