@@ -1,5 +1,5 @@
 """The demos in LeRobot's format, read back by a reader written from README's description of
-LeRobotDataset v3.0 (not from demos.export_lerobot): every frame's state, action and task, the
+LeRobotDataset v3.0 (not from lerobot_format.export_lerobot): every frame's state, action and task, the
 episode index ranges, the video frame counts, and the pixels within the codec's error."""
 import json
 import os
@@ -10,6 +10,7 @@ import pyarrow.parquet as pq
 import pytest
 
 import demos
+import lerobot_format
 
 
 def read_lerobot(root):
@@ -34,7 +35,7 @@ def read_lerobot(root):
 def exported(tmp_path_factory):
     d = tmp_path_factory.mktemp("lr")
     data = demos.generate_demos("stack", range(3), setting="plus", plus_p=0.5)
-    demos.export_lerobot(data, str(d / "ds"))
+    lerobot_format.export_lerobot(data, str(d / "ds"))
     return data, read_lerobot(str(d / "ds"))
 
 
@@ -59,7 +60,7 @@ def test_the_export_holds_every_frame_state_action_and_task(exported):
 
 def test_the_videos_hold_every_frame_within_the_codecs_error(exported):
     data, (info, _, frames, episodes, videos) = exported
-    for v, cam in enumerate(demos.CAMERAS):
+    for v, cam in enumerate(lerobot_format.CAMERAS):
         key = f"observation.images.{cam}"
         assert videos[key].shape == data["images"][:, v].shape                                 # every frame, 64x64
         ft = info["features"][key]["info"]
