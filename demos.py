@@ -150,6 +150,22 @@ def dagger_demos(policy, args, lockstep=25):
     return (finish_demos(acc, wants_twins(args)) if acc["instructions"] else None), reached
 
 
+def dagger_cache(policy, args, path, log):
+    """dagger_demos, made once into `path` (an .npz; empty if nothing joined), so that a run resumed
+    past this point trains on the same; the torch RNG the rollouts reseed is put back as it was."""
+    if not os.path.exists(path):
+        rng, t0 = torch.get_rng_state(), time.time()
+        extra, reached = dagger_demos(policy, args)
+        torch.set_rng_state(rng)
+        tmp = path + ".tmp.npz"
+        np.savez(tmp, **(extra or {}))
+        os.replace(tmp, path)
+        log(f"dagger: {reached} of {args.dagger} roll-ins reached their cut; the expert finished "
+            f"{0 if extra is None else len(extra['instructions'])} subtasks from them in {(time.time() - t0) / 60:.1f} min")
+    with np.load(path) as f:
+        return {k: f[k] for k in f.files}
+
+
 def demo_seeds(task, seed, demos):
     """The scene seeds that make `demos` demos: one each, or in the chain world one chain of up
     to five subtasks each."""

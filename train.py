@@ -20,13 +20,12 @@ import os
 import time
 from dataclasses import asdict
 
-import numpy as np
 import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel as DDP
 
 import sim_ur7e
-from demos import dagger_demos, demo_cache, get_batch, load_or_make_demos, merge_demos, relative_chunks, training_tensors
+from demos import dagger_cache, demo_cache, get_batch, load_or_make_demos, merge_demos, relative_chunks, training_tensors
 from progress import Progress, machine_line
 from rollout import evaluate, evaluate_chains
 from runtime import (budget_steps, check_ranges, expected_success, forecast_minutes, on_rank0_first,
@@ -344,26 +343,11 @@ def train_loop(trainer, model, tensors, args, log_f, log, until=None):
 
 
 def with_dagger(trainer, data, oat, args, run_dir, rank, world, log):
-    """--dagger: the expert's subtasks from the scenes the EMA policy's roll-ins left (demos.dagger_demos),
-    made once and kept in the run folder, so that --resume past this point trains on the same; then
-    the tensors of the demos and these, with the tokenizer and the normaliser of the demos alone."""
-    path, t0 = os.path.join(run_dir, "dagger_demos.npz"), time.time()
-
-    def make():
-        if not os.path.exists(path):
-            rng = torch.get_rng_state()               # the rollouts seed torch: a resumed run must not differ
-            extra, reached = dagger_demos(trainer.ema.eval(), args)
-            torch.set_rng_state(rng)
-            tmp = path + ".tmp.npz"
-            np.savez(tmp, **(extra or {}))
-            os.replace(tmp, path)
-            log(f"dagger: {reached} of {args.dagger} roll-ins reached their cut; the expert finished "
-                f"{0 if extra is None else len(extra['instructions'])} subtasks from them in {(time.time() - t0) / 60:.1f} min")
-        with np.load(path) as f:
-            return {k: f[k] for k in f.files}
-    extra = on_rank0_first(rank, world, make)
-    if extra:
-        data = merge_demos([data, extra])
+    """--dagger: the demos and the expert's subtasks from the scenes the EMA policy's roll-ins left
+    (demos.dagger_cache) as training tensors, with the tokenizer and normaliser of the demos alone."""
+    path = os.path.join(run_dir, "dagger_demos.npz")
+    extra = on_rank0_first(rank, world, lambda: dagger_cache(trainer.ema.eval(), args, path, log))
+    data = merge_demos([data, extra]) if extra else data
     chunks, masks = relative_chunks(data, trainer.policy, CHUNK)
     z_chunks = chunks if args.latent_horizon == CHUNK else relative_chunks(data, trainer.policy, args.latent_horizon)[0]
     return training_tensors(data, trainer.policy, oat, chunks, masks, z_chunks, trainer.policy.normalizer.low.device)
