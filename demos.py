@@ -7,8 +7,7 @@ cameras, words and gripper opening only. Demos are made on two worker processes 
 renders and steps on one core), kept only where the episode succeeded, and cached under
 data/ by a key of every setting that makes them, the sim's source included. Below them: the
 tensors a training batch is cut from (actions, tokens, OAT latents, clean twins)
-and one batch (get_batch, with its augmentation), which train.py's loop draws. dagger_demos is
-the expert taking over chains where a policy left them (train.py --dagger); lerobot_format.py
+and one batch (get_batch, with its augmentation), which train.py's loop draws; lerobot_format.py
 writes the demos in LeRobot's format (--export-lerobot).
 
 Shapes: N frames, E episodes, V cameras (2), S image size (64), H chunk, A action dim (5).
@@ -34,10 +33,7 @@ DATA_VERSION = 9          # part of the demo cache's key: bump it when the demo 
 SIM_MODULES = (sim_ur7e, scene, scripted, tasks, perturbations)
 
 
-DEMO_NOISE = 0.005        # the expert's DART noise in every demo (world/scripted.py)
-
-
-def generate_demos(task, seeds, setting="clean", plus_p=perturbations.PLUS_P, image_size=64, noise=DEMO_NOISE, counter=None,
+def generate_demos(task, seeds, setting="clean", plus_p=perturbations.PLUS_P, image_size=64, noise=0.005, counter=None,
                    twins=False):
     """Run the scripted expert on each seed; keep successes. Returns a dict of arrays. The plus
     setting perturbs a random subset of dimensions per scene, from the training ranges.
@@ -66,9 +62,8 @@ FRAME_KEYS = ("images", "state", "actions", "episode", "phase", "objects", "twin
 EPISODE_KEYS = ("instructions", "perturbed", "canonical", "slots", "kinds")                   # one row an episode
 
 
-def scene_demos(env, expert, seed, twins, acc, obs=None):
-    """The expert on the scene of `seed` (or, given obs, from where the environment stands: a
-    chain's subtask a policy reached); each subtask it finishes, up to its first failure, is
+def scene_demos(env, expert, seed, twins, acc):
+    """The expert on the scene of `seed`; each subtask it finishes, up to its first failure, is
     appended to `acc` as one episode."""
     rows, about = {}, {}                  # per subtask of the scene: its frames, and what it said
 
@@ -81,7 +76,7 @@ def scene_demos(env, expert, seed, twins, acc, obs=None):
         twin = env.clean_twin()["images"] if about[env.subtask][0] else None
         rows.setdefault(env.subtask, []).append((obs["images"], obs["state"], expert.clean_action.astype(np.float32),
                                                  expert.phase, where, twin))
-    tried = run_expert(env, expert, seed, record, obs)
+    tried = run_expert(env, expert, seed, record)
     for sub, (_, info) in zip(sorted(rows), tried):
         if not info["success"]:
             break
@@ -120,50 +115,6 @@ def merge_demos(parts):
         data["twin_of"] = np.concatenate([np.where(p["twin_of"] < 0, -1, p["twin_of"] + r).astype(np.int32)
                                           for p, r in zip(parts, rows)])
     return data
-
-
-def dagger_demos(policy, args, lockstep=25):
-    """Chains round three's lever (`train.py --dagger N`): DAgger (arXiv 1011.0686) as a roll-in by
-    the policy and a roll-out by the expert. The policy runs N training chains, on the seeds after
-    the demos' own, each cut after k subtasks (k uniform in 1..4); where it finished its k, the
-    expert finishes the chain from the scene the policy left, a scene its own chains never show.
-    Returns (the expert's finished subtasks as demos, or None; the roll-ins that reached their cut)."""
-    from rollout import rollout                   # the policy's loop (rollout.py reads no demos)
-    first = -(-args.demos // tasks.CHAIN_LENGTH)
-    seeds = list(tasks.training_seeds(args.seed, first + args.dagger))[first:]
-    cuts = np.random.default_rng([args.seed, 1]).integers(1, tasks.CHAIN_LENGTH, len(seeds))
-    envs = [sim_ur7e.UR7eEnv("chain", perturb="plus" if args.setting == "plus" else None, plus_p=args.plus_p)
-            for _ in range(min(lockstep, len(seeds)))]
-    acc, reached = {k: [] for k in FRAME_KEYS + EPISODE_KEYS + ("twin_images",)}, 0
-    bar = Progress("dagger chains", len(seeds))
-    for s in range(0, len(seeds), lockstep):
-        group = envs[:min(lockstep, len(seeds) - s)]
-        tried = rollout(policy, group, seeds[s], stop_after=cuts[s:s + len(group)])[0]
-        for j, (env, t) in enumerate(zip(group, tried)):
-            if len(t) == cuts[s + j] and t[-1]["success"]:
-                reached += 1
-                expert = sim_ur7e.ScriptedExpert(env, noise=DEMO_NOISE, seed=seeds[s + j])
-                scene_demos(env, expert, seeds[s + j], wants_twins(args), acc, obs=env.next_subtask()[0])
-        bar.update(s + len(group))
-    for env in envs:
-        env.close()
-    return (finish_demos(acc, wants_twins(args)) if acc["instructions"] else None), reached
-
-
-def dagger_cache(policy, args, path, log):
-    """dagger_demos, made once into `path` (an .npz; empty if nothing joined), so that a run resumed
-    past this point trains on the same; the torch RNG the rollouts reseed is put back as it was."""
-    if not os.path.exists(path):
-        rng, t0 = torch.get_rng_state(), time.time()
-        extra, reached = dagger_demos(policy, args)
-        torch.set_rng_state(rng)
-        tmp = path + ".tmp.npz"
-        np.savez(tmp, **(extra or {}))
-        os.replace(tmp, path)
-        log(f"dagger: {reached} of {args.dagger} roll-ins reached their cut; the expert finished "
-            f"{0 if extra is None else len(extra['instructions'])} subtasks from them in {(time.time() - t0) / 60:.1f} min")
-    with np.load(path) as f:
-        return {k: f[k] for k in f.files}
 
 
 def demo_seeds(task, seed, demos):

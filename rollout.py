@@ -38,7 +38,7 @@ def wilson(k, n, z=1.96):
 
 
 @torch.no_grad()
-def rollout(policy, envs, seed0, keep_frames=False, on_step=None, z_source=None, stop_after=None):
+def rollout(policy, envs, seed0, keep_frames=False, on_step=None, z_source=None):
     """The policy's one closed-loop loop: an episode per environment on seeds seed0, seed0 + 1, ...,
     side by side with batched inference; in the chain world an episode is a chain, its subtasks
     one after the other in one scene until the first failure. Each environment keeps its own
@@ -48,10 +48,8 @@ def rollout(policy, envs, seed0, keep_frames=False, on_step=None, z_source=None,
     batches, and with them the flow-noise draws, depend on the group only; the noise is seeded by
     seed0, so every suite condition draws the same noise for the same episode.
     z_source: obs_list -> latents (b, K, C) that the expert reads instead of z_hat
-    (benchmarks/latent_closed_loop.py). stop_after: per environment the subtasks after which its
-    chain stops even if it succeeds, the scene left as it stands (demos.dagger_demos' roll-in).
-    Returns (per environment the final info of every subtask tried, gate sums per phase, per
-    environment its frames if keep_frames)."""
+    (benchmarks/latent_closed_loop.py). Returns (per environment the final info of every subtask
+    tried, gate sums per phase, per environment its frames if keep_frames)."""
     torch.manual_seed(seed0)
     n = len(envs)
     obs = [e.reset(seed=seed0 + j)[0] for j, e in enumerate(envs)]
@@ -75,8 +73,7 @@ def rollout(policy, envs, seed0, keep_frames=False, on_step=None, z_source=None,
             if term or trunc:                      # a chain's subtask also keeps its states for tasks.failure
                 tried[j].append(info if e.chain is None else {**info, "start": e.symbolic, "goal": e.goal_state,
                                                                "end": e.read_state()})
-                last = len(e.chain or ()) if stop_after is None else stop_after[j]
-                live[j] = info["success"] and e.chain is not None and len(tried[j]) < last
+                live[j] = info["success"] and e.chain is not None and len(tried[j]) < len(e.chain)
                 if live[j]:                        # a chain's next subtask, in the same scene
                     obs[j] = e.next_subtask()[0]
                     queues[j].clear()

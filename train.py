@@ -25,12 +25,13 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel as DDP
 
 import sim_ur7e
-from demos import dagger_cache, demo_cache, get_batch, load_or_make_demos, merge_demos, relative_chunks, training_tensors
+from demos import demo_cache, get_batch, load_or_make_demos, relative_chunks, training_tensors
 from progress import Progress, machine_line
 from rollout import evaluate, evaluate_chains
 from runtime import (budget_steps, check_ranges, expected_success, forecast_minutes, on_rank0_first,
                      refuse, remove_stale_temp_files, setup_device)
-from checkpoint import FORMAT, config_from_json, git_commit, load_policy, load_pretrained, pretrained_config, save_atomic
+from checkpoint import (FORMAT, config_from_json, git_commit, load_policy, load_pretrained, pretrained_config, save_atomic,
+                        shared_state)
 from expert import VARIANTS, CACPolicy, PolicyConfig
 from oat import OAT, OATConfig
 from vlm import VLM, VLMConfig
@@ -64,8 +65,8 @@ def parse_args(argv=None):
     if args.consistency > 0 and not applies:
         refuse("--consistency acts on z_hat in the plus setting: it needs --setting plus and a variant with "
                "latent queries (cac, no_gate, no_latent)")
-    if args.dagger and args.task != "all":
-        refuse("--dagger rolls the policy out on chains: it needs --task all")
+    if args.vlm_lr_scale != 1 and args.vlm_init == "scratch":
+        refuse("--vlm-lr-scale scales the LR of the parts --vlm-init loads: it needs --vlm-init pretrained (or a folder)")
     if args.resume and args.overwrite:
         refuse("--resume continues the run in --out and --overwrite starts it again: choose one")
     return args
@@ -85,10 +86,6 @@ def run_arguments(g):
                    help="a time budget for the whole run: --steps then follow from a training step timed here, after "
                         "the demos and the tokenizer (0 = off: the fixed --steps, the same on every machine)")
     g.add_argument("--demos", type=int, default=1000, help="scripted demonstrations to generate")
-    g.add_argument("--dagger", type=int, default=0,
-                   help="--task all: after 2/3 of the steps the policy runs this many training chains, each cut after "
-                        "1-4 subtasks, and the expert finishes them from the scenes it left; the last third trains on "
-                        "the demos and these (DAgger's roll-in, chains round three's lever; 0 = off)")
     g.add_argument("--oat-steps", type=int, default=1500, help="OAT tokenizer training steps")
     g.add_argument("--eval-episodes", type=int, default=20, help="held-out episodes at the end (0 = skip)")
     g.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"), help="auto picks CUDA if present")
@@ -114,6 +111,9 @@ def recipe_arguments(g):
                    help="scratch: the VLM starts from random weights; pretrained: from pretrain.py's committed pretrained/ "
                         "(or give another folder it wrote): the stem with FiLM, the ViT, the word embeddings and the "
                         "transformer blocks, while the latent queries, z_head and the grounding head start fresh")
+    g.add_argument("--vlm-lr-scale", type=float, default=1.0,
+                   help="with --vlm-init: the share of the LR at which the parts it loads train (1 = all alike; "
+                        "stage one's lever E, after arXiv 2202.10054)")
     g.add_argument("--no-film", action="store_true", help="the instruction does not FiLM the conv stem (the paper's VLM)")
     g.add_argument("--no-summary-adaln", action="store_true",
                    help="the expert reads the VLM only through attention, not also its summary in adaLN (the paper's)")
@@ -135,8 +135,8 @@ def recipe_arguments(g):
 
 # Numeric arguments and their ranges (low, high; None = unbounded), checked before any work.
 RANGES = {"seed": (0, None), "steps": (1, None), "batch_size": (1, None), "lr": (1e-8, 1.0), "demos": (1, None),
-          "oat_steps": (1, None), "dagger": (0, None), "eval_episodes": (0, None), "width": (8, None), "layers": (1, None),
-          "mem_self_frac": (0.0, 1.0), "ground_weight": (0.0, None),
+          "oat_steps": (1, None), "eval_episodes": (0, None), "width": (8, None), "layers": (1, None),
+          "mem_self_frac": (0.0, 1.0), "ground_weight": (0.0, None), "vlm_lr_scale": (1e-6, 1.0),
           "latent_horizon": (1, None), "plus_p": (0.0, 1.0),
           "minutes": (0.0, None), "patch": (1, 64),
           "consistency": (0.0, None)}
@@ -242,16 +242,20 @@ def run_key(args):
     """The settings a checkpoint must share with the run that resumes it."""
     skip = {"resume", "overwrite", "eval_episodes", "device", "out", "data", "forecast"}
     skip |= {"vlm_init"} if args.vlm_init == "scratch" else set()     # runs from before the flag read as scratch
-    skip |= set() if args.dagger else {"dagger"}                         # and as --dagger 0
+    skip |= set() if args.vlm_lr_scale != 1 else {"vlm_lr_scale"}       # and as --vlm-lr-scale 1
     return {k: v for k, v in sorted(vars(args).items()) if k not in skip}
 
 
 def make_optimizer(policy, args):
-    """AdamW; no weight decay on norms, biases, position tables, queries and slot embeddings."""
-    decay, no_decay = [], []
+    """AdamW; no weight decay on norms, biases, position tables, queries and slot embeddings. With
+    --vlm-lr-scale the parts --vlm-init loads form groups of their own, stepped at that share of the LR."""
+    shared = {"vlm." + k for k in shared_state(policy.vlm)} if args.vlm_lr_scale != 1 else set()
+    groups = {}
     for n, p in policy.named_parameters():
-        (no_decay if p.ndim < 2 or "pos" in n or "queries" in n or "slot" in n else decay).append(p)
-    return torch.optim.AdamW([{"params": decay, "weight_decay": 0.01}, {"params": no_decay, "weight_decay": 0.0}],
+        decay = 0.0 if p.ndim < 2 or "pos" in n or "queries" in n or "slot" in n else 0.01
+        groups.setdefault((decay, args.vlm_lr_scale if n in shared else 1.0), []).append(p)
+    return torch.optim.AdamW([{"params": groups[k], "weight_decay": k[0], "lr_scale": k[1]}   # decay first, as always
+                              for k in sorted(groups, reverse=True)],
                              lr=args.lr, betas=(0.9, 0.95), fused=True)  # fused: the optimiser step ~5x faster
 
 
@@ -295,15 +299,15 @@ class Trainer:
             torch._foreach_lerp_(list(self.ema.parameters()), list(self.policy.parameters()), 1 - d)
 
 
-def train_loop(trainer, model, tensors, args, log_f, log, until=None):
-    """The optimisation steps up to `until` (default: all of them); a log.jsonl record every 50
-    steps, a checkpoint every SAVE_EVERY; after the last step, the policy in the field's form."""
-    policy, opt, step0, until = trainer.policy, trainer.opt, trainer.step, until or args.steps
+def train_loop(trainer, model, tensors, args, log_f, log):
+    """The optimisation steps; a log.jsonl record every 50 steps, a checkpoint every SAVE_EVERY;
+    after the last step, the policy in the field's form."""
+    policy, opt, step0 = trainer.policy, trainer.opt, trainer.step
     local_b, device = args.batch_size // trainer.world, policy.normalizer.low.device
     bar, t0, losses = Progress("policy", args.steps), time.time(), ""
-    while trainer.step < until:
-        for gp in opt.param_groups:
-            gp["lr"] = lr_at(trainer.step, args)
+    while trainer.step < args.steps:
+        for gp in opt.param_groups:                   # lr_scale: --vlm-lr-scale's groups (none in old checkpoints)
+            gp["lr"] = lr_at(trainer.step, args) * gp.get("lr_scale", 1.0)
         i = torch.randint(len(tensors["images"]), (local_b,), generator=trainer.gen)
         info, loss = model(get_batch(tensors, i, trainer.gen, device))
         opt.zero_grad(set_to_none=True)
@@ -330,27 +334,14 @@ def train_loop(trainer, model, tensors, args, log_f, log, until=None):
             losses = (f"loss {fmt(rec['loss'])} l_act {fmt(rec['l_act'])} l_align {fmt(rec['l_align'])} "
                       f"l_ground {fmt(rec['l_ground'])}{cons} gate {[round(g, 4) for g in rec['gate']]}")
         bar.update(step, losses)
-        if step % SAVE_EVERY == 0 or step == until:
+        if step % SAVE_EVERY == 0 or step == args.steps:
             trainer.save()
-    if trainer.step < args.steps:
-        return
     if trainer.rank == 0:             # the EMA policy in the field's form, to hand on (eval.py reads either)
         meta = json.loads(trainer.config_json)
         trainer.ema.save_pretrained(os.path.join(os.path.dirname(trainer.path), "policy"), task=meta["task"],
                                     run=meta["run"], step=trainer.step, commit=trainer.commit)
     log(f"trained {args.steps} steps in {(time.time() - t0) / 60:.1f} min; checkpoint {trainer.path} "
         f"(and {os.path.join(os.path.dirname(trainer.path), 'policy')}/)")
-
-
-def with_dagger(trainer, data, oat, args, run_dir, rank, world, log):
-    """--dagger: the demos and the expert's subtasks from the scenes the EMA policy's roll-ins left
-    (demos.dagger_cache) as training tensors, with the tokenizer and normaliser of the demos alone."""
-    path = os.path.join(run_dir, "dagger_demos.npz")
-    extra = on_rank0_first(rank, world, lambda: dagger_cache(trainer.ema.eval(), args, path, log))
-    data = merge_demos([data, extra]) if extra else data
-    chunks, masks = relative_chunks(data, trainer.policy, CHUNK)
-    z_chunks = chunks if args.latent_horizon == CHUNK else relative_chunks(data, trainer.policy, args.latent_horizon)[0]
-    return training_tensors(data, trainer.policy, oat, chunks, masks, z_chunks, trainer.policy.normalizer.low.device)
 
 
 # ---------------------------------------------------------- the pipeline (5: eval.evaluate)
@@ -377,9 +368,8 @@ def main(argv=None):
     run_dir = os.path.join(args.out, f"{args.task}_{args.variant}")
     refuse_to_replace(run_dir, args)
     os.makedirs(run_dir, exist_ok=True)
-    for name in ("ckpt.pt", "dagger_demos.npz"):      # never resumed by mistake, should this run stop early
-        if args.overwrite and rank == 0 and os.path.exists(os.path.join(run_dir, name)):
-            os.remove(os.path.join(run_dir, name))
+    if args.overwrite and rank == 0 and os.path.exists(os.path.join(run_dir, "ckpt.pt")):
+        os.remove(os.path.join(run_dir, "ckpt.pt"))     # never resumed by mistake, should this run stop early
     log = (lambda msg: print(msg, flush=True)) if rank == 0 else (lambda msg: None)
     if args.batch_size % world:
         refuse(f"--batch-size {args.batch_size} must divide by the {world} DDP processes")
@@ -410,6 +400,7 @@ def main(argv=None):
                          else relative_chunks(data, policy, args.latent_horizon))
     oat = on_rank0_first(rank, world, lambda: train_oat(z_chunks, z_masks, policy.normalizer, args, key, device, log))
     tensors = training_tensors(data, policy, oat, chunks, masks, z_chunks, device)
+    del oat, data
     if args.minutes > 0:
         steps = [budget_steps(policy, tensors, args, time.time() - t_start, os.path.join(run_dir, "ckpt.pt"), device,
                               make_optimizer)]
@@ -430,11 +421,6 @@ def main(argv=None):
     log_f = open(os.path.join(run_dir, "log.jsonl"), "a" if args.resume else "w") if rank == 0 else None
     log(f"policy: {args.variant}, {sum(p.numel() for p in policy.parameters()) / 1e6:.2f}M params, "
         f"{len(tensors['images'])} frames, batch {args.batch_size} on {world} x {device}, {args.steps} steps")
-    if args.dagger:                                   # chains round three's lever: the policy's own scenes
-        train_loop(trainer, model, tensors, args, log_f, log, until=round(args.steps * 2 / 3))
-        tensors = with_dagger(trainer, data, oat, args, run_dir, rank, world, log)
-        log(f"policy: {len(tensors['images'])} frames from here on")
-    del oat, data
     train_loop(trainer, model, tensors, args, log_f, log)
     if rank == 0 and args.eval_episodes > 0:
         if args.task == "all":

@@ -75,6 +75,7 @@ def matrix(seeds=3, extra_seeds=5):
 # results/ (benchmarks/lever_table.py), and commit 0e565cc runs each of them.
 LEVERS = {"plus": [], "no-consistency": ["--consistency", "0"], "p0.2": ["--plus-p", "0.2"],
           "pretrained": ["--vlm-init", "pretrained"],        # stage one (pretrain.py): pretrained against scratch
+          "pre_lr0.1": ["--vlm-init", "pretrained", "--vlm-lr-scale", "0.1"],   # its parts at 0.1 of the LR
           # stage one with one term left out: `python pretrain.py --invariance 0 --out runs/pre/no_invariance`
           # (or --answer 0) in the --code checkout first; without grounding (--ground 0 --mix-from 0) the
           # stage diverges to NaN and gives no VLM to fine-tune (docs/EXPERIMENTS.md, 2026-12-24)

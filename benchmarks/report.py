@@ -328,6 +328,7 @@ def pretrain_table():
 PRE_KINDS = {"pretrained": "pretrained/ (the shipped recipe)", "pre_global_norm": "+ global token normalised",
              "pre_no_invariance": "no invariance term", "pre_no_answer": "no question term",
              "pre_shrink_perturb": "shrunk and perturbed (warm-start control)",
+             "pre_lr0.1": "its parts at 0.1 of the LR",
              "pre_clutter": "a corpus of varied clutter"}
 
 

@@ -142,16 +142,6 @@ def test_task_all_trains_one_policy_that_runs_chains_and_each_task(tmp_path, cap
     T.main([a if a != "stack" else "all" for a in TINY] + ["--demos", "6", "--steps", "2", "--setting", "clean",
                                                              "--data", str(data), "--out", str(out)])
     demos = np.load(next(data.glob("demos_all_clean_6_*.npz")))
-    # Lever D's wiring (its roll-out: the test below): at 2/3 of the steps a roll-in on one training
-    # chain, kept in the run folder; a tiny policy finishes no subtask, so nothing joins the demos.
-    T.main([a if a != "stack" else "all" for a in TINY] + ["--demos", "6", "--steps", "3", "--setting", "clean",
-                                                             "--dagger", "1", "--data", str(data), "--out", str(tmp_path / "dg")])
-    said = capsys.readouterr().out
-    assert "dagger: 0 of 1 roll-ins reached their cut" in said and (tmp_path / "dg" / "all_cac" / "dagger_demos.npz").exists()
-    assert (tmp_path / "dg" / "all_cac" / "policy" / "model.safetensors").exists()
-    with pytest.raises(SystemExit) as e:
-        T.parse_args(["--task", "stack", "--dagger", "5"])
-    assert e.value.code == 2
     assert len(demos["instructions"]) == len(demos["kinds"]) >= 5 and len(set(demos["kinds"])) >= 2
     ckpt = out / "all_cac" / "ckpt.pt"
     E.main(["--checkpoint", str(ckpt), "--chains", "2", "--out", str(out)])
@@ -203,42 +193,3 @@ def test_the_expert_prefix_hands_over_at_subtask_k_with_the_chains_own_words_and
         assert wrapped.ready and env.subtask == k - 1 and env.steps == 0
         assert (obs["instruction"], env.goal_state, wrapped.kind) == seen[k - 1]
         assert len(wrapped.chain) == 1 and wrapped.chain[0] == env.chain[k - 1]
-
-
-def test_dagger_demos_start_where_the_roll_in_left_the_scene(monkeypatch):
-    """Lever D's roll-out: where the roll-in finished its k subtasks, the expert goes on from that
-    very scene (its first frame is the roll-in's last, not a reset) with the chain's subtask k + 1,
-    and every subtask it finishes is a demo with its twins. The roll-in here is the expert itself,
-    standing in for a policy that can already finish subtasks."""
-    import argparse
-    import rollout
-    import demos
-    left = {}
-
-    def roll_in(policy, envs, seed0, stop_after):
-        tried = []
-        for j, env in enumerate(envs):
-            obs, _ = env.reset(seed=seed0 + j)
-            expert, t = S.ScriptedExpert(env, seed=seed0 + j), []
-            while True:
-                for _ in range(env.cfg.max_steps):
-                    obs, _, term, trunc, info = env.step(expert.act(obs))
-                    if term or trunc:
-                        break
-                t.append(info)
-                if not info["success"] or len(t) == stop_after[j]:
-                    break
-                obs = env.next_subtask()[0]
-            done = t[-1]["success"] and len(t) == stop_after[j]
-            left[seed0 + j] = (obs["images"].copy(), env.chain[len(t)][0] if done else None)
-            tried.append(t)
-        return tried, {}, []
-    monkeypatch.setattr(rollout, "rollout", roll_in)
-    args = argparse.Namespace(demos=5, seed=0, dagger=1, setting="clean", plus_p=0.1, consistency=1.0)
-    data, reached = demos.dagger_demos(None, args)
-    assert reached == sum(v[1] is not None for v in left.values()) >= 1 and data is not None
-    first = min(s for s in left if left[s][1] is not None)           # the first roll-in that reached its cut
-    assert np.array_equal(data["images"][0], left[first][0]) and data["kinds"][0] == left[first][1]
-    n = len(data["instructions"])
-    assert 1 <= n <= 4 * reached and (data["twin_of"] == -1).all() and data["episode"].max() == n - 1 and len(data["twin_of"]) == len(data["images"])
-    assert all(len(data[k]) == n for k in ("kinds", "canonical", "slots"))

@@ -111,15 +111,13 @@ class ScriptedExpert:
         return np.clip(act, ACTION_LOW, ACTION_HIGH)
 
 
-def run_expert(env, expert, seed, each_step=None, obs=None):
+def run_expert(env, expert, seed, each_step=None):
     """The scripted expert's episode loop: the scene of `seed`, and in the chain world its
     subtasks one after the other in that scene until the first failure (the expert restarts
     itself at every subtask). each_step(obs), if given, is called once the expert has chosen its
-    action for obs and before the world steps (demos.py records the frames there). obs, if
-    given: the expert takes over the environment where it stands (a chain's subtask that a policy
-    reached) instead of resetting it. Returns [(subtask kind, final info)] for the subtasks tried."""
-    if obs is None:
-        obs, _ = env.reset(seed=seed)
+    action for obs and before the world steps (demos.py records the frames there).
+    Returns [(subtask kind, final info)] for the subtasks tried."""
+    obs, _ = env.reset(seed=seed)
     tried = []
     while True:
         for _ in range(env.cfg.max_steps):
@@ -130,6 +128,6 @@ def run_expert(env, expert, seed, each_step=None, obs=None):
             if term or trunc:
                 break
         tried.append((env.kind, info))
-        if not info["success"] or env.chain is None or env.subtask + 1 == len(env.chain):
+        if not info["success"] or env.chain is None or len(tried) == len(env.chain):
             return tried
         obs, _ = env.next_subtask()
