@@ -30,8 +30,7 @@ from progress import Progress, machine_line
 from rollout import evaluate, evaluate_chains
 from runtime import (budget_steps, check_ranges, expected_success, forecast_minutes, on_rank0_first,
                      refuse, remove_stale_temp_files, setup_device)
-from checkpoint import (FORMAT, config_from_json, git_commit, load_policy, load_pretrained, pretrained_config, save_atomic,
-                        shared_state)
+from checkpoint import FORMAT, config_from_json, git_commit, load_policy, load_pretrained, pretrained_config, save_atomic
 from expert import VARIANTS, CACPolicy, PolicyConfig
 from oat import OAT, OATConfig
 from vlm import VLM, VLMConfig
@@ -65,8 +64,6 @@ def parse_args(argv=None):
     if args.consistency > 0 and not applies:
         refuse("--consistency acts on z_hat in the plus setting: it needs --setting plus and a variant with "
                "latent queries (cac, no_gate, no_latent)")
-    if args.vlm_lr_scale != 1 and args.vlm_init == "scratch":
-        refuse("--vlm-lr-scale scales the LR of the parts --vlm-init loads: it needs --vlm-init pretrained (or a folder)")
     if args.resume and args.overwrite:
         refuse("--resume continues the run in --out and --overwrite starts it again: choose one")
     return args
@@ -111,9 +108,6 @@ def recipe_arguments(g):
                    help="scratch: the VLM starts from random weights; pretrained: from pretrain.py's committed pretrained/ "
                         "(or give another folder it wrote): the stem with FiLM, the ViT, the word embeddings and the "
                         "transformer blocks, while the latent queries, z_head and the grounding head start fresh")
-    g.add_argument("--vlm-lr-scale", type=float, default=1.0,
-                   help="with --vlm-init: the share of the LR at which the parts it loads train (1 = all alike; "
-                        "stage one's lever E, after arXiv 2202.10054)")
     g.add_argument("--no-film", action="store_true", help="the instruction does not FiLM the conv stem (the paper's VLM)")
     g.add_argument("--no-summary-adaln", action="store_true",
                    help="the expert reads the VLM only through attention, not also its summary in adaLN (the paper's)")
@@ -136,7 +130,7 @@ def recipe_arguments(g):
 # Numeric arguments and their ranges (low, high; None = unbounded), checked before any work.
 RANGES = {"seed": (0, None), "steps": (1, None), "batch_size": (1, None), "lr": (1e-8, 1.0), "demos": (1, None),
           "oat_steps": (1, None), "eval_episodes": (0, None), "width": (8, None), "layers": (1, None),
-          "mem_self_frac": (0.0, 1.0), "ground_weight": (0.0, None), "vlm_lr_scale": (1e-6, 1.0),
+          "mem_self_frac": (0.0, 1.0), "ground_weight": (0.0, None),
           "latent_horizon": (1, None), "plus_p": (0.0, 1.0),
           "minutes": (0.0, None), "patch": (1, 64),
           "consistency": (0.0, None)}
@@ -242,20 +236,15 @@ def run_key(args):
     """The settings a checkpoint must share with the run that resumes it."""
     skip = {"resume", "overwrite", "eval_episodes", "device", "out", "data", "forecast"}
     skip |= {"vlm_init"} if args.vlm_init == "scratch" else set()     # runs from before the flag read as scratch
-    skip |= set() if args.vlm_lr_scale != 1 else {"vlm_lr_scale"}       # and as --vlm-lr-scale 1
     return {k: v for k, v in sorted(vars(args).items()) if k not in skip}
 
 
 def make_optimizer(policy, args):
-    """AdamW; no weight decay on norms, biases, position tables, queries and slot embeddings. With
-    --vlm-lr-scale the parts --vlm-init loads form groups of their own, stepped at that share of the LR."""
-    shared = {"vlm." + k for k in shared_state(policy.vlm)} if args.vlm_lr_scale != 1 else set()
-    groups = {}
+    """AdamW; no weight decay on norms, biases, position tables, queries and slot embeddings."""
+    decay, no_decay = [], []
     for n, p in policy.named_parameters():
-        decay = 0.0 if p.ndim < 2 or "pos" in n or "queries" in n or "slot" in n else 0.01
-        groups.setdefault((decay, args.vlm_lr_scale if n in shared else 1.0), []).append(p)
-    return torch.optim.AdamW([{"params": groups[k], "weight_decay": k[0], "lr_scale": k[1]}   # decay first, as always
-                              for k in sorted(groups, reverse=True)],
+        (no_decay if p.ndim < 2 or "pos" in n or "queries" in n or "slot" in n else decay).append(p)
+    return torch.optim.AdamW([{"params": decay, "weight_decay": 0.01}, {"params": no_decay, "weight_decay": 0.0}],
                              lr=args.lr, betas=(0.9, 0.95), fused=True)  # fused: the optimiser step ~5x faster
 
 
@@ -300,14 +289,13 @@ class Trainer:
 
 
 def train_loop(trainer, model, tensors, args, log_f, log):
-    """The optimisation steps; a log.jsonl record every 50 steps, a checkpoint every SAVE_EVERY;
-    after the last step, the policy in the field's form."""
+    """The optimisation steps; a log.jsonl record every 50 steps, a checkpoint every SAVE_EVERY."""
     policy, opt, step0 = trainer.policy, trainer.opt, trainer.step
     local_b, device = args.batch_size // trainer.world, policy.normalizer.low.device
     bar, t0, losses = Progress("policy", args.steps), time.time(), ""
     while trainer.step < args.steps:
-        for gp in opt.param_groups:                   # lr_scale: --vlm-lr-scale's groups (none in old checkpoints)
-            gp["lr"] = lr_at(trainer.step, args) * gp.get("lr_scale", 1.0)
+        for gp in opt.param_groups:
+            gp["lr"] = lr_at(trainer.step, args)
         i = torch.randint(len(tensors["images"]), (local_b,), generator=trainer.gen)
         info, loss = model(get_batch(tensors, i, trainer.gen, device))
         opt.zero_grad(set_to_none=True)

@@ -75,7 +75,6 @@ def matrix(seeds=3, extra_seeds=5):
 # results/ (benchmarks/lever_table.py), and commit 0e565cc runs each of them.
 LEVERS = {"plus": [], "no-consistency": ["--consistency", "0"], "p0.2": ["--plus-p", "0.2"],
           "pretrained": ["--vlm-init", "pretrained"],        # stage one (pretrain.py): pretrained against scratch
-          "pre_lr0.1": ["--vlm-init", "pretrained", "--vlm-lr-scale", "0.1"],   # its parts at 0.1 of the LR
           # stage one with one term left out: `python pretrain.py --invariance 0 --out runs/pre/no_invariance`
           # (or --answer 0) in the --code checkout first; without grounding (--ground 0 --mix-from 0) the
           # stage diverges to NaN and gives no VLM to fine-tune (docs/EXPERIMENTS.md, 2026-12-24)
@@ -84,7 +83,8 @@ LEVERS = {"plus": [], "no-consistency": ["--consistency", "0"], "p0.2": ["--plus
           "pre_shrink_perturb": ["--vlm-init", "runs/pre/shrink_perturb"]}
 # Rejected on their first seed and gone from the code (results/levers.json): "pre_global_norm" (a
 # LayerNorm on the VLM's global token, pretrain.py --global-norm at bda856e, which runs it) and
-# "pre_clutter" (a corpus of distractors of random size and colour, pretrain.py --clutter 0.8 at fd8f2f2).
+# "pre_clutter" (a corpus of distractors of random size and colour, pretrain.py --clutter 0.8 at fd8f2f2) and
+# "pre_lr0.1" (the parts --vlm-init loads at 0.1 of the LR, train.py --vlm-lr-scale 0.1 at e354b7d).
 
 
 SHARED = ("plus", "p0.2")     # levers on what every variant reads: the baseline gets them too

@@ -592,22 +592,6 @@ def test_the_ema_ramps_up_to_its_cap():
             assert torch.allclose(e, decay * o + (1 - decay) * p, atol=1e-5)
 
 
-def test_vlm_lr_scale_steps_exactly_the_loaded_parts_at_its_share_of_the_lr():
-    """--vlm-lr-scale 0.1: the parameters --vlm-init loads (checkpoint.shared_state) sit in groups
-    at 0.1 of the LR, every other one at the full LR; weight decay as before; off, the old two groups."""
-    from checkpoint import shared_state
-    policy = CACPolicy(T.PolicyConfig(vlm=T.VLMConfig(width=32, heads=2, layers=1, vocab=("stack",))))
-    shared = {id(p) for n, p in policy.named_parameters() if n[len("vlm."):] in shared_state(policy.vlm)}
-    opt = T.make_optimizer(policy, T.parse_args(TINY + ["--vlm-init", "pretrained", "--vlm-lr-scale", "0.1"]))
-    by_scale = {s: {id(p) for g in opt.param_groups if g["lr_scale"] == s for p in g["params"]} for s in (0.1, 1.0)}
-    assert by_scale[0.1] == shared and by_scale[1.0] == {id(p) for p in policy.parameters()} - shared
-    assert 0 < len(shared) < len(list(policy.parameters()))
-    plain = T.make_optimizer(policy, T.parse_args(TINY))
-    assert [(g["weight_decay"], g["lr_scale"]) for g in plain.param_groups] == [(0.01, 1.0), (0.0, 1.0)]
-    with pytest.raises(SystemExit):
-        T.parse_args(TINY + ["--vlm-lr-scale", "0.1"])                    # nothing loaded to scale
-
-
 def test_a_diverged_step_stops_with_one_line_before_the_optimiser_takes_it(monkeypatch, capsys):
     """A non-finite gradient (here from step 3 on) ends training with exit 2 before opt.step, so
     neither the weights nor a checkpoint ever hold it."""
