@@ -77,7 +77,7 @@ def scene_demos(env, expert, seed, twins, acc):
         rows.setdefault(env.subtask, []).append((obs["images"], obs["state"], expert.clean_action.astype(np.float32),
                                                  expert.phase, where, twin))
     tried = run_expert(env, expert, seed, record)
-    for sub, (_, info) in zip(sorted(rows), tried):
+    for sub, (_, info) in enumerate(tried):
         if not info["success"]:
             break
         for img, st, a, ph, where, twin in rows[sub]:
