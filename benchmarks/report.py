@@ -62,12 +62,13 @@ def matrix(commit=MATRIX_COMMIT):
     return per, sorted({k for t in per.values() for k in t})
 
 
-def planned_seeds():
-    """{(task, variant): seeds} that the decisive comparison fixed before its first result."""
+def planned_seeds(runs=decisive, parts=2):
+    """{cell: seeds} that a comparison (its plan, e.g. ablation.decisive) fixed before its first
+    result; a cell is the first `parts` of a run's name (task, variant[, kind])."""
     out = {}
-    for name, _, _ in decisive():
-        task, variant, _, _ = name.split("/")
-        out[task, variant] = out.get((task, variant), 0) + 1
+    for name, _, _ in runs():
+        cell = tuple(name.split("/")[:parts])
+        out[cell] = out.get(cell, 0) + 1
     return out
 
 
@@ -382,10 +383,7 @@ def stage_one_table():
     if not records:
         return f"*No run of the stage-one comparison at {STAGE_ONE_COMMIT} is recorded yet ({command}).*"
     per = {c: table(records, c) for c in SUITE}
-    planned = {}
-    for name, _, _ in stage_one():
-        task, variant, kind, _ = name.split("/")
-        planned[task, variant, kind] = planned.get((task, variant, kind), 0) + 1
+    planned = planned_seeds(stage_one, parts=3)
     cols = ["Clean", *DIMENSIONS, "Avg.", "Grounding"]
     mean = lambda key, c: float(np.mean([v.mean() for v in seed_outcomes(per, key, c).values()]))
     lines = ["| task | cell | seeds | " + " | ".join(cols) + " |", "|---|---|---|" + "---|" * len(cols)]
