@@ -328,7 +328,7 @@ class UR7eEnv:
     def in_basket(self, colour):
         p, _ = self.block_pose(colour)
         inside = np.all(np.abs(p[:2] - self.basket_xy) < BASKET_IN - HALF + 0.006)
-        return bool(inside and p[2] < 0.005 + HALF + 0.01)
+        return bool(inside and p[2] < BASKET_FLOOR + HALF + 0.01)
 
     def _success_now(self):
         """The paper's real-robot criteria, judged on the settled state after release. In the
@@ -357,7 +357,7 @@ class UR7eEnv:
         if self.task == "chain" and self.kind != "stack":
             return np.array([*self._goal_xy, HALF + (BASKET_WALL + 0.01 if self.kind == "pick_place" else 0.0)])
         if self.task == "pick_place":
-            return np.array([*self.basket_xy, 0.005 + HALF])
+            return np.array([*self.basket_xy, BASKET_FLOOR + HALF])
         b, _ = self.block_pose(self.base_block)
         return np.array([b[0], b[1], b[2] + 2 * HALF])
 
