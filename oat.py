@@ -170,6 +170,27 @@ class OAT(nn.Module):
         return recon, (err * mask).sum() / mask.sum().clamp(min=1)
 
 
+def fit(oat, x, m, steps, seed, on_step=None):
+    """Train OAT on normalised chunks x (N, H, A) with real-step masks m (N, H): AdamW on the
+    nested-dropout reconstruction loss, a 50-step warmup then cosine decay, batches of 128 drawn
+    from a generator of its own `seed`, clipped gradients (without clipping, one of two inits
+    lost the coarse-to-fine ordering). on_step(step, loss) after each step."""
+    opt = torch.optim.AdamW(oat.parameters(), 1e-3, weight_decay=0.0, fused=True)   # fused: ~15% of a step here
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: min(1.0, (s + 1) / 50) * 0.5 * (1 + math.cos(math.pi * s / steps)))
+    g = torch.Generator().manual_seed(seed)
+    for step in range(steps):
+        i = torch.randint(len(x), (128,), generator=g)
+        _, loss = oat(x[i], m[i])
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(oat.parameters(), 1.0)
+        opt.step()
+        sched.step()
+        if on_step is not None:
+            on_step(step + 1, loss.item())
+
+
 if __name__ == "__main__":
     torch.manual_seed(0)
     cfg = OATConfig()
@@ -179,13 +200,9 @@ if __name__ == "__main__":
     def chunks(n):
         c = torch.randn(n, 3, cfg.action_dim)
         return (c[:, :1] + c[:, 1:2] * t + 0.5 * c[:, 2:] * t ** 2).clamp(-3, 3)
-    oat.normalizer.fit(chunks(4096).reshape(-1, cfg.action_dim))
-    opt = torch.optim.AdamW(oat.parameters(), 1e-3)
-    for step in range(150):
-        _, loss = oat(oat.normalizer.normalize(chunks(64)))
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    train = chunks(4096)
+    oat.normalizer.fit(train.reshape(-1, cfg.action_dim))
+    fit(oat, oat.normalizer.normalize(train), torch.ones(train.shape[:2], dtype=torch.bool), steps=150, seed=0)
     held = oat.normalizer.normalize(chunks(512))
     with torch.no_grad():
         z, ids = oat.encode(held, return_ids=True)

@@ -32,7 +32,7 @@ from runtime import (budget_steps, check_ranges, expected_success, forecast_minu
                      refuse, remove_stale_temp_files, setup_device)
 from checkpoint import FORMAT, config_from_json, git_commit, load_policy, load_pretrained, pretrained_config, save_atomic
 from expert import VARIANTS, CACPolicy, PolicyConfig
-from oat import OAT, OATConfig
+from oat import OAT, OATConfig, fit as fit_oat
 from vlm import VLM, VLMConfig
 from world import perturbations, tasks
 
@@ -197,7 +197,9 @@ def train_oat(chunks, masks, normalizer, args, key, device, log):
         x, m = normalizer.normalize(chunks).to(device), masks.to(device)
         n_val = max(len(x) // 10, 1)                  # last 10% of frames (whole episodes) held out
         oat.set_loss_weight(x[:-n_val], m[:-n_val])
-        fit_oat(oat, x[:-n_val], m[:-n_val], args, log)
+        bar, t0 = Progress("oat", args.oat_steps), time.time()
+        fit_oat(oat, x[:-n_val], m[:-n_val], args.oat_steps, args.seed, lambda s, loss: bar.update(s, f"loss {loss:.4f}"))
+        log(f"oat: {args.oat_steps} steps in {time.time() - t0:.0f}s")
     oat.eval()
     with torch.no_grad():
         z = oat.encode(x[-n_val:])
@@ -207,26 +209,6 @@ def train_oat(chunks, masks, normalizer, args, key, device, log):
         f"{[round(v, 3) for v in worst.tolist()]}")
     save_atomic(oat.state_dict(), path)
     return oat.requires_grad_(False)
-
-
-def fit_oat(oat, x, m, args, log):
-    """AdamW on the nested-dropout reconstruction loss; warmup, cosine decay, clipped gradients
-    (without clipping one of two inits lost the coarse-to-fine ordering)."""
-    opt = torch.optim.AdamW(oat.parameters(), 1e-3, weight_decay=0.0, fused=True)   # fused: ~15% of a step here
-    sched = torch.optim.lr_scheduler.LambdaLR(  # 50-step warmup, cosine decay
-        opt, lambda s: min(1.0, (s + 1) / 50) * 0.5 * (1 + math.cos(math.pi * s / args.oat_steps)))
-    g = torch.Generator().manual_seed(args.seed)
-    bar, t0 = Progress("oat", args.oat_steps), time.time()
-    for step in range(args.oat_steps):
-        i = torch.randint(len(x), (128,), generator=g)
-        _, loss = oat(x[i], m[i])
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(oat.parameters(), 1.0)
-        opt.step()
-        sched.step()
-        bar.update(step + 1, f"loss {loss.item():.4f}")
-    log(f"oat: {args.oat_steps} steps in {time.time() - t0:.0f}s")
 
 
 # -------------------------------------- 4. policy training (its tensors and batches: demos.py)
