@@ -31,7 +31,8 @@ RETIRED_CONFIG = {"PolicyConfig": {"align_twin": False, "summary_consistency_wei
 RETIRED_FLAGS = {"align_twin": False, "summary_consistency": 0.0, "word_pieces": 0, "word_unk": 0.0,
                  "trust_gate": False, "reword": 0.0, "optimizer": "adamw", "schedule": "cosine", "ema": 0.999,
                  "heads": 4, "mlp_ratio": 2, "stem": [8, 16, 32], "norm_quantile": 0.01,
-                 "displace": 0.0, "dagger": 0, "vlm_lr_scale": 1.0}
+                 "displace": 0.0, "dagger": 0, "vlm_lr_scale": 1.0,
+                 "varied_starts": 0.0}
 
 
 def without_retired(d, retired):

@@ -34,7 +34,7 @@ SIM_MODULES = (sim_ur7e, scene, scripted, tasks, perturbations)
 
 
 def generate_demos(task, seeds, setting="clean", plus_p=perturbations.PLUS_P, image_size=64, noise=0.005, counter=None,
-                   twins=False, varied_starts=0.0):
+                   twins=False):
     """Run the scripted expert on each seed; keep successes. Returns a dict of arrays. The plus
     setting perturbs a random subset of dimensions per scene, from the training ranges.
     twins: also the clean twin (sim_ur7e.UR7eEnv.clean_twin) of every frame of a scene with a
@@ -45,10 +45,9 @@ def generate_demos(task, seeds, setting="clean", plus_p=perturbations.PLUS_P, im
     kinds (E,): the episode's subtask kind (its task, or in the chain world's "all" tasks.KINDS).
     task "all": each seed is a chain of the chain world (sim_ur7e, task="chain"), and each
     subtask the expert finishes is one episode with its own instruction, CALVIN style, until the
-    chain's end or its first failure; varied_starts: the chance a chain starts from a later
-    chain's state (world.tasks.varied_state)."""
+    chain's end or its first failure."""
     env = sim_ur7e.UR7eEnv("chain" if task == "all" else task, image_size=image_size,
-                           perturb="plus" if setting == "plus" else None, plus_p=plus_p, varied_starts=varied_starts)
+                           perturb="plus" if setting == "plus" else None, plus_p=plus_p)
     acc = {k: [] for k in FRAME_KEYS + EPISODE_KEYS + ("twin_images",)}
     for seed in seeds:
         scene_demos(env, sim_ur7e.ScriptedExpert(env, noise=noise, seed=seed), seed, twins, acc)
@@ -141,8 +140,8 @@ def _init_worker(counter):
 
 
 def _demo_worker(job):
-    task, seeds, setting, plus_p, twins, varied = job
-    return generate_demos(task, seeds, setting, plus_p, counter=_COUNTER, twins=twins, varied_starts=varied)
+    task, seeds, setting, plus_p, twins = job
+    return generate_demos(task, seeds, setting, plus_p, counter=_COUNTER, twins=twins)
 
 
 def demo_cache(args):
@@ -154,8 +153,7 @@ def demo_cache(args):
             sim_src.update(f.read())
     sim_src = sim_src.hexdigest()
     key = hashlib.sha1(json.dumps([DATA_VERSION, args.task, args.demos, args.seed, sim_src]
-                                  + ([args.setting, args.plus_p] if args.setting != "clean" else [])
-                                  + ([args.varied_starts] if varied_starts(args) > 0 else [])).encode()).hexdigest()[:10]
+                                  + ([args.setting, args.plus_p] if args.setting != "clean" else [])).encode()).hexdigest()[:10]
     # The twins are extra arrays beside the same demos: their own file, and the same key, so the
     # tokenizer cached for these demos serves both, and a run without twins can read that file.
     twins = "_twins" if wants_twins(args) else ""
@@ -168,11 +166,6 @@ TWIN_KEYS = ("twin_of", "twin_images", "canonical")     # what generate_demos(tw
 def wants_twins(args):
     """Whether a run's losses read the clean twins (the consistency loss)."""
     return getattr(args, "consistency", 0) > 0
-
-
-def varied_starts(args):
-    """train.py's --varied-starts (0 where a caller has no such argument)."""
-    return getattr(args, "varied_starts", 0.0)
 
 
 def load_or_make_demos(args, log):
@@ -194,8 +187,8 @@ def load_or_make_demos(args, log):
     t0, ctx = time.time(), torch.multiprocessing.get_context("spawn")
     counter, bar = ctx.Value("i", 0), Progress("demos" if args.task != "all" else "demo chains", len(seeds))
     with ctx.Pool(2, initializer=_init_worker, initargs=(counter,)) as pool:       # one worker per core
-        job = pool.map_async(_demo_worker, [(args.task, seeds[i::2], args.setting, args.plus_p, wants_twins(args),
-                                             varied_starts(args)) for i in range(2)])
+        job = pool.map_async(_demo_worker, [(args.task, seeds[i::2], args.setting, args.plus_p, wants_twins(args))
+                                            for i in range(2)])
         while not job.ready():
             job.wait(1.0)
             bar.update(min(counter.value, len(seeds) - 1))

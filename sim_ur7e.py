@@ -42,7 +42,7 @@ import numpy as np  # noqa: E402
 from world import perturbations as P  # noqa: E402
 from world import tasks as T  # noqa: E402
 from world.perturbations import PERTURBATIONS, PLUS_P, PLUS_RANGES  # noqa: E402
-from world.scene import (ACTION_HIGH, ACTION_LOW, ARM_JOINTS, BASKET_FLOOR, BASKET_IN, BASKET_WALL, BLOCK_X, BLOCK_Y,  # noqa: E402
+from world.scene import (ACTION_HIGH, ACTION_LOW, ARM_JOINTS, BASKET_IN, BASKET_WALL, BLOCK_X, BLOCK_Y,  # noqa: E402
                          COLOURS, FINGER_OPEN, HALF, HOME_TCP, PARK, build_xml, flange_in_base, solve_ik)
 from world.scripted import ScriptedExpert, run_expert  # noqa: E402
 from world.tasks import TASKS, TEMPLATES, WORLDS  # noqa: E402
@@ -61,24 +61,23 @@ class SimConfig:
     perturb: dict = field(default_factory=dict)   # or "plus"
     split: str = "test"                # which perturbation ranges: "train" or "test"
     plus_p: float = PLUS_P             # perturb="plus": the chance each dimension is on in a scene
-    varied_starts: float = 0.0         # task="chain": the chance a chain starts from a later state (world.tasks.varied_state)
 
 
 class UR7eEnv:
     """The tabletop world. `reset(seed)` -> (obs, info); `step(action)` -> gym-style 5-tuple."""
 
     def __init__(self, task="stack", image_size=64, perturb=None, render=True, max_steps=100, split="test",
-                 plus_p=PLUS_P, varied_starts=0.0):
+                 plus_p=PLUS_P):
         """perturb: {dimension: severity in [0, 1]} drawn from `split`'s ranges ("test" or
         "train"), or "plus": every reset perturbs a random subset of dimensions (each with
-        probability plus_p), train ranges. varied_starts: SimConfig's (training chains only)."""
+        probability plus_p), train ranges."""
         if task not in WORLDS:
             raise ValueError(f"unknown task {task!r}; choose one of {WORLDS}")
         if task == "chain" and isinstance(perturb, dict) and perturb.get("layout", 0) > 0:
             raise ValueError("the chain world has no layout perturbation: it moves the one named block")
         perturb = P.checked(perturb, split, plus_p)
         self.cfg = SimConfig(task=task, image_size=image_size, perturb=perturb, max_steps=max_steps,
-                             split="train" if perturb == "plus" else split, plus_p=plus_p, varied_starts=varied_starts)
+                             split="train" if perturb == "plus" else split, plus_p=plus_p)
         self.task, self.render_images = task, render
         self.model = mujoco.MjModel.from_xml_string(build_xml(image_size))
         self.data = mujoco.MjData(self.model)
@@ -141,7 +140,7 @@ class UR7eEnv:
         if self.task == "chain":
             p.pop("layout", None)                   # layout moves the named block: no sense in a chain
             self.perturbed.pop("layout", None)
-            self._build_chain(rng, np.random.default_rng([seed, 2]))     # its own stream: default starts stay
+            self._build_chain(rng)
         else:
             self._place_objects(rng)
         q0 = self.home_q + rng.uniform(-1, 1, 6) * 0.03
@@ -202,26 +201,18 @@ class UR7eEnv:
             poses[c], upright[c] = self.block_pose(c)[0], np.abs(R.reshape(3, 3)[2]).max() > 0.97
         return T.rests_on(poses, upright, self.basket_xy)
 
-    def _build_chain(self, rng, vrng):
-        """The symbolic start (world.tasks.initial_state, or with the chance varied_starts a later
-        chain's state, drawn from vrng) built as towers and basket contents; its chain, the first
-        subtask set."""
+    def _build_chain(self, rng):
+        """The symbolic start (world.tasks.initial_state) built as towers; its chain, the first subtask set."""
         start = T.initial_state(rng)
-        if self.cfg.varied_starts > 0 and vrng.random() < self.cfg.varied_starts:
-            start = T.varied_state(vrng, start)
         self.active = [c for c in COLOURS if start[c] == "table"]     # _place_objects spreads these
         self._place_objects(rng)
         self.active = list(COLOURS)
-        for c in sorted((c for c in start if start[c] not in ("table", "basket")), key=lambda c: T.level(start, c)):
-            a, b = self._block_q[c], self._block_q[start[c]]     # bottom-up: on its base, nudged, turned a little
-            xy = self.data.qpos[b:b + 2] + rng.uniform(-0.004, 0.004, 2)
-            yaw = rng.uniform(-0.3, 0.3)
-            z = (2 * T.level(start, c) - 1) * HALF
-            self.data.qpos[a:a + 7] = [*xy, z, math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)]
-        for c, quarter in zip([c for c in start if start[c] == "basket"], T.BASKET_QUARTERS):
-            xy, yaw = self.basket_xy + 0.03 * np.array(quarter), rng.uniform(-0.3, 0.3)
-            self.data.qpos[self._block_q[c]:self._block_q[c] + 7] = [*xy, BASKET_FLOOR + HALF, math.cos(yaw / 2), 0,
-                                                                     0, math.sin(yaw / 2)]
+        for c, below in start.items():
+            if below != "table":                  # a tower: on its base, nudged, turned a little
+                a, b = self._block_q[c], self._block_q[below]
+                xy = self.data.qpos[b:b + 2] + rng.uniform(-0.004, 0.004, 2)
+                yaw = rng.uniform(-0.3, 0.3)
+                self.data.qpos[a:a + 7] = [*xy, 3 * HALF, math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)]
         self.symbolic, self._chain_rng = start, np.random.default_rng(rng.integers(2**32))
         self.chain = T.sample_chain(rng, start)
         self._begin(self.chain[0])
@@ -328,7 +319,7 @@ class UR7eEnv:
     def in_basket(self, colour):
         p, _ = self.block_pose(colour)
         inside = np.all(np.abs(p[:2] - self.basket_xy) < BASKET_IN - HALF + 0.006)
-        return bool(inside and p[2] < BASKET_FLOOR + HALF + 0.01)
+        return bool(inside and p[2] < 0.005 + HALF + 0.01)
 
     def _success_now(self):
         """The paper's real-robot criteria, judged on the settled state after release. In the
@@ -357,7 +348,7 @@ class UR7eEnv:
         if self.task == "chain" and self.kind != "stack":
             return np.array([*self._goal_xy, HALF + (BASKET_WALL + 0.01 if self.kind == "pick_place" else 0.0)])
         if self.task == "pick_place":
-            return np.array([*self.basket_xy, BASKET_FLOOR + HALF])
+            return np.array([*self.basket_xy, 0.005 + HALF])
         b, _ = self.block_pose(self.base_block)
         return np.array([b[0], b[1], b[2] + 2 * HALF])
 

@@ -64,8 +64,6 @@ def parse_args(argv=None):
     if args.consistency > 0 and not applies:
         refuse("--consistency acts on z_hat in the plus setting: it needs --setting plus and a variant with "
                "latent queries (cac, no_gate, no_latent)")
-    if args.varied_starts > 0 and args.task != "all":
-        refuse("--varied-starts acts on the chain world's training chains: it needs --task all")
     if args.resume and args.overwrite:
         refuse("--resume continues the run in --out and --overwrite starts it again: choose one")
     return args
@@ -123,9 +121,6 @@ def recipe_arguments(g):
                         "or fixed grey levels to [-1, 1]")
     g.add_argument("--plus-p", type=float, default=perturbations.PLUS_P,
                    help="plus setting: the chance each perturbation dimension is on in a demo scene")
-    g.add_argument("--varied-starts", type=float, default=0.0,
-                   help="task all: the chance that a training chain starts from the state 1-3 random subtasks in "
-                        "(towers of three, blocks in the basket: world.tasks.varied_state); 0 = off")
     g.add_argument("--consistency", type=float, default=None,
                    help="weight of a loss pulling z_hat on a perturbed frame to a stop-gradient copy of its clean "
                         f"twin's (SODA, arXiv 2011.13389; demos gain twins; 0 = off). Default in the plus setting for a "
@@ -136,7 +131,7 @@ def recipe_arguments(g):
 RANGES = {"seed": (0, None), "steps": (1, None), "batch_size": (1, None), "lr": (1e-8, 1.0), "demos": (1, None),
           "oat_steps": (1, None), "eval_episodes": (0, None), "width": (8, None), "layers": (1, None),
           "mem_self_frac": (0.0, 1.0), "ground_weight": (0.0, None),
-          "latent_horizon": (1, None), "plus_p": (0.0, 1.0), "varied_starts": (0.0, 1.0),
+          "latent_horizon": (1, None), "plus_p": (0.0, 1.0),
           "minutes": (0.0, None), "patch": (1, 64),
           "consistency": (0.0, None)}
 
@@ -223,7 +218,6 @@ def run_key(args):
     """The settings a checkpoint must share with the run that resumes it."""
     skip = {"resume", "overwrite", "eval_episodes", "device", "out", "data", "forecast"}
     skip |= {"vlm_init"} if args.vlm_init == "scratch" else set()     # runs from before the flag read as scratch
-    skip |= {"varied_starts"} if args.varied_starts == 0 else set()  # and from before this one as 0
     return {k: v for k, v in sorted(vars(args).items()) if k not in skip}
 
 

@@ -104,34 +104,6 @@ def test_success_needs_the_whole_scene():
     assert not any(i["success"] for i in infos) and env.read_state()[other] == "basket"
 
 
-def test_varied_starts_build_later_chain_states_that_the_physics_reads_back_and_the_expert_can_chain():
-    """--varied-starts (lever F): a training chain may start from the state 1-3 subtasks in; the
-    scene must be built as the model says (towers of three, blocks in the basket), a chain of five
-    must still follow, and the default's scenes must not change (the draw has its own stream)."""
-    rng = np.random.default_rng(0)
-    for _ in range(50):
-        start = tasks.initial_state(rng)
-        later = tasks.varied_state(rng, start)
-        assert later != start and tasks.sample_chain(rng, later) is not None
-    env, plain = S.UR7eEnv("chain", render=False, varied_starts=1.0), S.UR7eEnv("chain", render=False)
-    seen = set()
-    for seed in range(8):
-        env.reset(seed=seed)
-        start = dict(env.symbolic)
-        hold = np.array([*env.tcp_pose()[0], env.tcp_pose()[1], 0.0])
-        for _ in range(5):
-            env.step(hold)
-        assert env.read_state() == start and len(env.chain) == 5
-        seen |= {("basket" if s == "basket" else tasks.level(start, c)) for c, s in start.items()}
-        plain.reset(seed=seed)
-        assert all(s in ("table", "basket") or tasks.level(plain.symbolic, c) <= 2 for c, s in plain.symbolic.items())
-    assert {"basket", 2} <= seen
-    counts = _chain_rollouts(env, range(3), noise=0.005)
-    assert sum(n for n, _ in counts.values()) >= 13                # of the 15 subtasks three chains hold
-    with pytest.raises(SystemExit):
-        __import__("train").parse_args(["--task", "stack", "--varied-starts", "0.5"])
-
-
 def _chain_rollouts(env, seeds, noise):
     """Per subtask kind: [successes, tries], the expert running each chain until a failure."""
     out = {k: [0, 0] for k in tasks.KINDS}

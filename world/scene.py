@@ -28,7 +28,6 @@ DH_ALPHA = (math.pi / 2, 0.0, 0.0, math.pi / 2, -math.pi / 2, 0.0)
 HALF = 0.025             # block half size (5 cm cubes: ~6 px in the 64 px front view)
 BASKET_IN = 0.07         # basket inner half width
 BASKET_WALL = 0.05       # basket wall height
-BASKET_FLOOR = 0.005     # basket floor thickness (its top, where a block in the basket rests)
 TCP_OFFSET = 0.065       # flange -> TCP along the tool z axis (between the finger tips)
 FINGER_OPEN = 0.04       # finger slide travel: half gap when open
 ACTION_LOW = np.array([0.25, -0.35, 0.005, -math.pi / 2, 0.0])
@@ -122,7 +121,7 @@ def build_xml(image_size=64):
             (f"-{BASKET_IN + .005} 0 {BASKET_WALL / 2}", f".005 {BASKET_IN + .01} {BASKET_WALL / 2}"),
             (f"0 {BASKET_IN + .005} {BASKET_WALL / 2}", f"{BASKET_IN} .005 {BASKET_WALL / 2}"),
             (f"0 -{BASKET_IN + .005} {BASKET_WALL / 2}", f"{BASKET_IN} .005 {BASKET_WALL / 2}"),
-            (f"0 0 {BASKET_FLOOR / 2}", f"{BASKET_IN} {BASKET_IN} {BASKET_FLOOR / 2}")]
+            ("0 0 .0025", f"{BASKET_IN} {BASKET_IN} .0025")]
     basket = "".join(f'<geom type="box" pos="{p}" size="{s}" rgba=".55 .35 .2 1"/>' for p, s in wall)
     blocks = "".join(_block_xml(n, c) for n, c in COLOURS.items())
     # Distractors park inside the box the parked blocks and basket already span: a larger model

@@ -126,21 +126,6 @@ def initial_state(rng, blocks=BLOCKS):
     return state
 
 
-def varied_state(rng, state, most=3):
-    """A later chain's scene as a chain's start: `state` after 1..most random subtasks that follow
-    one another (sample_chain's rules), redrawn until it differs from `state` and a chain of
-    CHAIN_LENGTH can still follow from it: towers of three and blocks in the basket then start
-    chains, as they start later subtasks."""
-    for _ in range(100):
-        prefix = sample_chain(rng, state, n=int(rng.integers(1, most + 1)))
-        later = state
-        for sub in prefix or []:
-            later = apply(later, sub)
-        if later != state and sample_chain(np.random.default_rng(0), later) is not None:
-            return later
-    return dict(state)
-
-
 def sample_chain(rng, state, n=CHAIN_LENGTH):
     """n subtasks that follow one another from `state`: each allowed where the last leaves the
     scene, all distinct, and no kind twice in a row (CALVIN's rules). Depth-first with random
@@ -188,9 +173,6 @@ def towers(state):
     return out, [x for x in state if state[x] == "basket"]
 
 
-BASKET_QUARTERS = ((1, 1), (1, -1), (-1, 1), (-1, -1))     # where blocks go in the basket, x 3 cm from its centre
-
-
 def goal_xy(kind, rng, others, basket_xy):
     """Where a subtask's block should end up, (2,): unstack a free spot on the table, pick_place the
     basket's quarter farthest from what lies in it; None for stack (its base block says).
@@ -200,7 +182,7 @@ def goal_xy(kind, rng, others, basket_xy):
         xy = P.free_spot(rng, lambda: np.array([rng.uniform(*BLOCK_X), rng.uniform(*BLOCK_Y)]), spots)
         return xy if xy is not None else np.array([np.mean(BLOCK_X), np.mean(BLOCK_Y)])
     if kind == "pick_place":
-        corners = [basket_xy + 0.03 * np.array(c) for c in BASKET_QUARTERS]
+        corners = [basket_xy + 0.03 * np.array(c) for c in ((1, 1), (1, -1), (-1, 1), (-1, -1))]
         inside = [o for o in others if np.all(np.abs(o - basket_xy) < BASKET_IN)]
         return max(corners, key=lambda q: min([np.linalg.norm(q - o) for o in inside] or [1.0]))
     return None
