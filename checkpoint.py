@@ -118,8 +118,8 @@ def load_policy(path, device="cpu", expect_run=None, expect_policy=None):
 
 # ------------------------------------------------ a pretrained VLM (pretrain.py writes it, train.py --vlm-init reads it)
 VLM_FORMAT = "nanovla-vlm-1"
-FRESH = ("queries", "z_head.", "ground.")               # the robot stage's new parameters: never pretrained
-ROBOT_FIELDS = ("n_queries", "ground_dim", "latent_dim")  # VLMConfig fields the robot stage sets for itself
+FRESH = ("queries", "z_head.", "ground.", "foresight.")               # the robot stage's new parameters: never pretrained
+ROBOT_FIELDS = ("n_queries", "ground_dim", "foresight", "latent_dim")  # VLMConfig fields the robot stage sets
 
 
 def sha256(path):
