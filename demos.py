@@ -35,7 +35,8 @@ SIM_MODULES = (sim_ur7e, scene, scripted, tasks, perturbations)
 
 def generate_demos(task, seeds, setting="clean", plus_p=perturbations.PLUS_P, image_size=64, noise=0.005, counter=None,
                    twins=False):
-    """Run the scripted expert on each seed; keep successes. Returns a dict of arrays. The plus
+    """Run the scripted expert on each seed; keep successes. Returns a dict of arrays (None if
+    it finished none). The plus
     setting perturbs a random subset of dimensions per scene, from the training ranges.
     twins: also the clean twin (sim_ur7e.UR7eEnv.clean_twin) of every frame of a scene with a
     camera, light, background or noise perturbation: twin_images (M, V, S, S, 3) and twin_of
@@ -91,7 +92,10 @@ def scene_demos(env, expert, seed, twins, acc):
 
 
 def finish_demos(acc, twins):
-    """The lists scene_demos filled as the demos' arrays (without the twins unless asked)."""
+    """The lists scene_demos filled as the demos' arrays (without the twins unless asked); None
+    if the expert finished none of its scenes."""
+    if not acc["images"]:
+        return None
     out = {k: np.stack(acc[k]) for k in FRAME_KEYS}
     out.update({k: np.array(acc[k]) for k in ("instructions", "perturbed", "kinds")})
     out["slots"] = np.array(acc["slots"]).reshape(-1, 3)        # (E, 3): the blocks {a} {b} {c} of its wording
@@ -188,12 +192,14 @@ def load_or_make_demos(args, log):
     counter, bar = ctx.Value("i", 0), Progress("demos" if args.task != "all" else "demo chains", len(seeds))
     with ctx.Pool(2, initializer=_init_worker, initargs=(counter,)) as pool:       # one worker per core
         job = pool.map_async(_demo_worker, [(args.task, seeds[i::2], args.setting, args.plus_p, wants_twins(args))
-                                            for i in range(2)])
+                                            for i in range(min(2, len(seeds)))])
         while not job.ready():
             job.wait(1.0)
             bar.update(min(counter.value, len(seeds) - 1))
-        parts = job.get()
+        parts = [p for p in job.get() if p is not None]
     bar.update(len(seeds))
+    if not parts:
+        raise ValueError(f"the scripted expert finished none of its {len(seeds)} scenes: ask for more --demos")
     data = merge_demos(parts)                    # the second worker's episodes and twins follow the first's
     os.makedirs(args.data, exist_ok=True)
     tmp = path + ".tmp.npz"

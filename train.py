@@ -372,7 +372,10 @@ def main(argv=None):
             + "), from a few steps of each phase timed here")
         say_expected_success(args, log)
     # 1. Demonstrations (demos.py), 2. the policy and its action normaliser, 3. the frozen OAT tokenizer.
-    data, key = on_rank0_first(rank, world, lambda: load_or_make_demos(args, log))
+    try:
+        data, key = on_rank0_first(rank, world, lambda: load_or_make_demos(args, log))
+    except ValueError as e:
+        refuse(f"demos: {e}")
     policy, chunks, masks = build_policy(args, data, device, log)
     z_chunks, z_masks = ((chunks, masks) if args.latent_horizon == CHUNK
                          else relative_chunks(data, policy, args.latent_horizon))

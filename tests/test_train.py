@@ -263,6 +263,19 @@ def test_bad_command_lines_end_in_one_plain_line_and_exit_2(tmp_path):
     assert not (tmp_path / "o").exists()
 
 
+def test_one_demo_trains_and_a_scene_set_the_expert_never_finishes_is_one_line(tmp_path, monkeypatch, capsys):
+    T.main([a if a != "2" else "1" for a in TINY] + ["--steps", "1", "--data", str(tmp_path), "--out", str(tmp_path / "o")])
+    assert (tmp_path / "o" / "stack_cac" / "ckpt.pt").exists()                # one scene: one worker, not an empty second
+    assert demos.finish_demos({k: [] for k in demos.FRAME_KEYS + demos.EPISODE_KEYS + ("twin_images",)}, False) is None
+
+    def none_finished(args, log):
+        raise ValueError("the scripted expert finished none of its 1 scenes: ask for more --demos")
+    monkeypatch.setattr(T, "load_or_make_demos", none_finished)
+    with pytest.raises(SystemExit) as e:
+        T.main(TINY + ["--steps", "1", "--data", str(tmp_path), "--out", str(tmp_path / "o2")])
+    assert e.value.code == 2 and "demos: the scripted expert finished none" in capsys.readouterr().err
+
+
 def test_wilson_interval():
     lo, hi = R.wilson(9, 10)
     assert 0.59 < lo < 0.61 and 0.98 < hi < 0.99
