@@ -26,13 +26,13 @@ FORMAT = "nanovla-2"      # checkpoints of another format are refused, with the 
 # rejected (docs/EXPERIMENTS.md names the commit that runs each) and shape details that left
 # the command line. A checkpoint or a results record holding one at that value reads as made by
 # this code; any other value was made by code this is not.
-RETIRED_CONFIG = {"PolicyConfig": {"align_twin": False, "summary_consistency_weight": 0.0},
-                  "VLMConfig": {"spread": False, "word_pieces": 0, "global_norm": False}}
+RETIRED_CONFIG = {"PolicyConfig": {"align_twin": False, "summary_consistency_weight": 0.0, "foresight_weight": 0.0},
+                  "VLMConfig": {"spread": False, "word_pieces": 0, "global_norm": False, "foresight": 0}}
 RETIRED_FLAGS = {"align_twin": False, "summary_consistency": 0.0, "word_pieces": 0, "word_unk": 0.0,
                  "trust_gate": False, "reword": 0.0, "optimizer": "adamw", "schedule": "cosine", "ema": 0.999,
                  "heads": 4, "mlp_ratio": 2, "stem": [8, 16, 32], "norm_quantile": 0.01,
                  "displace": 0.0, "dagger": 0, "vlm_lr_scale": 1.0,
-                 "varied_starts": 0.0}
+                 "varied_starts": 0.0, "foresight": 0.0}
 
 
 def without_retired(d, retired):
@@ -118,8 +118,8 @@ def load_policy(path, device="cpu", expect_run=None, expect_policy=None):
 
 # ------------------------------------------------ a pretrained VLM (pretrain.py writes it, train.py --vlm-init reads it)
 VLM_FORMAT = "nanovla-vlm-1"
-FRESH = ("queries", "z_head.", "ground.", "foresight.")               # the robot stage's new parameters: never pretrained
-ROBOT_FIELDS = ("n_queries", "ground_dim", "foresight", "latent_dim")  # VLMConfig fields the robot stage sets
+FRESH = ("queries", "z_head.", "ground.")               # the robot stage's new parameters: never pretrained
+ROBOT_FIELDS = ("n_queries", "ground_dim", "latent_dim")  # VLMConfig fields the robot stage sets for itself
 
 
 def sha256(path):

@@ -218,17 +218,13 @@ def relative_chunks(data, policy, horizon):
 
 def make_chunks(data, horizon):
     """Action chunk a[t:t+H] for every frame, padded with the episode's last action and masked."""
-    acts, last = data["actions"], episode_ends(data["episode"])
+    ep, acts = data["episode"], data["actions"]
     N = len(acts)
     idx = np.arange(N)[:, None] + np.arange(horizon)[None]                       # (N, H)
+    last = np.array([np.nonzero(ep == e)[0].max() for e in range(ep.max() + 1)])[ep]  # (N,) episode end
     mask = idx <= last[:, None]
     idx = np.minimum(idx, last[:, None])
     return torch.from_numpy(acts[idx]), torch.from_numpy(mask)                       # (N, H, A), (N, H)
-
-
-def episode_ends(ep):
-    """episode (N,) -> (N,) the row of each frame's episode's last frame."""
-    return np.array([np.nonzero(ep == e)[0].max() for e in range(ep.max() + 1)])[ep]
 
 
 # ------------------------------------------------ the tensors a training batch is cut from, and a batch
@@ -244,17 +240,7 @@ def training_tensors(data, policy, oat, chunks, masks, z_chunks, device):
             "text": policy.vlm.tokenizer(list(data["instructions"]))[torch.from_numpy(data["episode"])],
             "state": torch.from_numpy(data["state"][:, list(policy.cfg.state_indices)]),
             "actions": norm_chunks, "action_mask": masks.to(device), "z_oat": z_oat,
-            "objects": ((objects - objects.mean(0)) / objects.std(0).clamp(min=1e-3)).to(device), **twins(data, policy),
-            **future(data, policy)}
-
-
-def future(data, policy):
-    """For the foresight head (if any): per frame, the row of the frame a chunk ahead, clamped to
-    its episode's last, so a subtask's future never reads the next subtask's frames."""
-    if policy.vlm.foresight is None:
-        return {}
-    rows = np.minimum(np.arange(len(data["episode"])) + policy.cfg.horizon, episode_ends(data["episode"]))
-    return {"future": torch.from_numpy(rows)}
+            "objects": ((objects - objects.mean(0)) / objects.std(0).clamp(min=1e-3)).to(device), **twins(data, policy)}
 
 
 def twins(data, policy):
@@ -272,8 +258,7 @@ def twins(data, policy):
 def get_batch(tensors, i, g, device):
     """Frames i (local batch) -> a training batch; images get the random-shift augmentation,
     and clean twins (if any) the very same shifts, so a pair differs only by its perturbation.
-    Only the M samples whose twin differs get one: twin_rows (M,), twin_images, twin_text. With a
-    foresight head, future_images: the frames a chunk ahead, shifted alike."""
+    Only the M samples whose twin differs get one: twin_rows (M,), twin_images, twin_text."""
     j = i.to(device)
     raw = tensors["images"][i]                                                     # (B, V, H, W, 3) u8
     shifts = random_shifts(raw.shape[0] * raw.shape[1], g)                        # (2, B*V)
@@ -289,8 +274,6 @@ def get_batch(tensors, i, g, device):
         twin_shifts = shifts.view(2, *raw.shape[:2])[:, rows].reshape(2, -1)       # (2, M*V): the frames' own
         batch.update(twin_rows=rows.to(device), twin_images=shift_images(twin, twin_shifts).to(device),
                      twin_text=tensors["twin_text"][src].to(device))
-    if "future" in tensors:                    # the same shifts: the future differs from now by what moves
-        batch["future_images"] = shift_images(tensors["images"][tensors["future"][i]], shifts).to(device)
     return batch
 
 

@@ -22,7 +22,7 @@ import torch.nn.functional as F
 
 from cac_gate import CACConfig, CACLayer, LatentProjector
 from oat import Normalizer
-from vlm import MLP, VLM, Attention, VLMConfig, foresight_target
+from vlm import MLP, VLM, Attention, VLMConfig
 
 VARIANTS = {  # variant -> (CAC mode, latent queries + alignment loss)
     "cac": ("gated", True), "no_gate": ("ungated", True), "no_latent": ("none", True), "baseline": ("none", False)}
@@ -36,7 +36,6 @@ class PolicyConfig:
     flow_steps: int = 10
     align_weight: float = 0.1    # lambda_align (CAC-VLA Eq. 12)
     ground_weight: float = 1.0   # weight of the VLM's grounding loss (vlm.VLMConfig.ground_dim), when targets are given
-    foresight_weight: float = 0.0  # weight of the VLM's foresight loss (vlm.VLMConfig.foresight; 0 = off)
     mem_noise_std: float = 0.05  # training memory z_oat + noise on a fraction of samples (the authors' code)
     mem_noise_frac: float = 0.2
     # Fraction of training samples whose memory is the VLM's own z_hat (detached) instead of
@@ -206,8 +205,7 @@ class CACPolicy(nn.Module):
         actions (B, H, A) normalised, action_mask (B, H), z_oat (B, K, C); optional objects
         (B, ground_dim) normalised grounding targets, and the clean twins of get_batch (twin_rows
         (M,), twin_images (M, V, H, W, 3), twin_text (M, L)).
-        future_images (B, V, H, W, 3) for the foresight term.
-        Returns ({l_act, l_align, l_ground, l_cons, l_fore (None where off), gate (layers,)}, loss)."""
+        Returns ({l_act, l_align, l_ground, l_cons (None where off), gate (layers,)}, loss)."""
         cfg, a, mask = self.cfg, batch["actions"], batch["action_mask"].float()
         z_oat = batch.get("z_oat") if self.latent else None
         out = self.vlm(batch["images"], batch["text"], batch["state"])
@@ -222,17 +220,15 @@ class CACPolicy(nn.Module):
         use_ground = out["ground"] is not None and "objects" in batch and cfg.ground_weight > 0
         l_ground = F.smooth_l1_loss(out["ground"], batch["objects"]) if use_ground else None
         l_cons = self.consistency(batch, out) if cfg.consistency_weight > 0 and z_oat is not None else None
-        use_fore = out["foresight"] is not None and "future_images" in batch and cfg.foresight_weight > 0
-        l_fore = F.smooth_l1_loss(out["foresight"], foresight_target(batch["future_images"], cfg.vlm)) if use_fore else None
-        # CAC-VLA Eq. 12, L = L_act + lambda_align * L_align, plus the terms of our deviations
-        # (README): grounding the named objects, the consistency of z_hat with the clean twin's, and
-        # (off by default) foresight of the frames a chunk ahead. A term that is off adds an exact zero.
+        # CAC-VLA Eq. 12, L = L_act + lambda_align * L_align, plus the two terms of our deviations
+        # (README): grounding the named objects, and the consistency of z_hat with the clean twin's.
+        # A term that is off adds an exact zero.
         term = lambda x: l_act.new_zeros(()) if x is None else x
         loss = (l_act + cfg.align_weight * term(l_align) + cfg.ground_weight * term(l_ground)
-                + cfg.consistency_weight * term(l_cons) + cfg.foresight_weight * term(l_fore))
+                + cfg.consistency_weight * term(l_cons))
         detach = lambda x: None if x is None else x.detach()
         info = {"l_act": l_act.detach(), "l_align": detach(l_align), "l_ground": detach(l_ground),
-                "l_cons": detach(l_cons), "l_fore": detach(l_fore), "gate": torch.stack([s["gate"].mean() for s in stats]).detach()}  # no host sync
+                "l_cons": detach(l_cons), "gate": torch.stack([s["gate"].mean() for s in stats]).detach()}  # no host sync
         return info, loss
 
     def consistency(self, batch, out):
@@ -363,18 +359,11 @@ class CACPolicy(nn.Module):
         return self._queue.popleft()
 
 
-# Fields added since checkpoints were first written, with the value that reproduces the code before
-# them: a stored config that lacks one was made with it off.
-ADDED = {"PolicyConfig": {"foresight_weight": 0.0}, "VLMConfig": {"foresight": 0}}
-
-
 def policy_config(d):
-    """A stored config dict -> PolicyConfig. Every field must be there (or be one of ADDED), and no
-    other: a config from other code would otherwise load under today's defaults, silently changed."""
+    """A stored config dict -> PolicyConfig. Every field must be there, and no other: a config from
+    other code would otherwise load under today's defaults, silently changed."""
     tup = lambda x: {k: tuple(v) if isinstance(v, list) else v for k, v in x.items()}
-    d = {**ADDED["PolicyConfig"], **d}
-    d["vlm"] = {**ADDED["VLMConfig"], **d.get("vlm", {})}
-    for cls, got in ((PolicyConfig, d), (VLMConfig, d["vlm"])):
+    for cls, got in ((PolicyConfig, d), (VLMConfig, d.get("vlm", {}))):
         want = set(cls.__dataclass_fields__)
         if set(got) != want:
             raise ValueError(f"its {cls.__name__} differs from this code's (missing {sorted(want - set(got))}, "

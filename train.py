@@ -36,9 +36,6 @@ from oat import OAT, OATConfig, fit as fit_oat
 from vlm import VLM, VLMConfig
 from world import perturbations, tasks
 
-# Flags added after runs were first recorded, at the value that reproduces the code before them: at
-# that value they stay out of a run's settings, so older checkpoints resume and match.
-ADDED_FLAGS = {"vlm_init": "scratch", "foresight": 0.0}
 OAT_VERSION = 5           # part of the tokenizer cache's name: bump it when the tokenizer's training changes
 CHUNK = 10                # H_e: the chunk the expert predicts; OAT encodes H_l = H_e unless --latent-horizon
 # The consistency loss's default weight per task, each chosen on validation seeds by a rule fixed in advance
@@ -50,7 +47,6 @@ STEPS = {"stack": 6000, "pick_place": 6000, "all": 12000}
 # The EMA of the weights that checkpoints keep and eval reads: its decay ramps up as (1 + step) / (10 + step),
 # so the first steps are not averaged with the random init, to this cap (~1000 steps averaged).
 EMA = 0.999
-FORESIGHT_CELLS = 8       # --foresight: the future frames pooled to 8 x 8 cells a camera
 SAVE_EVERY = 500          # steps between the atomically written checkpoints that --resume continues from
 
 
@@ -129,9 +125,6 @@ def recipe_arguments(g):
                    help="weight of a loss pulling z_hat on a perturbed frame to a stop-gradient copy of its clean "
                         f"twin's (SODA, arXiv 2011.13389; demos gain twins; 0 = off). Default in the plus setting for a "
                         f"variant with latent queries, by task: {CONSISTENCY}; else 0")
-    g.add_argument("--foresight", type=float, default=0.0,
-                   help="weight of an auxiliary loss (MDT's foresight, arXiv 2407.05996): the VLM's prefix summary "
-                        f"predicts both cameras {CHUNK} steps ahead, pooled to {FORESIGHT_CELLS}x{FORESIGHT_CELLS} (0 = off)")
 
 
 # Numeric arguments and their ranges (low, high; None = unbounded), checked before any work.
@@ -140,7 +133,7 @@ RANGES = {"seed": (0, None), "steps": (1, None), "batch_size": (1, None), "lr": 
           "mem_self_frac": (0.0, 1.0), "ground_weight": (0.0, None),
           "latent_horizon": (1, None), "plus_p": (0.0, 1.0),
           "minutes": (0.0, None), "patch": (1, 64),
-          "consistency": (0.0, None), "foresight": (0.0, None)}
+          "consistency": (0.0, None)}
 
 
 # --------------------------------------- 2. the policy and its action normaliser (1: demos.py)
@@ -155,8 +148,7 @@ def vlm_config(args, ground_dim):
     vocab = tuple(tasks.instruction_vocabulary(args.task)) if args.vlm_init == "scratch" else \
         pretrained_config(init_folder(args)).vocab
     return VLMConfig(width=args.width, layers=args.layers, film=not args.no_film, patch=args.patch,
-                     image_norm=args.image_norm, vocab=vocab, ground_dim=ground_dim if args.ground_weight > 0 else 0,
-                     foresight=FORESIGHT_CELLS if args.foresight > 0 else 0)
+                     image_norm=args.image_norm, vocab=vocab, ground_dim=ground_dim if args.ground_weight > 0 else 0)
 
 
 def build_policy(args, data, device, log=print):
@@ -166,7 +158,7 @@ def build_policy(args, data, device, log=print):
     cfg = PolicyConfig(variant=args.variant, vlm=vlm_cfg, action_dim=data["actions"].shape[-1],
                        mem_self_frac=args.mem_self_frac, ground_weight=args.ground_weight,
                        horizon=CHUNK, summary_adaln=not args.no_summary_adaln,
-                       consistency_weight=args.consistency, foresight_weight=args.foresight)
+                       consistency_weight=args.consistency)
     torch.manual_seed(args.seed)
     policy = CACPolicy(cfg).to(device)
     if args.vlm_init != "scratch":
@@ -225,7 +217,7 @@ def lr_at(step, args, warm=200):
 def run_key(args):
     """The settings a checkpoint must share with the run that resumes it."""
     skip = {"resume", "overwrite", "eval_episodes", "device", "out", "data", "forecast"}
-    skip |= {k for k, off in ADDED_FLAGS.items() if getattr(args, k) == off}     # runs from before a flag read as off
+    skip |= {"vlm_init"} if args.vlm_init == "scratch" else set()     # runs from before the flag read as scratch
     return {k: v for k, v in sorted(vars(args).items()) if k not in skip}
 
 
@@ -303,12 +295,12 @@ def train_loop(trainer, model, tensors, args, log_f, log):
         if log_f is not None and (step % 50 == 0 or step == args.steps):
             num = lambda v: None if v is None else v.item()
             rec = {"step": step, "loss": loss.item(), "l_act": num(info["l_act"]), "l_align": num(info["l_align"]),
-                   "l_ground": num(info["l_ground"]), "l_cons": num(info["l_cons"]), "l_fore": num(info["l_fore"]), "lr": lr_at(step - 1, args), "gate": info["gate"].tolist(),
+                   "l_ground": num(info["l_ground"]), "l_cons": num(info["l_cons"]), "lr": lr_at(step - 1, args), "gate": info["gate"].tolist(),
                    "step_ms": 1000 * (time.time() - t0) / max(1, step - step0)}
             log_f.write(json.dumps(rec) + "\n")
             log_f.flush()
             fmt = lambda v: "-" if v is None else f"{v:.4f}"
-            cons = "".join(f" {k} {fmt(rec[k])}" for k in ("l_cons", "l_fore") if rec[k] is not None)
+            cons = "" if rec["l_cons"] is None else f" l_cons {fmt(rec['l_cons'])}"
             losses = (f"loss {fmt(rec['loss'])} l_act {fmt(rec['l_act'])} l_align {fmt(rec['l_align'])} "
                       f"l_ground {fmt(rec['l_ground'])}{cons} gate {[round(g, 4) for g in rec['gate']]}")
         bar.update(step, losses)

@@ -48,10 +48,6 @@ class VLMConfig:
     # 9 values). It stands in for the pretrained VLM the paper starts from, which already
     # knows where "the red block" is. 0 switches it off.
     ground_dim: int = 9
-    # Foresight head (MDT, arXiv 2407.05996, at nano scale): the prefix summary also predicts both
-    # cameras' frames a chunk ahead, pooled to foresight x foresight cells (training only; the
-    # loss in CACPolicy.forward, its targets foresight_target). 0 = no head.
-    foresight: int = 0
     latent_dim: int = 4
     state_dim: int = 1
     max_text: int = 16
@@ -193,13 +189,15 @@ class VLM(nn.Module):
         self.blocks = nn.ModuleList([Block(D, cfg.heads, cfg.gelu, cfg.mlp_ratio) for _ in range(cfg.layers)])
         self.z_head = nn.Sequential(nn.LayerNorm(D), nn.Linear(D, cfg.latent_dim))       # W_z LN(h_q)
         self.ground = nn.Sequential(nn.LayerNorm(3 * D), nn.Linear(3 * D, cfg.ground_dim)) if cfg.ground_dim else None
-        cells = cfg.n_cams * 3 * cfg.foresight ** 2
-        self.foresight = nn.Sequential(nn.LayerNorm(3 * D), nn.Linear(3 * D, cells)) if cfg.foresight else None
 
     def embed_images(self, images, text):
         """images uint8 (B, V, H, W, 3), text long (B, L) -> tokens (B, V*(P+1), D)."""
         B, V, H, W = images.shape[:4]
-        x = scale_images(images.reshape(B * V, H, W, 3), self.cfg.image_norm)           # (B*V, H, W, 3)
+        x = images.reshape(B * V, H, W, 3).float()                                      # (B*V, H, W, 3)
+        if self.cfg.image_norm == "channel":      # + 4 grey levels: a flat image is not blown up into noise
+            x = (x - x.mean((1, 2), keepdim=True)) / (x.std((1, 2), keepdim=True) + 4.0)
+        else:
+            x = x / 127.5 - 1.0
         feat = self.stem(x, text)                                                       # (B*V, c, h, w)
         x = self.patchify(feat).flatten(2).transpose(1, 2) + self.patch_pos             # (B*V, P, D)
         for blk in self.vit:
@@ -225,8 +223,7 @@ class VLM(nn.Module):
     def forward(self, images, text, state):
         """images uint8 (B, V, H, W, 3), text long (B, L), state (B, S) -> {z_hat (B, K, C) | None,
         prefix_kv [(k, v) per layer, each (B, h, N, d)], prefix_valid (B, N), summary (B, 3D),
-        ground (B, ground_dim) | None, foresight (B, V*3*f*f) | None}. The losses on z_hat, ground and
-        foresight live in CACPolicy.forward."""
+        ground (B, ground_dim) | None}. The losses on z_hat and ground live in CACPolicy.forward."""
         B = images.shape[0]
         img = self.embed_images(images, text)                     # FiLM reads all max_text word slots
         # Pad slots are masked as keys and read by nothing, so the columns that no instruction in
@@ -251,27 +248,8 @@ class VLM(nn.Module):
         image = per_cam[:, :, -1] if self.cfg.global_token else per_cam.mean(2)         # (B, V, D)
         summary = torch.cat([image.mean(1), words, x[:, N - 1]], -1)                    # (B, 3D)
         ground = self.ground(summary) if self.ground is not None else None                  # (B, ground_dim)
-        foresight = self.foresight(summary) if self.foresight is not None else None         # (B, V*3*f*f)
         return {"z_hat": z_hat, "prefix_kv": prefix_kv, "prefix_valid": valid, "summary": summary,
-                "ground": ground, "foresight": foresight}
-
-
-def scale_images(x, mode):
-    """uint8 (..., H, W, 3) -> float, as the VLM reads it. "channel": each image's channels to zero
-    mean and unit spread over its own pixels (+ 4 grey levels, so a flat image is not blown up into
-    noise); "fixed": grey levels to [-1, 1]."""
-    x = x.float()
-    if mode == "channel":
-        return (x - x.mean((-3, -2), keepdim=True)) / (x.std((-3, -2), keepdim=True) + 4.0)
-    return x / 127.5 - 1.0
-
-
-def foresight_target(images, cfg):
-    """What the foresight head regresses: images u8 (B, V, H, W, 3), the frames a chunk ahead,
-    scaled as the VLM's input and average-pooled to cfg.foresight cells a side -> (B, V*3*f*f)."""
-    B, V, H, W, _ = images.shape
-    x = scale_images(images.reshape(B * V, H, W, 3), cfg.image_norm).permute(0, 3, 1, 2)   # (B*V, 3, H, W)
-    return F.adaptive_avg_pool2d(x, cfg.foresight).reshape(B, -1)
+                "ground": ground}
 
 
 # ---------------------------------------------------------------------------- training-time augmentation

@@ -305,6 +305,27 @@ def chains_table(commits=(CHAINS_COMMIT,)):
         "episodes; `python benchmarks/chains_study.py` (results/chains.json).*")
 
 
+# The chain levers in the order tried, each scored on seed 0 by 100 validation chains against the
+# reference recipe's seed 0 (docs/EXPERIMENTS.md holds each round's rule: pass at reference + 0.3).
+CHAIN_LEVERS = (("2000 demos", "demos2000"), ("displaced starts", "displace"), ("the pretrained VLM", "pretrained"),
+                ("DAgger", "dagger"), ("varied starts", "varied"), ("a third layer", "layers3"),
+                ("foresight", "foresight"))
+CHAIN_REFERENCE = "chains_diagnosis_val_fd8f2f2_s0.json"
+
+
+def chain_levers_line():
+    """One line: every chain lever's seed-0 average length beside the reference's, and whether it
+    reached the gate (reference + 0.3)."""
+    first = lambda d: d[0] if isinstance(d, list) else d
+    ref = first(load(CHAIN_REFERENCE))
+    cells = []
+    for label, name in CHAIN_LEVERS:
+        d = first(load(f"chains_lever_{name}_val_s0.json"))
+        cells.append(f"{label} {d['avg_len']:.2f}{'' if d['avg_len'] < ref['avg_len'] + 0.3 else ' (passed)'}")
+    return (f"Levers on seed 0, 100 validation chains, against the recipe's {ref['avg_len']:.2f} (gate +0.3): "
+            + ", ".join(cells) + " (results/chains_lever_*; the rules: EXPERIMENTS).")
+
+
 PRETRAINED = "pretrain_pretrained.json"       # pretrain.py --eval of the committed pretrained/
 
 
@@ -438,7 +459,7 @@ def fifty_table():
 BLOCKS = {"clean": clean_table, "comparison": comparison_table, "params": params_line,
           "speed": speed_table, "speed_history": speed_history_table, "shape_cost": shape_cost_line,
           "decisive": decisive_table, "targets": targets_lines,
-          "decisive_comparison": decisive_comparison_table, "chains": chains_table,
+          "decisive_comparison": decisive_comparison_table, "chains": lambda: chains_table() + "\n\n" + chain_levers_line(),
           "chains_history": lambda: chains_table(commits=None), "pretrain": pretrain_table,
           "pretrain_val": pretrain_val_table, "stage_one": stage_one_table, "fifty": fifty_table}
 # Which blocks each document must hold: README today's figures, EXPERIMENTS the tables of the

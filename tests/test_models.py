@@ -222,10 +222,12 @@ def test_a_config_from_other_code_is_refused_not_filled_with_defaults():
     old["vlm"].update(word_pieces=0, global_norm=True)       # stage one's rejected global-token norm, on
     with pytest.raises(ValueError, match="global_norm"):
         config_from_json(json.dumps({"policy": old}))
-    # A field added since: a config from before it was made with it off, and reads so.
-    old["vlm"]["global_norm"] = False
-    del old["foresight_weight"], old["vlm"]["foresight"]
+    old["vlm"].update(global_norm=False, foresight=0)       # chains' rejected foresight head: off reads, on does not
+    old["foresight_weight"] = 0.0
     assert config_from_json(json.dumps({"policy": old})) == PolicyConfig(vlm=tiny_vlm())
+    old.update(foresight_weight=0.5, vlm={**old["vlm"], "foresight": 8})
+    with pytest.raises(ValueError, match="foresight"):
+        config_from_json(json.dumps({"policy": old}))
 
 
 def test_policy_does_not_change_the_callers_config():
@@ -478,36 +480,6 @@ def test_grounding_loss_only_with_targets_and_weight():
         assert (info["l_ground"] is not None) == expect
         loss.backward()
         assert bool(p.vlm.ground[1].weight.grad is not None and p.vlm.ground[1].weight.grad.abs().max() > 0) == expect
-
-
-def test_foresight_regresses_the_pooled_future_frames_and_only_when_asked():
-    """The term is smooth-L1 between the head's output and the future frames scaled as the VLM
-    reads them and pooled; it trains the head, and without its weight or its frames it is off."""
-    from vlm import foresight_target, scale_images
-    b = tiny_batch()
-    future = torch.flip(b["images"], [3])                                 # any other frames
-    target = foresight_target(future, tiny_vlm(foresight=4))
-    cell = scale_images(future[0, 1], "channel")[:16, 16:32].mean((0, 1))  # camera 1, row 0, column 1: (3,)
-    assert target.shape == (4, 2 * 3 * 4 * 4)
-    assert torch.allclose(target[0].view(2, 3, 4, 4)[1, :, 0, 1], cell, atol=1e-5)   # scaled per image, then pooled
-    for weight, given, expect in ((0.0, True, False), (0.5, False, False), (0.5, True, True)):
-        torch.manual_seed(0)
-        p = CACPolicy(PolicyConfig(vlm=tiny_vlm(foresight=4 if weight else 0), foresight_weight=weight))
-        p.normalizer.fit(torch.rand(50, 5) * 2 - 1)
-        info, loss = p({**b, "future_images": future} if given else b)
-        assert (info["l_fore"] is not None) == expect
-        if expect:
-            out = p.vlm(b["images"], b["text"], b["state"])
-            assert torch.allclose(info["l_fore"], F.smooth_l1_loss(out["foresight"], target), atol=1e-6)
-    opt = torch.optim.Adam(p.parameters(), 3e-3)                          # the last: weight 0.5, frames given
-    first = None
-    for _ in range(30):
-        info, loss = p({**b, "future_images": future})
-        first = first or info["l_fore"].item()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    assert info["l_fore"].item() < 0.5 * first
 
 
 def test_align_loss_mask_gives_masked_tokens_no_loss_and_no_gradient():

@@ -527,30 +527,6 @@ def test_twin_losses_train_on_demos_with_twins_and_pairs_share_their_shifts(tmp_
         T.parse_args(TINY + ["--consistency", "1.0", "--variant", "baseline"])
 
 
-def test_foresight_trains_on_the_frame_a_chunk_ahead_within_its_episode(data_dir, tmp_path):
-    T.main(TINY + ["--steps", "2", "--foresight", "0.5", "--data", str(data_dir), "--out", str(tmp_path)])
-    recs = [json.loads(ln) for ln in open(tmp_path / "stack_cac" / "log.jsonl")]
-    assert recs[-1]["l_fore"] > 0
-    policy, _ = load_policy(str(tmp_path / "stack_cac" / "ckpt.pt"))
-    assert policy.cfg.foresight_weight == 0.5 and policy.vlm.foresight is not None
-    args = T.parse_args(TINY + ["--foresight", "0.5", "--data", str(data_dir)])
-    data, _ = demos.load_or_make_demos(args, print)
-    rows = demos.future(data, policy)["future"]
-    ep = data["episode"]
-    ends = [int(np.nonzero(ep == e)[0].max()) for e in range(ep.max() + 1)]
-    assert rows[0] == min(10, ends[0]) and rows[ends[0]] == ends[0]                 # clamped to its own episode
-    assert all(ep[r] == ep[n] for n, r in enumerate(rows.tolist()))
-    tensors = {k: torch.zeros(len(ep), 1) for k in ("actions", "action_mask", "z_oat", "objects")}
-    tensors.update(images=torch.from_numpy(data["images"]), text=torch.zeros(len(ep), 2, dtype=torch.long),
-                   state=torch.zeros(len(ep), 1), future=rows)
-    i = torch.tensor([ends[0], 0])
-    b = T.get_batch(tensors, i, torch.Generator().manual_seed(3), torch.device("cpu"))
-    assert torch.equal(b["future_images"][0], b["images"][0])                       # the last frame is its own future, shifted alike
-    assert not torch.equal(b["future_images"][1], b["images"][1])
-    # Off (the default), the flag is not in a run's settings: a checkpoint from before it resumes.
-    assert "foresight" not in T.run_key(T.parse_args(TINY)) and "foresight" in T.run_key(args)
-
-
 def test_a_run_without_twins_reads_the_same_demos_from_the_twins_file(tmp_path):
     with_twins = T.parse_args(TINY + ["--plus-p", "1.0", "--consistency", "1.0", "--data", str(tmp_path)])
     without = T.parse_args(TINY + ["--plus-p", "1.0", "--variant", "baseline", "--data", str(tmp_path)])
@@ -643,7 +619,7 @@ def test_a_diverged_step_stops_with_one_line_before_the_optimiser_takes_it(monke
 
     def model(batch):
         loss = sum(p.sum() for p in policy.parameters()) * scale() * 1e-9
-        return {k: None for k in ("l_act", "l_align", "l_ground", "l_cons", "l_fore")} | {"gate": torch.zeros(1)}, loss
+        return {k: None for k in ("l_act", "l_align", "l_ground", "l_cons")} | {"gate": torch.zeros(1)}, loss
     with pytest.raises(SystemExit) as e:
         T.train_loop(trainer, model, {"images": torch.zeros(4)}, args, None, print)
     assert e.value.code == 2 and len(stepped) == 2 and trainer.step == 2
