@@ -311,17 +311,22 @@ CHAIN_LEVERS = (("2000 demos", "demos2000"), ("displaced starts", "displace"), (
                 ("DAgger", "dagger"), ("varied starts", "varied"), ("a third layer", "layers3"),
                 ("foresight", "foresight"))
 CHAIN_REFERENCE = "chains_diagnosis_val_fd8f2f2_s0.json"
+SECOND_SEEDS = {"demos2000": "chains_reference_val_8cdcc54_s1.json"}   # lever -> the reference's own seed 1
 
 
 def chain_levers_line():
-    """One line: every chain lever's seed-0 average length beside the reference's, and whether it
-    reached the gate (reference + 0.3)."""
+    """One line: every chain lever's seed-0 average length beside the reference's, whether it
+    reached the gate (reference + 0.3), and a second seed where one was run."""
     first = lambda d: d[0] if isinstance(d, list) else d
     ref = first(load(CHAIN_REFERENCE))
     cells = []
     for label, name in CHAIN_LEVERS:
         d = first(load(f"chains_lever_{name}_val_s0.json"))
-        cells.append(f"{label} {d['avg_len']:.2f}{'' if d['avg_len'] < ref['avg_len'] + 0.3 else ' (passed)'}")
+        cell = f"{label} {d['avg_len']:.2f}{'' if d['avg_len'] < ref['avg_len'] + 0.3 else ' (passed)'}"
+        if name in SECOND_SEEDS:                    # a second seed, against the reference's same seed
+            d1, r1 = first(load(f"chains_lever_{name}_val_s1.json")), first(load(SECOND_SEEDS[name]))
+            cell += f" (seed 1: {d1['avg_len']:.2f} against {r1['avg_len']:.2f})"
+        cells.append(cell)
     return (f"Levers on seed 0, 100 validation chains, against the recipe's {ref['avg_len']:.2f} (gate +0.3): "
             + ", ".join(cells) + " (results/chains_lever_*; the rules: EXPERIMENTS).")
 
