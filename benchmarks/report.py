@@ -258,7 +258,7 @@ def chains_verdict(length, five):
     return ("Read against the paper's lead of CAC-VLA over pi0.5 on CALVIN: " + "; ".join(words) + ".")
 
 
-CHAINS_COMMIT = "0e565cc"      # the chain comparison README reports (EXPERIMENTS has every record)
+CHAINS_COMMIT = "cf6d8c9"      # the chain comparison README reports (EXPERIMENTS has every record)
 
 
 def chains_table(commits=(CHAINS_COMMIT,)):
